@@ -1,0 +1,228 @@
+"""Bounds: Algorithm 1 (global element-wise bounds of du/dx), per-box enclosures of the
+ingredients of Q(x), the exact Q(x) at points, and the structured definiteness test.
+
+    Q(x) = Mdot(x) + Sym[M(x) A(x)] + 2 rho M(x),   A(x) = df/dx(x) + g du/dx(x)
+
+`q_upper_bound` returns, for each box B, a number that is >= lambda_max(Q(x)) for
+every x in B (THEORY.md section 5): Q is affine in the entries of df/dx and du/dx,
+which range over their enclosures; the matrix is rotated into the eigenbasis of Q
+at the box centre and tested with Gershgorin on the rotated centre-radius form and,
+where that fails and n is small, Rohn's exact vertex test.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+
+from . import interval as iv
+from .interval import UNIT, Interval
+from .nets import Controller, NeuralMetric
+
+DTYPE = torch.float64
+
+
+# ------------------------------------------------------------------ Algorithm 1
+
+
+def algorithm1(ctrl: Controller) -> Interval:
+    """Global element-wise bounds of du/dx (paper, Algorithm 1), for all x in R^n.
+
+    L = U = I; per layer Func1 with W_l then Func2 with the slope bounds (alpha, 1);
+    finally Func1 with W_o, the output scale s and the linear part -K.
+    """
+    n = ctrl.n
+    I = torch.eye(n, dtype=DTYPE)
+    J = Interval(I, I)
+    for W, _ in ctrl.layers():
+        J = iv.matmul_point(W, J)
+        J = iv.slope_diag(ctrl.alpha, 1.0, J)
+    J = iv.scale(ctrl.scale, iv.matmul_point(ctrl.W_o, J))
+    return iv.add(J, iv.point(-ctrl.K))
+
+
+def controller_jacobian_box(ctrl: Controller, box: Interval) -> Interval:
+    """Enclosure of du/dx over each box (B, n) -> (B, m, n).
+
+    Interval bound propagation gives each neuron's pre-activation interval [l, h];
+    sigma' is increasing, so its slope lies in [sigma'(l), sigma'(h)] within (alpha, 1).
+    Never looser than Algorithm 1, and shrinks to the point Jacobian with the box.
+    """
+    B = box.lo.shape[0]
+    z = box
+    J: Interval | None = None
+    for W, b in ctrl.layers():
+        pre = iv.add(iv.matmul_point(W, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))), iv.point(b.unsqueeze(-1)))
+        pre = Interval(pre.lo[..., 0], pre.hi[..., 0])  # (B, h)
+        slope = iv.activation_slope(pre, ctrl.alpha)
+        if J is None:
+            WJ = iv.point(W.expand(B, *W.shape))
+        else:
+            WJ = iv.matmul_point(W, J)
+        J = iv.mul(Interval(slope.lo.unsqueeze(-1), slope.hi.unsqueeze(-1)), WJ)
+        z = iv.activation(pre, ctrl.alpha)
+    if J is None:
+        out = iv.point(ctrl.W_o.expand(B, *ctrl.W_o.shape))
+    else:
+        out = iv.matmul_point(ctrl.W_o, J)
+    return iv.add(iv.scale(ctrl.scale, out), iv.point(-ctrl.K))
+
+
+# ------------------------------------------------------- metric over boxes
+
+
+def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval) -> tuple[Interval, Interval]:
+    """Enclosures of M and Mdot over each box (interval forward mode): (B, n, n) each."""
+    B, n, r = box.lo.shape[0], metric.n, metric.r
+    xs = iv.sub(box, iv.point(metric.x_star.expand_as(box.lo)))
+    y = iv.matmul_point(metric.kernel.T, Interval(xs.lo.unsqueeze(-1), xs.hi.unsqueeze(-1)))
+    pre = iv.add(iv.matmul_point(metric.W1, y), iv.point(metric.b1.unsqueeze(-1)))  # (B, H, 1)
+    h = iv.tanh(pre)
+    dh = iv.sub(iv.point(torch.ones_like(h.lo)), iv.sq(h))  # 1 - tanh^2, (B, H, 1)
+    gamma_flat = iv.matmul_point(metric.W2, h)  # (B, n*n, 1)
+    gamma = iv.add(iv.point(metric.G0.expand(B, n, n)),
+                   Interval(gamma_flat.lo.reshape(B, n, n), gamma_flat.hi.reshape(B, n, n)))
+    eye = metric.eps * torch.eye(n, dtype=DTYPE)
+    gammaT = Interval(gamma.lo.transpose(-1, -2), gamma.hi.transpose(-1, -2))
+    M = iv.add(iv.matmul(gammaT, gamma), iv.point(eye.expand(B, n, n)))
+    # ydot = V^T f(x) over the box
+    ydot = iv.matmul_point(metric.kernel.T, Interval(f_box.lo.unsqueeze(-1), f_box.hi.unsqueeze(-1)))  # (B, r, 1)
+    mdot = iv.point(torch.zeros(B, n, n, dtype=DTYPE))
+    for l in range(r):
+        dpre = iv.mul(dh, iv.point(metric.W1[:, l].reshape(1, -1, 1).expand_as(dh.lo)))  # (B, H, 1)
+        dg_flat = iv.matmul_point(metric.W2, dpre)
+        dg = Interval(dg_flat.lo.reshape(B, n, n), dg_flat.hi.reshape(B, n, n))
+        dgT = Interval(dg.lo.transpose(-1, -2), dg.hi.transpose(-1, -2))
+        dM = iv.add(iv.matmul(dgT, gamma), iv.matmul(gammaT, dg))
+        yl = Interval(ydot.lo[:, l, 0].reshape(B, 1, 1), ydot.hi[:, l, 0].reshape(B, 1, 1))
+        mdot = iv.add(mdot, iv.mul(dM, Interval(yl.lo.expand(B, n, n), yl.hi.expand(B, n, n))))
+    return M, mdot
+
+
+# ------------------------------------------------------------- Q at points
+
+
+@dataclass
+class ClosedLoop:
+    """What the certificate is about: dynamics, controller, metric and rate."""
+
+    dynamics: object
+    controller: Controller
+    metric: torch.nn.Module
+    rho: float
+    delta: float = 0.0  # the leaf margin: Rohn's test runs only where the cheap bound misses it
+
+    def q_matrix(self, x: torch.Tensor) -> torch.Tensor:
+        """Q(x) exactly (to float64 round-off): (B, n) -> (B, n, n)."""
+        dyn = self.dynamics
+        A = dyn.jacobian(x) + dyn.g @ self.controller.jacobian(x)
+        M = self.metric(x)
+        MA = M @ A
+        Q = MA + MA.transpose(-1, -2) + 2.0 * self.rho * M
+        if not self.metric.constant:
+            Q = Q + self.metric.mdot(x, dyn.f(x))
+        return 0.5 * (Q + Q.transpose(-1, -2))
+
+    def lambda_max(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.eigvalsh(self.q_matrix(x))[..., -1]
+
+
+# ------------------------------------------------- the structured region test
+
+
+def _sym_abs_terms(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum_{i,j} w[:, i, j] |a_i b_j^T + b_j a_i^T| with a (B, n, I), b (B, n, J), w (B, I, J)."""
+    T = torch.einsum("bpi,bqj->bijpq", a, b)
+    T = (T + T.transpose(-1, -2)).abs()
+    return torch.einsum("bij,bijpq->bpq", w, T)
+
+
+def _rohn_lambda_max(C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """max over sign vectors z (z_1 = 1) of lambda_max(C + T_z R T_z): exact lambda_max bound
+    of the symmetric interval matrix [C - R, C + R] (Rohn 1994)."""
+    n = C.shape[-1]
+    signs = torch.tensor([(1.0,) + s for s in itertools.product((1.0, -1.0), repeat=n - 1)], dtype=DTYPE)
+    zz = signs.unsqueeze(-1) * signs.unsqueeze(-2)  # (S, n, n)
+    mats = C.unsqueeze(1) + zz.unsqueeze(0) * R.unsqueeze(1)  # (B, S, n, n)
+    lam = torch.linalg.eigvalsh(mats)[..., -1]
+    norm = mats.flatten(-2).norm(dim=-1)
+    return (lam + 16 * n * UNIT * norm + 1e-300).max(dim=1).values
+
+
+ROHN_MAX_N = 8
+
+
+def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, train: bool = False) -> torch.Tensor:
+    """Upper bound of lambda_max(Q(x)) over each box (B, n) -> (B,). Sound (docs/theory.md).
+
+    `train=True` keeps the bound differentiable for the learner: the rotation V is
+    detached (the bound holds for any invertible V) and Rohn's test is skipped."""
+    dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
+    B, n = box.lo.shape
+    rho = loop.rho
+    g = dyn.g
+    if df is None:
+        df = dyn.jacobian_interval(box)  # (B, n, n)
+    du = controller_jacobian_box(ctrl, box)  # (B, m, n)
+    centre = box.mid
+
+    # The metric at the centre; for a neural metric, the enclosed remainder
+    # Sym[(M - Mc) A] + Mdot + 2 rho (M - Mc) goes into the radius (centred form).
+    if metric.constant:
+        Mc = metric(centre[:1]).expand(B, n, n)
+        rem = None
+    else:
+        Mc = metric(centre)
+        f_box = dyn.f_interval(box)
+        M_box, mdot_box = neural_metric_box(metric, box, f_box)
+        dM = iv.sub(M_box, iv.point(Mc))
+        A_box = iv.add(df, iv.matmul_point(g, du))
+        dMA = iv.matmul(dM, A_box)
+        rem = iv.add(iv.add(iv.sym(dMA), mdot_box), iv.scale(2.0 * rho, dM))
+
+    df_c, du_c = df.mid, du.mid
+    df_r, du_r = df.rad, du.rad
+    A_c = df_c + g @ du_c
+    MA = Mc @ A_c
+    Q_c = MA + MA.transpose(-1, -2) + 2.0 * rho * Mc
+    if rem is not None:
+        Q_c = Q_c + rem.mid
+    Q_c = 0.5 * (Q_c + Q_c.transpose(-1, -2))
+    bad = ~torch.isfinite(Q_c).flatten(1).all(1) | ~torch.isfinite(df_r).flatten(1).all(1) | ~torch.isfinite(du_r).flatten(1).all(1)
+    Q_c = torch.where(bad[:, None, None], torch.zeros_like(Q_c), Q_c)
+    df_r = torch.where(bad[:, None, None], torch.zeros_like(df_r), df_r)
+    du_r = torch.where(bad[:, None, None], torch.zeros_like(du_r), du_r)
+    if rem is not None:
+        rem = Interval(torch.where(bad[:, None, None], torch.zeros_like(rem.lo), rem.lo),
+                       torch.where(bad[:, None, None], torch.zeros_like(rem.hi), rem.hi))
+
+    _, V = torch.linalg.eigh(Q_c.detach())  # any invertible V: congruence keeps definiteness
+    Vt = V.transpose(-1, -2)
+    C = Vt @ Q_c @ V
+    VtM = Vt @ Mc  # columns a_i = V^T M e_i
+    R = _sym_abs_terms(VtM, Vt, df_r)  # df entries (i, j): Sym[M e_i e_j^T]
+    R = R + _sym_abs_terms(VtM @ g, Vt, du_r)  # du entries (a, j): Sym[M g e_a e_j^T]
+    # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
+    absV = V.abs()
+    G = (Mc.abs() @ A_c.abs()) * 2.0 + 2.0 * rho * Mc.abs()
+    if rem is not None:
+        R = R + absV.transpose(-1, -2) @ rem.rad @ absV
+        G = G + rem.mid.abs()
+    R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ (G + Q_c.abs()) @ absV)
+    R = R * (1.0 + 4 * (n * n + 8) * UNIT) + 1e-300  # round-off of the non-negative sums in R
+    R = 0.5 * (R + R.transpose(-1, -2))
+
+    # Gershgorin on the rotated centre-radius form: C is (nearly) diagonal.
+    off = (C.abs() + R).sum(-1) - C.diagonal(dim1=-2, dim2=-1).abs() - R.diagonal(dim1=-2, dim2=-1)
+    gersh = C.diagonal(dim1=-2, dim2=-1) + R.diagonal(dim1=-2, dim2=-1) + off
+    ub = gersh.max(-1).values
+    ub = ub + 4 * n * UNIT * ub.abs()
+    if n <= ROHN_MAX_N and not train:
+        todo = (ub > -loop.delta) & ~bad
+        if bool(todo.any()):
+            ub = ub.clone()
+            ub[todo] = torch.minimum(ub[todo], _rohn_lambda_max(C[todo], R[todo]))
+    ub = torch.where(bad, torch.full_like(ub, float("inf")), ub)
+    return torch.where(torch.isnan(ub), torch.full_like(ub, float("inf")), ub)

@@ -1,0 +1,414 @@
+"""Verdicts: the branch-and-bound region check (the default), the leaf re-check of a
+stored proof, the falsifier, the corrected Theorem 2 check, and the certified region
+of attraction. Every function returns a `Report`; none prints.
+
+A verdict is CERTIFIED (every leaf of a partition of X has lambda_max(Q) <= -delta,
+or Theorem 2's rows all hold), FALSIFIED (a point x in X with lambda_max(Q(x)) > 0,
+given), or UNKNOWN (budget spent, or a sufficient test failed without a counterexample).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from . import interval as iv
+from .bounds import ClosedLoop, algorithm1, neural_metric_box, q_upper_bound
+from .gridbound import grid_bound
+from .interval import UNIT, Interval
+
+DTYPE = torch.float64
+CERTIFIED, FALSIFIED, UNKNOWN = "CERTIFIED", "FALSIFIED", "UNKNOWN"
+
+
+class NullProgress:
+    """Progress is passed in; the default does nothing."""
+
+    def start(self, total: float | None = None, description: str = "") -> None: ...
+    def update(self, completed: float | None = None, **fields) -> None: ...
+    def stop(self) -> None: ...
+
+
+@dataclass
+class Proof:
+    """A partition of X as a split tree: one bit per node in breadth-first order
+    (1 = split along the widest scaled side, 0 = leaf), and each leaf's bound."""
+
+    bits: np.ndarray        # uint8 of 0/1, one per node
+    margins: np.ndarray     # float64, lambda_max(Q) upper bound of each leaf, in leaf order
+
+    @property
+    def n_leaves(self) -> int:
+        return int(self.margins.shape[0])
+
+
+@dataclass
+class Report:
+    verdict: str
+    method: str
+    rho: float
+    reason: str
+    evidence: dict = field(default_factory=dict)
+    counterexample: list | None = None
+    counterexample_lambda: float | None = None
+    proof: Proof | None = None
+    roa: dict | None = None
+    seconds: float = 0.0
+
+    @property
+    def certified(self) -> bool:
+        return self.verdict == CERTIFIED
+
+    def to_dict(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k != "proof"}
+        if self.proof is not None:
+            d["proof"] = {"nodes": int(self.proof.bits.shape[0]), "leaves": self.proof.n_leaves,
+                          "worst_leaf_bound": float(self.proof.margins.max()) if self.proof.n_leaves else None}
+        return d
+
+
+# --------------------------------------------------------------- the partition
+
+
+def split(boxes: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Bisect each box (N, n, 2) along its widest scaled side (lowest index on ties).
+    Children in order: lower half, upper half. Deterministic: the decoder calls this too."""
+    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
+    k = width.argmax(dim=1)
+    mid = 0.5 * (boxes[torch.arange(boxes.shape[0]), k, 0] + boxes[torch.arange(boxes.shape[0]), k, 1])
+    lower, upper = boxes.clone(), boxes.clone()
+    idx = torch.arange(boxes.shape[0])
+    lower[idx, k, 1] = mid
+    upper[idx, k, 0] = mid
+    return torch.stack([lower, upper], dim=1).reshape(-1, *boxes.shape[1:])
+
+
+def _as_interval(boxes: torch.Tensor) -> Interval:
+    return Interval(boxes[:, :, 0], boxes[:, :, 1])
+
+
+def _bounds_chunked(loop: ClosedLoop, boxes: torch.Tensor, batch: int) -> torch.Tensor:
+    out = []
+    with torch.no_grad():
+        for s in range(0, boxes.shape[0], batch):
+            out.append(q_upper_bound(loop, _as_interval(boxes[s:s + batch])))
+    return torch.cat(out) if out else torch.zeros(0, dtype=DTYPE)
+
+
+def _lambda_chunked(loop: ClosedLoop, x: torch.Tensor, batch: int = 65536) -> torch.Tensor:
+    out = []
+    with torch.no_grad():
+        for s in range(0, x.shape[0], batch):
+            out.append(loop.lambda_max(x[s:s + batch]))
+    return torch.cat(out) if out else torch.zeros(0, dtype=DTYPE)
+
+
+def falsify_tolerance(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
+    """A computed lambda_max above this is a real counterexample, not round-off."""
+    with torch.no_grad():
+        Q = loop.q_matrix(x)
+    return 1e-9 * (1.0 + Q.flatten(1).norm(dim=1))
+
+
+def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
+    return float(((boxes[:, :, 1] - boxes[:, :, 0]) / scale).prod(dim=1).sum())
+
+
+def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
+                  batch: int = 4096, progress=None, time_limit: float | None = None,
+                  keep_failed: int = 4096) -> Report:
+    """Branch and bound over sub-boxes of `domain` (n, 2) (THEORY.md section 5)."""
+    progress = progress or NullProgress()
+    t0 = time.time()
+    scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
+    loop.delta = delta
+    level = domain[None].clone()
+    bits: list[np.ndarray] = []
+    margins: list[np.ndarray] = []
+    examined, depth, certified_vol = 0, 0, 0.0
+    worst_box, worst_bound = None, -math.inf
+    failed_sample = torch.zeros(0, domain.shape[0], 2, dtype=DTYPE)
+    progress.start(1.0, "verifying")
+    while level.shape[0]:
+        ub = _bounds_chunked(loop, level, batch)
+        examined += level.shape[0]
+        ok = ub <= -delta
+        fail = ~ok
+        certified_vol += _volume(level[ok], scale)
+        margins.append(ub[ok].numpy())
+        failing = level[fail]
+        if failing.shape[0]:
+            i = int(ub[fail].argmax())
+            worst_box, worst_bound = failing[i].tolist(), float(ub[fail][i])
+            centres = failing.mean(dim=2)
+            lam = _lambda_chunked(loop, centres)
+            tol = falsify_tolerance(loop, centres)
+            bad = lam > tol
+            if bool(bad.any()):
+                j = int(torch.where(bad, lam, torch.full_like(lam, -math.inf)).argmax())
+                return Report(FALSIFIED, "box", loop.rho,
+                              f"lambda_max(Q(x)) = {float(lam[j]):.6g} > 0 at x = {centres[j].tolist()}: "
+                              f"the closed loop does not contract at rate {loop.rho} there",
+                              evidence={"boxes": examined, "depth": depth},
+                              counterexample=centres[j].tolist(), counterexample_lambda=float(lam[j]),
+                              seconds=time.time() - t0)
+        progress.update(certified_vol, boxes=examined, depth=depth, pending=int(failing.shape[0]))
+        over_time = time_limit is not None and time.time() - t0 > time_limit
+        if failing.shape[0] and (examined + 2 * failing.shape[0] > max_boxes or depth >= max_depth or over_time):
+            progress.stop()
+            why = ("the time limit" if over_time else f"the box budget ({max_boxes})"
+                   if examined + 2 * failing.shape[0] > max_boxes else f"the depth limit ({max_depth})")
+            order = torch.argsort(ub[fail], descending=True)[:keep_failed]
+            return _unknown(loop, why, examined, depth, certified_vol, worst_box, worst_bound,
+                            failing[order], delta, t0)
+        bits.append(fail.to(torch.uint8).numpy())
+        level = split(failing, scale) if failing.shape[0] else failing
+        depth += 1
+    progress.stop()
+    proof = Proof(np.concatenate(bits), np.concatenate(margins))
+    return Report(CERTIFIED, "box", loop.rho,
+                  f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= -{delta:g}",
+                  evidence={"boxes": examined, "leaves": proof.n_leaves, "depth": depth, "delta": delta,
+                            "worst_leaf_bound": float(proof.margins.max()), "certified_fraction": 1.0},
+                  proof=proof, seconds=time.time() - t0)
+
+
+def _unknown(loop, why, examined, depth, vol, worst_box, worst_bound, open_boxes, delta, t0) -> Report:
+    r = Report(UNKNOWN, "box", loop.rho,
+               f"{why} was reached with boxes still open: {100 * vol:.2f}% of X certified, the worst open box has "
+               f"lambda_max(Q) <= {worst_bound:.4g}. Try more training (train.rounds or --time-limit), a smaller "
+               "rho, a smaller domain, or a larger certificate.max_boxes.",
+               evidence={"boxes": examined, "depth": depth, "certified_fraction": vol, "worst_box": worst_box,
+                         "worst_bound": worst_bound, "open_boxes": int(open_boxes.shape[0]), "delta": delta},
+               seconds=time.time() - t0)
+    r.open_boxes = open_boxes  # for the learner: where to train next (not serialized)
+    return r
+
+
+def decode_leaves(bits: np.ndarray, domain: torch.Tensor, max_nodes: int):
+    """Regenerate the leaves of a split tree, level by level: yields (N, n, 2) tensors.
+    Raises ValueError if the bits do not describe a finished tree."""
+    scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
+    level = domain[None].clone()
+    pos = 0
+    total = int(bits.shape[0])
+    if total > max_nodes:
+        raise ValueError(f"the proof has {total} nodes, over the limit {max_nodes}")
+    while level.shape[0]:
+        k = level.shape[0]
+        if pos + k > total:
+            raise ValueError("the proof's split tree ends early: some boxes have no bit")
+        b = torch.from_numpy(bits[pos:pos + k].astype(bool))
+        pos += k
+        yield level[~b]
+        level = split(level[b], scale) if bool(b.any()) else level[:0]
+    if pos != total:
+        raise ValueError(f"the proof's split tree has {total - pos} bits left over")
+
+
+def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: float, batch: int = 8192,
+                   max_nodes: int = 50_000_000, tolerance: float = 1e-9, progress=None) -> Report:
+    """Re-check a stored proof without searching: decode the leaves (which partition X
+    by construction), recompute each leaf's bound, require <= -delta, and compare with
+    the recorded margins."""
+    progress = progress or NullProgress()
+    t0 = time.time()
+    loop.delta = delta
+    got: list[torch.Tensor] = []
+    worst, worst_box, failed = -math.inf, None, 0
+    progress.start(float(proof.n_leaves), "re-checking leaves")
+    try:
+        for leaves in decode_leaves(proof.bits, domain, max_nodes):
+            ub = _bounds_chunked(loop, leaves, batch)
+            got.append(ub)
+            bad = ub > -delta
+            failed += int(bad.sum())
+            if ub.numel() and float(ub.max()) > worst:
+                i = int(ub.argmax())
+                worst, worst_box = float(ub[i]), leaves[i].tolist()
+            progress.update(float(sum(t.numel() for t in got)))
+    except ValueError as exc:
+        progress.stop()
+        return Report(UNKNOWN, "box", loop.rho, f"the stored proof is malformed: {exc}", seconds=time.time() - t0)
+    progress.stop()
+    new = torch.cat(got).numpy() if got else np.zeros(0)
+    ev = {"leaves": int(new.shape[0]), "nodes": int(proof.bits.shape[0]), "delta": delta,
+          "worst_leaf_bound": worst, "failed_leaves": failed}
+    if new.shape[0] != proof.n_leaves:
+        return Report(UNKNOWN, "box", loop.rho,
+                      f"the proof records {proof.n_leaves} leaf margins but its tree has {new.shape[0]} leaves",
+                      evidence=ev, seconds=time.time() - t0)
+    if failed:
+        return Report(UNKNOWN, "box", loop.rho,
+                      f"{failed} of {new.shape[0]} leaves fail lambda_max(Q) <= -{delta:g} on re-check "
+                      f"(worst {worst:.4g} on box {worst_box}); `verify --search` looks again",
+                      evidence=ev, seconds=time.time() - t0)
+    diff = np.abs(new - proof.margins)
+    mismatch = diff > tolerance * (1.0 + np.abs(new))
+    ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
+    if mismatch.any():
+        return Report(UNKNOWN, "box", loop.rho,
+                      f"field proof.margins disagrees with the recomputation on {int(mismatch.sum())} leaves "
+                      f"(max difference {float(diff.max()):.3g}): the file was altered or made by another build",
+                      evidence=ev, seconds=time.time() - t0)
+    return Report(CERTIFIED, "box", loop.rho,
+                  f"all {new.shape[0]} stored leaves re-checked: lambda_max(Q) <= -{delta:g} on each, and they partition X",
+                  evidence=ev, proof=proof, seconds=time.time() - t0)
+
+
+# ----------------------------------------------------------------- falsifier
+
+
+def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch.Generator) -> torch.Tensor:
+    """Uniform in a bounded box; an unbounded side samples x* + 10 * Cauchy-like spread."""
+    n = domain.shape[0]
+    u = torch.rand(N, n, generator=gen, dtype=DTYPE)
+    lo, hi = domain[:, 0], domain[:, 1]
+    finite = torch.isfinite(lo) & torch.isfinite(hi)
+    box = lo + u * (hi - lo)
+    wide = x_star + 10.0 * torch.tan(math.pi * (u - 0.5)).clamp(-1e6, 1e6)
+    x = torch.where(finite, box, wide)
+    return torch.minimum(torch.maximum(x, lo), hi)
+
+
+def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int, seed: int = 0,
+            ascent_steps: int = 60, top: int = 256) -> dict:
+    """Sample N points of X, then gradient ascent on the exact lambda_max(Q(x)) from the
+    worst `top` of them, projected onto X. Returns the worst point found."""
+    gen = torch.Generator().manual_seed(seed)
+    x = sample_domain(domain, x_star, max(N, 1), gen)
+    lam = _lambda_chunked(loop, x)
+    k = min(top, x.shape[0])
+    idx = torch.topk(lam, k).indices
+    z = x[idx].clone().requires_grad_(True)
+    lo, hi = domain[:, 0], domain[:, 1]
+    span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.full_like(lo, 20.0))
+    opt = torch.optim.Adam([z], lr=1e-2)
+    params = [p for p in list(loop.controller.parameters()) + list(loop.metric.parameters())]
+    req = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        for _ in range(ascent_steps):
+            opt.zero_grad()
+            (-loop.lambda_max(z).sum()).backward()
+            z.grad = z.grad * span  # scale-free steps
+            opt.step()
+            with torch.no_grad():
+                z.copy_(torch.minimum(torch.maximum(z, lo), hi))
+    finally:
+        for p, r in zip(params, req):
+            p.requires_grad_(r)
+    cand = torch.cat([x[idx], z.detach()])
+    lam_c = _lambda_chunked(loop, cand)
+    j = int(lam_c.argmax())
+    worst_x, worst_l = cand[j], float(lam_c[j])
+    tol = float(falsify_tolerance(loop, worst_x[None])[0])
+    return {"samples": int(x.shape[0]), "worst_x": worst_x.tolist(), "worst_lambda": worst_l,
+            "counterexample": worst_l > tol, "tolerance": tol}
+
+
+# --------------------------------------------------------------- Theorem 2
+
+
+def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201) -> dict:
+    """The quantities of Theorem 2 (THEORY.md section 4): Algorithm 1's bounds of du/dx,
+    element-wise bounds [L, U] of Y = M g du/dx + Mdot / 2 over X, and c1, c2."""
+    dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
+    with torch.no_grad():
+        du = algorithm1(ctrl)
+        gdu = iv.matmul_point(dyn.g, du)
+        whole = Interval(domain[None, :, 0], domain[None, :, 1])
+        if metric.constant:
+            M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0]
+            Y = iv.matmul_point(M, gdu)
+        else:
+            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole))
+            theta = iv.matmul(Interval(Mb.lo[0], Mb.hi[0]), gdu)
+            Y = iv.add(theta, iv.scale(0.5, Interval(mdot.lo[0], mdot.hi[0])))
+        gb = grid_bound(dyn, metric, loop.rho, domain, resolution)
+    return {"L": Y.lo, "U": Y.hi, "du_L": du.lo, "du_U": du.hi, "c1": gb.c1, "c2": gb.c2, "grid_bound": gb}
+
+
+def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numbers: dict | None = None) -> Report:
+    """The corrected Theorem 2: Q < 0 on X if for every row i
+    2 U_ii + sum_{j != i} max(|L_ij + L_ji|, |U_ij + U_ji|) + c1 + c2 < 0."""
+    t0 = time.time()
+    n, m = loop.dynamics.n, loop.dynamics.m
+    nums = numbers or theorem2_numbers(loop, domain, resolution)
+    L, U, c1, c2, gb = nums["L"], nums["U"], nums["c1"], nums["c2"], nums["grid_bound"]
+    sL, sU = L + L.T, U + U.T
+    off = torch.maximum(sL.abs(), sU.abs())
+    off = off - torch.diag(off.diagonal())
+    rows = 2.0 * U.diagonal() + off.sum(1) + c1 + c2
+    rows = rows + 8 * (n + 4) * UNIT * (2.0 * U.diagonal().abs() + off.sum(1) + abs(c1) + abs(c2))
+    evidence = {"c1": c1, "c2": c2, "eta": -(c1 + c2), "rows": rows.tolist(), "grid_bound": gb.to_dict()}
+    if bool(torch.isfinite(rows).all()) and bool((rows < 0).all()):
+        scope = "all of R^n" if not bool(torch.isfinite(domain).all()) else "X"
+        return Report(CERTIFIED, "thm2", loop.rho,
+                      f"Theorem 2 holds on {scope}: every row 2 U_ii + sum_j max(|L_ij+L_ji|, |U_ij+U_ji|) + c1 + c2 < 0 "
+                      f"(worst row {float(rows.max()):.4g}, c1 = {c1:.4g}, c2 = {c2:.4g})",
+                      evidence=evidence, seconds=time.time() - t0)
+    failing = [i for i in range(n) if not (float(rows[i]) < 0)]
+    reason = (f"Theorem 2 does not hold: rows {failing} are >= 0 (worst {float(rows.max()):.4g}; "
+              f"c1 = {c1:.4g}, c2 = {c2:.4g}, c1 + c2 = {c1 + c2:.4g})")
+    if m < n and c1 + c2 >= 0:
+        reason += (f". No training can fix this: the system is under-actuated (m = {m} < n = {n}), so "
+                   "Sym[M g du/dx] has a zero eigenvalue (for d in the kernel of du/dx, d^T Sym[M g du/dx] d = 0) "
+                   "and Mdot(x*) = 0, so the Gershgorin rows cannot all be negative while c1 + c2 >= 0. "
+                   "Theorem 2 certifies such a system only when its open loop already contracts in M "
+                   "(c1 + c2 < 0). Use certificate.method: box, which certifies a region instead.")
+        evidence["structural_limit"] = True
+    return Report(UNKNOWN, "thm2", loop.rho, reason, evidence=evidence, seconds=time.time() - t0)
+
+
+# ------------------------------------------------------- region of attraction
+
+
+def region_of_attraction(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor) -> dict:
+    """THEORY.md section 6: with m- <= lambda(M) <= m+ on X, the ball of radius
+    R = sqrt(m-/m+) dist(x*, boundary X) is a certified region; with a constant metric,
+    so is the largest M-ellipsoid (x - x*)^T M (x - x*) <= c inside X."""
+    n = x_star.shape[0]
+    with torch.no_grad():
+        if loop.metric.constant:
+            M = loop.metric(x_star[None])[0]
+            ev = torch.linalg.eigvalsh(M)
+            m_lo, m_hi = float(ev[0]) * (1 - 1e-12), float(ev[-1]) * (1 + 1e-12)
+        else:
+            whole = Interval(domain[None, :, 0], domain[None, :, 1])
+            Mb, _ = neural_metric_box(loop.metric, whole, loop.dynamics.f_interval(whole))
+            Mb = Interval(Mb.lo[0], Mb.hi[0])
+            rad_off = Mb.mag.sum(-1) - Mb.mag.diagonal()
+            m_hi = float((Mb.hi.diagonal() + rad_off).max())
+            m_lo = max(float((Mb.lo.diagonal() - rad_off).min()), loop.metric.eps * (1 - 1e-12))
+    dist = torch.minimum(x_star - domain[:, 0], domain[:, 1] - x_star)
+    d_min = float(dist.min())
+    out = {"m_lower": m_lo, "m_upper": m_hi, "overshoot": math.sqrt(m_hi / m_lo), "rate": loop.rho,
+           "ball_radius": math.sqrt(m_lo / m_hi) * d_min * (1 - 1e-12) if math.isfinite(d_min) else math.inf,
+           "x_star": x_star.tolist()}
+    if loop.metric.constant:
+        Minv = torch.linalg.inv(M)
+        if math.isfinite(d_min):
+            c = float((dist.square() / Minv.diagonal()).min()) * (1 - 1e-9)
+        else:
+            c = math.inf
+        out["ellipsoid"] = {"M": M.tolist(), "level": c,
+                            "semi_axes": (c / torch.linalg.eigvalsh(M)).sqrt().tolist() if math.isfinite(c) else None}
+    return out
+
+
+def in_region(roa: dict, x: torch.Tensor) -> torch.Tensor:
+    """Whether points (B, n) lie in the certified region (ellipsoid if any, else ball)."""
+    xs = torch.tensor(roa["x_star"], dtype=DTYPE)
+    d = x - xs
+    inside = d.norm(dim=-1) <= roa["ball_radius"]
+    ell = roa.get("ellipsoid")
+    if ell is not None:
+        M = torch.tensor(ell["M"], dtype=DTYPE)
+        inside = inside | (torch.einsum("bi,ij,bj->b", d, M, d) <= ell["level"])
+    return inside

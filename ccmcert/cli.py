@@ -1,0 +1,326 @@
+"""The `ccmcert` command line. Each command parses options, calls one library function,
+renders the returned dataclass with rich (or `--json`), and maps the verdict to the exit
+code: 0 certified, 1 not certified, 2 bad input or unreadable file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.panel import Panel
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from . import artifact
+from .errors import CcmcertError
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+    help="Certified neural control: train a slope-restricted NN controller and a contraction metric for a "
+         "control-affine system xdot = f(x) + g u, and certify that the closed loop contracts (so x* is "
+         "exponentially stable). Exit codes: 0 certified, 1 not certified, 2 bad input or unreadable file.",
+)
+out = Console()
+err = Console(stderr=True)
+EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT = 0, 1, 2
+_state = {"debug": False}
+
+VERDICT_STYLE = {"CERTIFIED": "bold green", "FALSIFIED": "bold red", "UNKNOWN": "bold yellow"}
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")) -> None:
+    _state["debug"] = debug
+
+
+def _fail(exc: Exception) -> None:
+    if _state["debug"]:
+        raise exc
+    err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(EXIT_BAD_INPUT)
+
+
+class RichProgress:
+    """Adapter from the library's progress protocol to a rich progress bar."""
+
+    def __init__(self, console: Console, enabled: bool = True):
+        self.console, self.enabled = console, enabled
+        self._p: Progress | None = None
+        self._task = None
+
+    def start(self, total=None, description: str = "") -> None:
+        if not self.enabled:
+            return
+        self._p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                           TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=self.console, transient=True)
+        self._p.start()
+        self._task = self._p.add_task(description, total=total, info="")
+
+    def update(self, completed=None, **fields) -> None:
+        if self._p is None:
+            return
+        info = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items()
+                         if k in ("round", "loss", "sampled_max", "certified_fraction", "boxes", "depth", "pending",
+                                  "rows_ok", "rows_max"))
+        self._p.update(self._task, completed=completed, info=info)
+
+    def stop(self) -> None:
+        if self._p is not None:
+            self._p.stop()
+            self._p = None
+
+
+def _json_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)
+    return str(o)
+
+
+def _print_json(data) -> None:
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return str(v)
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    sys.stdout.write(json.dumps(clean(json.loads(json.dumps(data, default=_json_default))), indent=2) + "\n")
+
+
+def _verdict_panel(report, title: str) -> Panel:
+    style = VERDICT_STYLE.get(report.verdict, "bold")
+    body = f"[{style}]{report.verdict}[/]  ({report.method}, rho = {report.rho:g})\n{report.reason}"
+    if report.counterexample is not None:
+        body += f"\ncounterexample x = {report.counterexample}, lambda_max(Q(x)) = {report.counterexample_lambda:.6g}"
+    return Panel(body, title=title, expand=False)
+
+
+def _roa_table(roa: dict | None) -> Table | None:
+    if not roa:
+        return None
+    t = Table(title="certified region of attraction", show_header=False)
+    t.add_row("ball radius R around x*", f"{roa['ball_radius']:.4g}")
+    ell = roa.get("ellipsoid")
+    if ell and ell.get("semi_axes"):
+        t.add_row("M-ellipsoid (x-x*)'M(x-x*) <= c", f"c = {ell['level']:.4g}, semi-axes {[round(a, 4) for a in ell['semi_axes']]}")
+    t.add_row("overshoot sqrt(m+/m-)", f"{roa['overshoot']:.4g}")
+    t.add_row("rate rho", f"{roa['rate']:g}")
+    return t
+
+
+def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
+    from .spec import load_system
+
+    spec = load_system(path)
+    changes = {}
+    if method is not None:
+        if method not in ("box", "thm2"):
+            raise CcmcertError(f"--method {method!r}: allowed: box, thm2")
+        changes["method"] = method
+    if rho is not None:
+        if not (math.isfinite(rho) and rho > 0):
+            raise CcmcertError(f"--rho {rho!r}: must be a positive number")
+        changes["rho"] = rho
+    if changes:
+        cert = dataclasses.replace(spec.certificate, **changes)
+        if cert.method == "box" and not spec.bounded:
+            raise CcmcertError(f"{path}: domain: method box needs a bounded domain")
+        spec = spec.with_overrides(certificate=cert)
+    return spec
+
+
+def _checkpoint_path(output: Path) -> Path:
+    return output.with_name(output.stem + ".ckpt.pt")
+
+
+@app.command()
+def train(
+    system: Path = typer.Argument(..., help="The system file (YAML), see docs/systems.md."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Certificate file to write [default: NAME.pt]."),
+    method: Optional[str] = typer.Option(None, "--method", help="box (branch-and-bound region certificate, the default) "
+                                         "or thm2 (the paper's Theorem 2, corrected). Overrides certificate.method."),
+    rho: Optional[float] = typer.Option(None, "--rho", help="Contraction rate; overrides certificate.rho."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (weights, samples)."),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds of training before the final "
+                                               "verification [default: train.time_limit]."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the checkpoint OUTPUT.ckpt.pt."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Co-train controller and metric, verify, and write the certificate file.
+
+    Progress shows round, loss and the certified fraction of X. Ctrl-C (or SIGTERM)
+    stops after the current step, keeps any existing certificate file untouched, and
+    leaves a resumable checkpoint (use --resume). Exits 0 only if CERTIFIED."""
+    from .train import record_from_training, train as run_train
+
+    try:
+        spec = _load_spec(system, method, rho)
+        output = output or Path(f"{spec.name}.pt")
+        ckpt = _checkpoint_path(output)
+        state = None
+        if resume:
+            if not ckpt.exists():
+                raise CcmcertError(f"{ckpt}: no checkpoint to resume from")
+            try:
+                import torch
+                state = torch.load(ckpt, map_location="cpu", weights_only=True)
+            except Exception as exc:  # noqa: BLE001
+                raise CcmcertError(f"{ckpt}: unreadable checkpoint: {exc}") from None
+    except CcmcertError as exc:
+        _fail(exc)
+
+    stop = {"flag": False}
+
+    def handler(signum, frame):
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def save_ckpt(st: dict) -> None:
+        artifact.save({**st, "system_yaml": spec.source}, ckpt)
+
+    console = err if as_json else out
+    try:
+        result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                           should_stop=lambda: stop["flag"], checkpoint=save_ckpt, resume=state)
+        if result.interrupted:
+            console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
+                          f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
+            raise typer.Exit(EXIT_NOT_CERTIFIED)
+        rec = record_from_training(spec, result, seed)
+        artifact.save(rec, output)
+    except CcmcertError as exc:
+        _fail(exc)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if ckpt.exists():
+        ckpt.unlink()
+    report = result.report
+    if as_json:
+        _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
+                     "c1": rec["c1"], "c2": rec["c2"], "eta": rec["eta"], "seconds": result.seconds,
+                     "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history})
+    else:
+        out.print(_verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
+        t = _roa_table(report.roa)
+        if t is not None:
+            out.print(t)
+        out.print(f"wrote {output}")
+    raise typer.Exit(EXIT_OK if report.certified else EXIT_NOT_CERTIFIED)
+
+
+@app.command()
+def verify(
+    certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
+    search: bool = typer.Option(False, "--search", help="Search the domain again from scratch instead of "
+                                "re-checking the stored leaf boxes."),
+    falsify: int = typer.Option(0, "--falsify", help="Also sample N points and run gradient ascent on "
+                                "lambda_max(Q(x)); a positive value is a counterexample (FALSIFIED)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the falsifier."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Re-check a certificate offline from its weights alone.
+
+    Recomputes L, U, c1, c2, eta, the verdict and the region of attraction, never
+    trusting the recorded numbers, and names every recorded field that disagrees.
+    Exit 0 only if CERTIFIED: suitable as a CI gate."""
+    from .verify import verify_certificate
+
+    try:
+        cert = artifact.load_certificate(certificate)
+        res = verify_certificate(cert, search=search, falsify_n=falsify, seed=seed,
+                                 progress=RichProgress(err if as_json else out))
+    except CcmcertError as exc:
+        _fail(exc)
+    rep = res.report
+    if as_json:
+        _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict()})
+    else:
+        out.print(_verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
+        t = Table(show_header=False, title="recomputed")
+        t.add_row("c1, c2, eta", f"{res.numbers['c1']:.6g}, {res.numbers['c2']:.6g}, {res.numbers['eta']:.6g}")
+        t.add_row("equilibrium residual |f(x*) + g u(x*)|", f"{res.equilibrium_residual:.3g}")
+        t.add_row("recorded verdict", res.recorded_verdict)
+        if res.falsifier:
+            t.add_row("falsifier", f"{res.falsifier['samples']} samples, worst lambda_max(Q) = "
+                      f"{res.falsifier['worst_lambda']:.4g} at {[round(v, 4) for v in res.falsifier['worst_x']]}")
+        if res.disagreements:
+            t.add_row("[red]disagreeing fields[/]", ", ".join(res.disagreements))
+        out.print(t)
+        rt = _roa_table(rep.roa)
+        if rt is not None:
+            out.print(rt)
+    raise typer.Exit(EXIT_OK if rep.certified else EXIT_NOT_CERTIFIED)
+
+
+@app.command("grid-bound")
+def grid_bound_cmd(
+    source: Path = typer.Argument(..., help="A system file (uses M = I) or a certificate file (uses its metric)."),
+    resolution: int = typer.Option(201, "--resolution", help="Grid points (and cells) per coordinate that df/dx depends on."),
+    rho: Optional[float] = typer.Option(None, "--rho", help="Rate for c1 [default: the file's certificate.rho]."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """c1 >= 2 rho sup lambda_max(M) and c2 >= sup lambda_max(Sym[M df/dx]) over the domain.
+
+    Two sound bounds: gridding with Lipschitz constants (Proposition 1) and interval
+    enclosure over cells; prints both, the grid, the covering radius and the constants."""
+    from .gridbound import grid_bound
+    from .nets import IdentityMetric
+
+    try:
+        if resolution < 2:
+            raise CcmcertError(f"--resolution {resolution}: must be at least 2")
+        if source.suffix == ".pt":
+            cert = artifact.load_certificate(source)
+            spec, metric, domain, r = cert.system, cert.metric, cert.domain, cert.rho
+        else:
+            spec = _load_spec(source, None, None)
+            metric, domain, r = IdentityMetric(spec.n), spec.dynamics.domain, spec.certificate.rho
+        r = rho if rho is not None else r
+        rep = grid_bound(spec.dynamics, metric, r, domain, resolution)
+    except CcmcertError as exc:
+        _fail(exc)
+    if as_json:
+        _print_json({"source": str(source), "metric": getattr(metric, "kind", "identity"), **rep.to_dict()})
+        raise typer.Exit(EXIT_OK)
+    t = Table(title=f"{spec.name}: c1 and c2 over the domain (metric: {getattr(metric, 'kind', 'identity')})")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    t.add_row("c2 (used: the smaller sound bound)", f"{rep.c2:.6g}")
+    t.add_row("c2 by grid + Lipschitz (Prop. 1)", "n/a" if rep.c2_grid is None else f"{rep.c2_grid:.6g}")
+    t.add_row("c2 by interval enclosure", f"{rep.c2_interval:.6g}")
+    t.add_row("c1 = 2 rho sup lambda_max(M)", f"{rep.c1:.6g}  (rho = {rep.rho:g})")
+    t.add_row("eta = -(c1 + c2)", f"{-(rep.c1 + rep.c2):.6g}")
+    t.add_row("grid points per coordinate", str(rep.grid_shape))
+    t.add_row("spacing", str([round(s, 6) for s in rep.spacing]))
+    t.add_row("covering radius tau", "n/a" if rep.covering_radius is None else f"{rep.covering_radius:.6g}")
+    t.add_row("Lipschitz constants L_k", str([round(v, 4) for v in rep.lipschitz]))
+    t.add_row("L_h (Prop. 1)", "n/a" if rep.lipschitz_h is None else f"{rep.lipschitz_h:.6g}")
+    if rep.grid_max is not None:
+        t.add_row("max over grid", f"{rep.grid_max:.6g} at {[round(v, 4) for v in rep.grid_argmax]}")
+    out.print(t)
+    raise typer.Exit(EXIT_OK)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        sys.exit(EXIT_NOT_CERTIFIED)
+
+
+if __name__ == "__main__":
+    main()

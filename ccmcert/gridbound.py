@@ -1,0 +1,161 @@
+"""c1 and c2 of Theorem 2 (THEORY.md section 7): by gridding with Lipschitz constants
+(the paper's Proposition 1) and by interval enclosure over cells. Both are sound upper
+bounds; callers use the smaller.
+
+    c1 >= 2 rho sup_X lambda_max(M),   c2 >= sup_X lambda_max(Sym[M df/dx])
+
+Grid bound, per coordinate: |h(x) - h(x')| <= sum_k L_k |x_k - x'_k| with
+L_k = 2 ||M|| sup_X ||d(df/dx)/dx_k||_F (constant M), so with spacing s_k the bound is
+max_grid h + sum_k L_k s_k / 2 (never larger than Proposition 1's L_h tau with
+L_h = ||(L_k)||_2, tau the Euclidean covering radius; both are reported). A
+coordinate that df/dx does not depend on (L_k = 0) needs a single grid value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+from . import interval as iv
+from .bounds import neural_metric_box
+from .interval import UNIT, Interval
+
+DTYPE = torch.float64
+MAX_POINTS = 4_000_000
+
+
+@dataclass
+class GridBoundReport:
+    c1: float
+    c2: float                    # min of the sound bounds below
+    c2_grid: float | None        # Proposition 1 (None: domain unbounded or metric not constant)
+    c2_interval: float
+    lambda_max_M: float
+    grid_shape: list
+    spacing: list
+    covering_radius: float | None
+    lipschitz: list              # per coordinate L_k
+    lipschitz_h: float | None    # Proposition 1's L_h
+    grid_max: float | None       # max over the grid of h
+    grid_argmax: list | None
+    S_M: float
+    S_df: float | None
+    rho: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _active_dims(dyn, domain: torch.Tensor, metric) -> list[bool]:
+    """Coordinates on which df/dx (or the metric) can vary over the domain."""
+    H = dyn.hessian_interval(Interval(domain[None, :, 0], domain[None, :, 1]))
+    mag = H.mag[0]  # [i, j, k]
+    active = [(bool((mag[:, :, k] > 0).any())) for k in range(dyn.n)]
+    if not metric.constant:
+        kern = metric.kernel
+        active = [a or bool((kern[k] != 0).any()) for k, a in enumerate(active)]
+    return active
+
+
+def _axes(domain: torch.Tensor, active: list[bool], resolution: int, cells: bool) -> list[torch.Tensor]:
+    """Per coordinate the grid points (or cell edges when `cells`)."""
+    n_act = max(1, sum(1 for k, a in enumerate(active) if a and math.isfinite(float(domain[k, 1] - domain[k, 0]))))
+    N = resolution
+    while N > 2 and (N ** n_act) > MAX_POINTS:
+        N -= 1
+    axes = []
+    for k in range(domain.shape[0]):
+        lo, hi = float(domain[k, 0]), float(domain[k, 1])
+        finite = math.isfinite(lo) and math.isfinite(hi)
+        if not active[k] or not finite:
+            axes.append(torch.tensor([lo, hi] if cells else [0.5 * (lo + hi) if finite else 0.0], dtype=DTYPE))
+        else:
+            axes.append(torch.linspace(lo, hi, N + 1 if cells else N, dtype=DTYPE))
+    return axes
+
+
+def _metric_bounds(metric, domain: torch.Tensor, dyn) -> tuple[Interval, float]:
+    """Enclosure of M over X and an upper bound of sup lambda_max(M)."""
+    n = dyn.n
+    if metric.constant:
+        M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0].detach()
+        lam = float(torch.linalg.eigvalsh(M)[-1]) * (1 + 16 * n * UNIT) + 1e-300
+        return Interval(M, M), lam
+    box = Interval(domain[None, :, 0], domain[None, :, 1])
+    with torch.no_grad():
+        M, _ = neural_metric_box(metric, box, dyn.f_interval(box))
+    M = M[0]
+    lam = float((M.hi.diagonal() + (M.mag.sum(-1) - M.mag.diagonal())).max())
+    return M, lam
+
+
+def _sym_lambda_upper(S: Interval) -> torch.Tensor:
+    """Upper bound of lambda_max over a symmetric interval matrix: lambda_max(mid) + ||rad||_inf."""
+    mid, rad = S.mid, S.rad
+    mid = 0.5 * (mid + mid.transpose(-1, -2))
+    lam = torch.linalg.eigvalsh(mid)[..., -1]
+    n = mid.shape[-1]
+    slack = 16 * n * UNIT * mid.flatten(-2).norm(dim=-1) + 1e-300
+    out = lam + slack + rad.sum(-1).max(-1).values
+    return torch.where(torch.isnan(out), torch.full_like(out, math.inf), out)
+
+
+def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, resolution: int = 201,
+               batch: int = 65536) -> GridBoundReport:
+    """c1 and c2 over the domain by both methods (THEORY.md section 7)."""
+    domain = dyn.domain if domain is None else domain
+    n = dyn.n
+    active = _active_dims(dyn, domain, metric)
+    M_box, lam_M = _metric_bounds(metric, domain, dyn)
+    S_M = lam_M  # ||M||_2 = lambda_max(M) for M > 0
+    c1 = 2.0 * rho * lam_M * (1 + 4 * UNIT)
+
+    # Interval enclosure over cells.
+    edges = _axes(domain, active, resolution, cells=True)
+    lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
+    highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
+    c2_int = -math.inf
+    with torch.no_grad():
+        for s in range(0, lows.shape[0], batch):
+            box = Interval(lows[s:s + batch], highs[s:s + batch])
+            df = dyn.jacobian_interval(box)
+            if metric.constant:
+                MD = iv.matmul_point(M_box.lo, df)
+            else:
+                Mb, _ = neural_metric_box(metric, box, dyn.f_interval(box))
+                MD = iv.matmul(Mb, df)
+            c2_int = max(c2_int, float(_sym_lambda_upper(iv.sym(MD)).max()))
+
+    # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric.
+    rep = dict(c2_grid=None, covering_radius=None, lipschitz_h=None, grid_max=None, grid_argmax=None, S_df=None)
+    lips = [0.0] * n
+    axes = _axes(domain, active, resolution, cells=False)
+    spacing = [float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes]
+    if metric.constant and bool(torch.isfinite(domain).all()):
+        whole = Interval(domain[None, :, 0], domain[None, :, 1])
+        H = dyn.hessian_interval(whole).mag[0]  # [i, j, k]
+        lips = [2.0 * S_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]
+        S_df = float(dyn.jacobian_interval(whole).mag[0].square().sum().sqrt())
+        pts = torch.cartesian_prod(*axes).reshape(-1, n)
+        M = M_box.lo
+        best, arg = -math.inf, None
+        with torch.no_grad():
+            for s in range(0, pts.shape[0], batch):
+                x = pts[s:s + batch]
+                MD = M @ dyn.jacobian(x)
+                S = MD + MD.transpose(-1, -2)
+                lam = torch.linalg.eigvalsh(S)[..., -1] + 16 * n * UNIT * S.flatten(-2).norm(dim=-1)
+                i = int(lam.argmax())
+                if float(lam[i]) > best:
+                    best, arg = float(lam[i]), x[i].tolist()
+        half = [0.5 * sp for sp in spacing]
+        slack = sum(L * h for L, h in zip(lips, half))
+        rep.update(c2_grid=(best + slack) * (1 + 8 * UNIT) + 1e-300 if best + slack > 0 else (best + slack) * (1 - 8 * UNIT),
+                   covering_radius=math.sqrt(sum(h * h for h in half)),
+                   lipschitz_h=math.sqrt(sum(L * L for L in lips)), grid_max=best, grid_argmax=arg, S_df=S_df)
+    c2 = c2_int if rep["c2_grid"] is None else min(c2_int, rep["c2_grid"])
+    return GridBoundReport(c1=c1, c2=c2, c2_interval=c2_int, lambda_max_M=lam_M,
+                           grid_shape=[len(a) for a in axes], spacing=spacing, lipschitz=lips, S_M=S_M,
+                           rho=rho, **rep)

@@ -1,0 +1,438 @@
+"""System files: YAML -> a frozen, validated `SystemSpec`.
+
+The file is parsed, never evaluated: YAML through `yaml.safe_load`, expressions
+through Python's `ast` with a whitelist of node types, turned into CasADi SX.
+Everything is validated here, once; later code sees one canonical form. Every
+error names the file, the key and the bad value (docs/systems.md).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import yaml
+
+from .errors import SpecError
+
+# ------------------------------------------------------------------ expressions
+
+FUNCTIONS = {
+    "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp, "log": ca.log,
+    "sqrt": ca.sqrt, "tanh": ca.tanh, "sinh": ca.sinh, "cosh": ca.cosh, "atan": ca.atan,
+}
+CONSTANTS = {"pi": math.pi, "e": math.e}
+_BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
+           ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
+
+
+def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
+    """Parse one expression (a YAML number or string) into CasADi SX.
+
+    Allowed: numbers, the names in `names`, pi, e, + - * / **, unary minus,
+    parentheses and the calls in FUNCTIONS. Anything else is a SpecError.
+    """
+    if isinstance(text, bool) or text is None:
+        raise SpecError(path, key, f"expected a number or an expression, got {text!r}")
+    if isinstance(text, (int, float)):
+        if not math.isfinite(float(text)):
+            raise SpecError(path, key, f"value {text!r} is not finite")
+        return ca.SX(float(text))
+    if not isinstance(text, str):
+        raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {text!r}")
+    src = text.strip()
+    if not src:
+        raise SpecError(path, key, "empty expression")
+    try:
+        tree = ast.parse(src, mode="eval")
+    except SyntaxError as exc:
+        raise SpecError(path, key, f"cannot parse expression {src!r}: {exc.msg}") from None
+
+    def build(node: ast.AST) -> ca.SX:
+        if isinstance(node, ast.Expression):
+            return build(node.body)
+        if isinstance(node, ast.Constant):
+            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
+                raise SpecError(path, key, f"constant {node.value!r} in {src!r} is not a number")
+            return ca.SX(float(node.value))
+        if isinstance(node, ast.Name):
+            if node.id in names:
+                return names[node.id]
+            if node.id in CONSTANTS:
+                return ca.SX(CONSTANTS[node.id])
+            known = sorted(set(names) | set(CONSTANTS))
+            raise SpecError(path, key, f"unknown symbol {node.id!r} in {src!r}; known: {', '.join(known)}")
+        if isinstance(node, ast.BinOp):
+            op = _BINOPS.get(type(node.op))
+            if op is None:
+                hint = " (use ** for powers)" if isinstance(node.op, ast.BitXor) else ""
+                raise SpecError(path, key, f"operator {type(node.op).__name__} is not allowed in {src!r}{hint}")
+            return op(build(node.left), build(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            v = build(node.operand)
+            return -v if isinstance(node.op, ast.USub) else v
+        if isinstance(node, ast.Call):
+            fname = node.func.id if isinstance(node.func, ast.Name) else None
+            if fname not in FUNCTIONS:
+                shown = fname if fname else ast.unparse(node.func)
+                raise SpecError(path, key, f"function {shown!r} is not allowed in {src!r}; "
+                                f"allowed: {', '.join(FUNCTIONS)}")
+            if node.keywords or len(node.args) != 1:
+                raise SpecError(path, key, f"{fname}() takes exactly one argument in {src!r}")
+            return FUNCTIONS[fname](build(node.args[0]))
+        if isinstance(node, ast.Attribute):
+            raise SpecError(path, key, f"attribute access {ast.unparse(node)!r} is not allowed in {src!r}")
+        raise SpecError(path, key, f"{type(node).__name__} is not allowed in {src!r}")
+
+    return build(tree)
+
+
+def _constant(expr: ca.SX, path: str, key: str) -> float:
+    if not expr.is_constant():
+        raise SpecError(path, key, f"must be a constant, got {expr}")
+    v = float(ca.evalf(expr))
+    return v
+
+
+# --------------------------------------------------------------- configurations
+
+
+@dataclass(frozen=True)
+class CertificateConfig:
+    method: str = "box"          # box (branch and bound, the default) | thm2 (the paper's Theorem 2)
+    rho: float = 0.1             # contraction rate
+    metric: str = "constant"     # identity | constant | neural
+    eps: float = 0.01            # M = P^T P + eps I
+    delta: float = 1e-6          # each leaf is certified with lambda_max(Q) <= -delta
+    max_boxes: int = 3_000_000   # branch-and-bound budget (boxes examined)
+    max_depth: int = 48          # deepest split of one box
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    hidden: tuple = (32, 32)
+    alpha: float = 0.3           # slope of the smooth leaky ReLU, sigma' in (alpha, 1)
+    prestabilize: str = "lqr"    # none | lqr: u = u* - K (x - x*) + s (N(x) - N(x*))
+    anchor: bool = True          # subtract N(x*): the equilibrium holds exactly
+    scale: float = 1.0           # output scale s of the network
+    lqr: dict = field(default_factory=dict)  # {Q: [...], R: [...]} (diagonals or matrices)
+
+
+@dataclass(frozen=True)
+class MetricNetConfig:
+    hidden: int = 16
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    rounds: int = 40             # learner-verifier rounds
+    steps: int = 250             # gradient steps per round
+    lr: float = 3e-3
+    batch: int = 2048            # sampled points per step
+    margin: float = 0.05         # hinge margin on lambda_max(Q(x)) (relative to lambda_max(M))
+    nu: float = 1.0              # weight of the contraction term (paper's nu)
+    time_limit: float = 900.0    # seconds
+    falsify: int = 20000         # falsifier samples before writing the file
+    checkpoint_every: float = 30.0  # seconds
+
+
+_CONFIGS = {"certificate": CertificateConfig, "controller": ControllerConfig, "train": TrainConfig}
+_CHOICES = {("certificate", "method"): ("box", "thm2"),
+            ("certificate", "metric"): ("identity", "constant", "neural"),
+            ("controller", "prestabilize"): ("none", "lqr")}
+
+
+def build_config(cls, data: Any, path: str, section: str):
+    """A frozen config from a mapping; unknown keys and wrong types are errors."""
+    if data is None:
+        return cls()
+    if not isinstance(data, dict):
+        raise SpecError(path, section, f"expected a mapping, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for k, v in data.items():
+        if k not in fields:
+            raise SpecError(path, f"{section}.{k}", f"unknown key; allowed: {', '.join(fields)}")
+        default = fields[k].default if fields[k].default is not dataclasses.MISSING else fields[k].default_factory()
+        where = f"{section}.{k}"
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise SpecError(path, where, f"expected true or false, got {v!r}")
+        elif isinstance(default, (int, float)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise SpecError(path, where, f"expected a finite number, got {v!r}")
+            if isinstance(default, int) and not float(v).is_integer():
+                raise SpecError(path, where, f"expected an integer, got {v!r}")
+            v = type(default)(v)
+            if v <= 0 and k not in ("margin",):
+                raise SpecError(path, where, f"must be positive, got {v!r}")
+        elif isinstance(default, str):
+            choices = _CHOICES.get((section, k))
+            if not isinstance(v, str) or (choices and v not in choices):
+                raise SpecError(path, where, f"got {v!r}; allowed: {', '.join(choices or ())}")
+        elif isinstance(default, tuple):
+            if isinstance(v, int) and not isinstance(v, bool):
+                v = [v]
+            if not isinstance(v, list) or not v or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in v):
+                raise SpecError(path, where, f"expected a list of positive layer widths, got {v!r}")
+            v = tuple(v)
+        elif isinstance(default, dict):
+            if not isinstance(v, dict):
+                raise SpecError(path, where, f"expected a mapping, got {v!r}")
+        values[k] = v
+    cfg = cls(**values)
+    if isinstance(cfg, ControllerConfig) and not 0.0 < cfg.alpha < 1.0:
+        raise SpecError(path, "controller.alpha", f"must lie in (0, 1), got {cfg.alpha!r}")
+    return cfg
+
+
+# ------------------------------------------------------------------ the system
+
+
+@dataclass(frozen=True, eq=False)
+class SystemSpec:
+    """A validated control-affine system xdot = f(x) + g u with its certification settings."""
+
+    name: str
+    description: str
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    parameters: dict
+    x: ca.SX                   # state symbols (n,)
+    f: ca.SX                   # (n, 1)
+    g: np.ndarray              # (n, m), constant
+    x_star: np.ndarray         # (n,)
+    u_star: np.ndarray         # (m,)
+    domain: np.ndarray         # (n, 2), +-inf allowed
+    kernel: np.ndarray         # (n, r) orthonormal basis of Ker(g^T)
+    certificate: CertificateConfig
+    controller: ControllerConfig
+    train: TrainConfig
+    source: str
+    path: str
+
+    @property
+    def n(self) -> int:
+        return len(self.states)
+
+    @property
+    def m(self) -> int:
+        return len(self.inputs)
+
+    @cached_property
+    def jacobian(self) -> ca.SX:
+        return ca.jacobian(self.f, self.x)
+
+    @cached_property
+    def dynamics(self):
+        from .dynamics import Dynamics  # compiled lazily: parsing alone never builds evaluators
+        return Dynamics(self)
+
+    @property
+    def bounded(self) -> bool:
+        return bool(np.isfinite(self.domain).all())
+
+    def with_overrides(self, **changes) -> "SystemSpec":
+        """A copy with some fields replaced (e.g. a widened domain or another rho)."""
+        return dataclasses.replace(self, **changes)
+
+
+_TOP_KEYS = {"name", "description", "states", "inputs", "parameters", "f", "g", "equilibrium",
+             "domain", "certificate", "controller", "train"}
+_REQUIRED = ("name", "states", "inputs", "f", "g", "equilibrium", "domain")
+_RESERVED = set(FUNCTIONS) | set(CONSTANTS)
+
+
+def _names(raw: Any, path: str, key: str) -> tuple[str, ...]:
+    if not isinstance(raw, list) or not raw:
+        raise SpecError(path, key, f"expected a non-empty list of names, got {raw!r}")
+    out = []
+    for i, s in enumerate(raw):
+        if not isinstance(s, str) or not s.isidentifier() or s in _RESERVED or s.startswith("_"):
+            raise SpecError(path, f"{key}[{i}]", f"{s!r} is not a usable name (identifier, not {', '.join(sorted(_RESERVED))})")
+        if s in out:
+            raise SpecError(path, f"{key}[{i}]", f"duplicate name {s!r}")
+        out.append(s)
+    return tuple(out)
+
+
+def loads_system(text: str, path: str = "<string>") -> SystemSpec:
+    """Parse and validate a system file's text."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "?"
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise SpecError(path, "(yaml)", f"YAML syntax error at {where}: {problem}") from None
+    if not isinstance(data, dict):
+        raise SpecError(path, "(top level)", f"expected a mapping of keys, got {type(data).__name__}")
+    for k in data:
+        if k not in _TOP_KEYS:
+            raise SpecError(path, str(k), f"unknown key; allowed: {', '.join(sorted(_TOP_KEYS))}")
+    for k in _REQUIRED:
+        if k not in data:
+            raise SpecError(path, k, "missing required key")
+
+    name = data["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise SpecError(path, "name", f"expected a non-empty string, got {name!r}")
+    description = data.get("description") or ""
+    if not isinstance(description, str):
+        raise SpecError(path, "description", f"expected a string, got {description!r}")
+    states = _names(data["states"], path, "states")
+    inputs = _names(data["inputs"], path, "inputs")
+    n, m = len(states), len(inputs)
+    clash = set(states) & set(inputs)
+    if clash:
+        raise SpecError(path, "inputs", f"names also used as states: {sorted(clash)}")
+
+    # Parameters: numbers or expressions of earlier parameters, pi and e.
+    params_raw = data.get("parameters") or {}
+    if not isinstance(params_raw, dict):
+        raise SpecError(path, "parameters", f"expected a mapping name: value, got {params_raw!r}")
+    params: dict[str, float] = {}
+    for k, v in params_raw.items():
+        key = f"parameters.{k}"
+        if not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs:
+            raise SpecError(path, key, f"{k!r} is not a usable parameter name")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise SpecError(path, key, f"value {v!r} is not finite")
+        val = _constant(parse_expr(v, {p: ca.SX(q) for p, q in params.items()}, path, key), path, key)
+        if not math.isfinite(val):
+            raise SpecError(path, key, f"value {v!r} evaluates to {val}, not a finite number")
+        params[k] = val
+
+    x = ca.SX.sym("x", n)
+    sym_states = {s: x[i] for i, s in enumerate(states)}
+    sym_params = {p: ca.SX(v) for p, v in params.items()}
+    names = {**sym_params, **sym_states}
+
+    f_raw = data["f"]
+    if not isinstance(f_raw, list):
+        raise SpecError(path, "f", f"expected a list of {n} expressions, got {f_raw!r}")
+    if len(f_raw) != n:
+        raise SpecError(path, "f", f"has {len(f_raw)} entries but there are {n} states")
+    f = ca.vertcat(*[parse_expr(e, names, path, f"f[{i}]") for i, e in enumerate(f_raw)])
+
+    g_raw = data["g"]
+    if not isinstance(g_raw, list) or len(g_raw) != n:
+        raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {g_raw!r}")
+    g = np.zeros((n, m))
+    for i, row in enumerate(g_raw):
+        if not isinstance(row, list):
+            row = [row] if m == 1 else row
+        if not isinstance(row, list) or len(row) != m:
+            raise SpecError(path, f"g[{i}]", f"expected {m} entries (one per input), got {row!r}")
+        for j, e in enumerate(row):
+            key = f"g[{i}][{j}]"
+            ex = parse_expr(e, names, path, key)
+            if ca.depends_on(ex, x):
+                raise SpecError(path, key, f"{e!r} depends on the state; g must be constant "
+                                f"(state-dependent input matrices are out of scope)")
+            g[i, j] = _constant(ex, path, key)
+            if not math.isfinite(g[i, j]):
+                raise SpecError(path, key, f"{e!r} is not finite")
+    if np.linalg.matrix_rank(g) < m:
+        raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g)} < {m} inputs; g must have full column rank")
+
+    const_names = sym_params
+    # Domain: one [lo, hi] per state; .inf / -.inf allowed.
+    dom_raw = data["domain"]
+    if not isinstance(dom_raw, dict):
+        raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {dom_raw!r}")
+    for k in dom_raw:
+        if k not in states:
+            raise SpecError(path, f"domain.{k}", f"unknown state; states: {', '.join(states)}")
+    domain = np.zeros((n, 2))
+    for i, s in enumerate(states):
+        key = f"domain.{s}"
+        if s not in dom_raw:
+            raise SpecError(path, key, "missing: give [lo, hi] for every state")
+        pair = dom_raw[s]
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise SpecError(path, key, f"expected [lo, hi], got {pair!r}")
+        for j, e in enumerate(pair):
+            if isinstance(e, float) and math.isinf(e):
+                domain[i, j] = e
+            elif isinstance(e, float) and math.isnan(e):
+                raise SpecError(path, key, f"bound {e!r} is NaN")
+            else:
+                domain[i, j] = _constant(parse_expr(e, const_names, path, key), path, key)
+        if not domain[i, 0] < domain[i, 1]:
+            raise SpecError(path, key, f"empty or inverted interval [{domain[i, 0]}, {domain[i, 1]}]")
+
+    # Equilibrium: x* and, if absent, u* by least squares.
+    eq = data["equilibrium"]
+    if not isinstance(eq, dict) or "x" not in eq:
+        raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {eq!r}")
+    for k in eq:
+        if k not in ("x", "u"):
+            raise SpecError(path, f"equilibrium.{k}", "unknown key; allowed: x, u")
+    xs_raw = eq["x"]
+    if not isinstance(xs_raw, list) or len(xs_raw) != n:
+        raise SpecError(path, "equilibrium.x", f"expected {n} values, got {xs_raw!r}")
+    x_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.x[{i}]"), path, f"equilibrium.x[{i}]")
+                       for i, e in enumerate(xs_raw)])
+    if not np.all((domain[:, 0] <= x_star) & (x_star <= domain[:, 1])):
+        raise SpecError(path, "equilibrium.x", f"{x_star.tolist()} lies outside the domain {domain.tolist()}")
+    f_star = np.array(ca.evalf(ca.substitute(f, x, ca.DM(x_star)))).reshape(n)
+    if not np.all(np.isfinite(f_star)):
+        raise SpecError(path, "equilibrium.x", f"f is not finite at x* = {x_star.tolist()}: {f_star.tolist()}")
+    if "u" in eq:
+        u_raw = eq["u"]
+        if not isinstance(u_raw, list) or len(u_raw) != m:
+            raise SpecError(path, "equilibrium.u", f"expected {m} values, got {u_raw!r}")
+        u_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.u[{i}]"), path, f"equilibrium.u[{i}]")
+                           for i, e in enumerate(u_raw)])
+    else:
+        u_star = np.linalg.lstsq(g, -f_star, rcond=None)[0]
+    residual = float(np.linalg.norm(f_star + g @ u_star))
+    if residual > 1e-9 * (1.0 + float(np.linalg.norm(f_star))):
+        raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: the best u* = "
+                        f"{u_star.tolist()} leaves |f(x*) + g u*| = {residual:.3g}")
+
+    kernel = _left_kernel(g)
+    certificate = build_config(CertificateConfig, data.get("certificate"), path, "certificate")
+    controller = build_config(ControllerConfig, data.get("controller"), path, "controller")
+    train = build_config(TrainConfig, data.get("train"), path, "train")
+    if certificate.method == "box" and not np.isfinite(domain).all():
+        raise SpecError(path, "domain", "certificate.method box needs a bounded domain "
+                        "(use certificate.method thm2 for unbounded sides)")
+    if certificate.metric == "neural" and kernel.shape[1] == 0:
+        raise SpecError(path, "certificate.metric", "neural needs m < n: with g of full row rank, "
+                        "Ker(g^T) = {0} and the metric must be constant")
+    if controller.lqr:
+        for k in controller.lqr:
+            if k not in ("Q", "R"):
+                raise SpecError(path, f"controller.lqr.{k}", "unknown key; allowed: Q, R")
+
+    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
+                      x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
+                      certificate=certificate, controller=controller, train=train, source=text, path=str(path))
+
+
+def _left_kernel(g: np.ndarray) -> np.ndarray:
+    """Orthonormal basis V of Ker(g^T) (V^T g = 0), shape (n, n - m)."""
+    n, m = g.shape
+    u, _, _ = np.linalg.svd(g, full_matrices=True)
+    return u[:, m:].copy()
+
+
+def load_system(path: str | Path) -> SystemSpec:
+    """Read and validate a system file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(str(p), "(file)", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(str(p), "(file)", f"cannot read: {exc}") from None
+    return loads_system(text, str(p))
