@@ -1,0 +1,52 @@
+"""A catalogue of test systems with known answers (linear systems whose contraction
+threshold is known in closed form), shared by the tests."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ccmcert.bounds import ClosedLoop
+from ccmcert.nets import ConstantMetric, Controller, IdentityMetric
+from ccmcert.spec import loads_system
+
+
+def linear_yaml(A: np.ndarray, B: np.ndarray, half_width: float = 1.0, rho: float = 0.1, method: str = "box",
+                metric: str = "identity") -> str:
+    n, m = B.shape
+    names = [f"x{i}" for i in range(n)]
+    f = [" + ".join(f"({float(A[i, j])!r})*{names[j]}" for j in range(n)) for i in range(n)]
+    g = [[float(B[i, j]) for j in range(m)] for i in range(n)]
+    dom = "\n".join(f"  {s}: [{-half_width}, {half_width}]" for s in names)
+    return (f"name: linear\nstates: [{', '.join(names)}]\ninputs: [{', '.join(f'u{j}' for j in range(m))}]\n"
+            f"f:\n" + "".join(f"  - {e}\n" for e in f) + f"g: {g}\nequilibrium:\n  x: {[0.0] * n}\n"
+            f"domain:\n{dom}\ncertificate: {{method: {method}, rho: {rho}, metric: {metric}}}\n")
+
+
+def linear_loop(A, B, K, rho: float, M: np.ndarray | None = None, hidden=(8,)) -> tuple:
+    """Closed loop xdot = (A - B K) x with the NN bypassed (W_o = 0): du/dx = -K exactly."""
+    spec = loads_system(linear_yaml(np.asarray(A, float), np.asarray(B, float), rho=rho))
+    dyn = spec.dynamics
+    n, m = spec.n, spec.m
+    ctrl = Controller(n, m, hidden, 0.3, dyn.x_star, dyn.u_star, torch.tensor(K, dtype=torch.float64))
+    with torch.no_grad():
+        ctrl.W_o.zero_()
+    if M is None:
+        metric = IdentityMetric(n)
+    else:
+        metric = ConstantMetric(n, 0.0, torch.tensor(M, dtype=torch.float64))
+    return spec, ClosedLoop(dyn, ctrl, metric, rho)
+
+
+def threshold_rho(A, B, K, M=None) -> float:
+    """The exact rho* with lambda_max(Sym[M Acl] + 2 rho M) = 0, i.e. Q < 0 iff rho < rho*."""
+    Acl = np.asarray(A, float) - np.asarray(B, float) @ np.asarray(K, float)
+    M = np.eye(Acl.shape[0]) if M is None else np.asarray(M, float)
+    # Q < 0  <=>  M^{-1/2} Sym[M Acl] M^{-1/2} + 2 rho I < 0
+    w, V = np.linalg.eigh(M)
+    Mih = V @ np.diag(w ** -0.5) @ V.T
+    S = Mih @ (M @ Acl + Acl.T @ M) @ Mih
+    return -float(np.linalg.eigvalsh(S)[-1]) / 2.0
+
+
+PENDULUM_DYNAMICS = dict(grav=9.81, m=0.15, l=0.5, c=0.1)
