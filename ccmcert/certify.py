@@ -120,7 +120,7 @@ def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
 
 def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
                   batch: int = 4096, progress=None, time_limit: float | None = None,
-                  keep_failed: int = 4096) -> Report:
+                  keep_failed: int = 4096, should_stop=lambda: False) -> Report:
     """Branch and bound over sub-boxes of `domain` (n, 2) (THEORY.md section 5)."""
     progress = progress or NullProgress()
     t0 = time.time()
@@ -157,10 +157,10 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
                               counterexample=centres[j].tolist(), counterexample_lambda=float(lam[j]),
                               seconds=time.time() - t0)
         progress.update(certified_vol, boxes=examined, depth=depth, pending=int(failing.shape[0]))
-        over_time = time_limit is not None and time.time() - t0 > time_limit
+        over_time = (time_limit is not None and time.time() - t0 > time_limit) or should_stop()
         if failing.shape[0] and (examined + 2 * failing.shape[0] > max_boxes or depth >= max_depth or over_time):
             progress.stop()
-            why = ("the time limit" if over_time else f"the box budget ({max_boxes})"
+            why = ("the time limit (or an interruption)" if over_time else f"the box budget ({max_boxes})"
                    if examined + 2 * failing.shape[0] > max_boxes else f"the depth limit ({max_depth})")
             order = torch.argsort(ub[fail], descending=True)[:keep_failed]
             return _unknown(loop, why, examined, depth, certified_vol, worst_box, worst_bound,

@@ -151,6 +151,9 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     start_round, elapsed0 = 0, 0.0
     hard = torch.zeros(0, spec.n, 2, dtype=DTYPE)
     if resume is not None:
+        if resume.get("system_yaml", spec.source) != spec.source:
+            raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
+                              "delete it or train without --resume")
         loop.controller.load_state_dict(resume["controller"])
         loop.metric.load_state_dict(resume["metric"])
         opt.load_state_dict(resume["optimizer"])
@@ -212,7 +215,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             # Early rounds get a small budget: their job is to find the boxes to train on.
             budget = cert.max_boxes if rnd >= cfg.rounds - 1 else max(20_000, cert.max_boxes // 8)
             report = region_search(loop, domain, cert.delta, budget, cert.max_depth, batch=verify_batch,
-                                   time_limit=min(remaining, max(10.0, 0.25 * time_limit)))
+                                   time_limit=min(remaining, max(10.0, 0.25 * time_limit)), should_stop=should_stop)
             entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
             entry["boxes"] = report.evidence.get("boxes")
             if report.verdict == FALSIFIED:
@@ -226,6 +229,9 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             report = None
         history.append(entry)
         progress.update(float(rnd + 1), **entry)
+        if should_stop():
+            interrupted, rnd = True, rnd + 1
+            break
         if checkpoint is not None and time.time() - last_ckpt > cfg.checkpoint_every:
             checkpoint(state(rnd + 1))
             last_ckpt = time.time()
@@ -245,7 +251,11 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             report = theorem2(loop, domain)
         else:
             report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth, batch=verify_batch,
-                                   time_limit=max(30.0, time_limit - (time.time() - t0)))
+                                   time_limit=max(30.0, time_limit - (time.time() - t0)), should_stop=should_stop)
+            if should_stop():
+                if checkpoint is not None:
+                    checkpoint(state(rnd + 1))
+                return TrainResult(loop, None, None, history, time.time() - t0, rnd + 1, True, K)
     fals = falsify(loop, domain, dyn.x_star, cfg.falsify, seed=seed + 17)
     if fals["counterexample"]:
         report = Report(FALSIFIED, cert.method, loop.rho,
