@@ -206,7 +206,8 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     R = R + _sym_abs_terms(VtM @ g, Vt, du_r)  # du entries (a, j): Sym[M g e_a e_j^T]
     # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
     absV = V.abs()
-    G = (Mc.abs() @ A_c.abs()) * 2.0 + 2.0 * rho * Mc.abs()
+    # G bounds the magnitudes summed while forming Q_c (A_c = df_c + g du_c included).
+    G = (Mc.abs() @ (df_c.abs() + g.abs() @ du_c.abs())) * 2.0 + 2.0 * rho * Mc.abs()
     if rem is not None:
         R = R + absV.transpose(-1, -2) @ rem.rad @ absV
         G = G + rem.mid.abs()
@@ -216,9 +217,10 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
 
     # Gershgorin on the rotated centre-radius form: C is (nearly) diagonal.
     off = (C.abs() + R).sum(-1) - C.diagonal(dim1=-2, dim2=-1).abs() - R.diagonal(dim1=-2, dim2=-1)
-    gersh = C.diagonal(dim1=-2, dim2=-1) + R.diagonal(dim1=-2, dim2=-1) + off
+    diagC, diagR = C.diagonal(dim1=-2, dim2=-1), R.diagonal(dim1=-2, dim2=-1)
+    gersh = diagC + diagR + off
+    gersh = gersh + 4 * (n + 2) * UNIT * (diagC.abs() + diagR + off)  # round-off of these sums
     ub = gersh.max(-1).values
-    ub = ub + 4 * n * UNIT * ub.abs()
     if n <= ROHN_MAX_N and not train:
         todo = (ub > -loop.delta) & ~bad
         if bool(todo.any()):

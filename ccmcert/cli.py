@@ -314,6 +314,122 @@ def grid_bound_cmd(
     raise typer.Exit(EXIT_OK)
 
 
+@app.command()
+def simulate(
+    certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
+    x0: Optional[list[str]] = typer.Option(None, "--x0", help="An initial state 'a,b,...' (one number per state); "
+                                           "repeatable. Use --x0=-1,2 for a leading minus sign."),
+    n: Optional[int] = typer.Option(None, "--n", help="Initial states to sample [default: 20, or 0 when --x0 is given]."),
+    source: str = typer.Option("roa", "--from", help="Sample from roa (the certified region: ellipsoid if any, else "
+                               "ball; the domain if the file is not certified) or domain (the box X)."),
+    t_final: Optional[float] = typer.Option(None, "--t-final", help="Simulated seconds [default: ln(100 "
+                                            "sqrt(m+/m-)) / rho, the time the certified bound guarantees a 100-fold "
+                                            "decrease, within 1..200]."),
+    dt: Optional[float] = typer.Option(None, "--dt", help="RK4 step [default: 0.1 / the largest |eigenvalue| of "
+                                       "the closed loops linearized at x*, as 1, 2 or 5 x 10^k, at most 0.01]."),
+    compare: str = typer.Option("none", "--compare", help="Baseline from the same starts: lqr (plain LQR at x*, "
+                                "Q, R from controller.lqr or identity), open-loop (u = u*) or none."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Figure to write (.png, .svg or .pdf)."),
+    csv_path: Optional[Path] = typer.Option(None, "--csv", help="Write the trajectories as CSV: traj, controller, "
+                                            "t, x_1..x_n, u_1..u_m."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the sampled initial states."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Simulate the certified closed loop and check the certified bound along each trajectory.
+
+    Integrates xdot = f(x) + g u(x) (fixed-step RK4, error estimated by step doubling) and
+    checks |x(t) - x*| <= sqrt(m+/m-) exp(-rho t) |x(0) - x*| at every step for starts in the
+    certified region. Exit 1 if such a start breaks the bound (a wrong certificate), else 0."""
+    from . import simulate as sim
+
+    try:
+        if output is not None and output.suffix.lower() not in sim.FIGURE_SUFFIXES:
+            raise CcmcertError(f"-o {output}: the figure format comes from the suffix; allowed: "
+                               f"{', '.join(sim.FIGURE_SUFFIXES)}")
+        cert = artifact.load_certificate(certificate)
+        points = [sim.parse_point(p, cert.system.n) for p in (x0 or [])]
+        res = sim.simulate(cert, x0=points, n=n, source=source, t_final=t_final, compare=compare, seed=seed,
+                           dt=dt, progress=RichProgress(err if as_json else out))
+        if output is not None:
+            sim.plot(cert, res, output)
+        rows = sim.write_csv(res, csv_path) if csv_path is not None else None
+    except CcmcertError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(CcmcertError(f"cannot write: {exc}"))
+    code = EXIT_OK if res.ok else EXIT_NOT_CERTIFIED
+    if as_json:
+        _print_json({"file": str(certificate), "figure": None if output is None else str(output),
+                     "csv": None if csv_path is None else str(csv_path), **res.to_dict()})
+        raise typer.Exit(code)
+
+    def fmt(v, spec=".3g"):
+        return "-" if v is None else format(v, spec)
+
+    def yes(v, bad_style="red"):
+        return "-" if v is None else ("yes" if v else f"[{bad_style}]no[/]")
+
+    from rich import box
+
+    t = Table(title=f"{res.system}: {len(res.trajectories)} trajectories over T = {res.t_final:.4g} s; "
+                    f"starts: {res.sampled_from}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    for col in ("#", "x0", "in X", "in R", "|x(T)-x*|", "rate", "stays", "bound (ratio)"):
+        t.add_column(col, justify="left" if col == "x0" else "right", no_wrap=True)
+    if res.baseline:
+        t.add_column(f"{res.compare}", justify="right", no_wrap=True)
+    for i, tr in enumerate(res.trajectories):
+        final = "[red]diverged[/]" if tr.diverged else fmt(tr.final_distance, ".2e")
+        bound = yes(tr.bound_held, "bold red" if tr.started_in_region else "yellow")
+        if tr.bound_ratio is not None:
+            bound += f" ({tr.bound_ratio:.2g})"
+        if tr.metric_bound_held is False and tr.started_in_region:
+            bound += " [bold red]M-norm broken[/]"
+        row = [str(tr.index), ", ".join(f"{v:.3g}" for v in tr.x0), yes(tr.started_in_domain, "yellow"),
+               yes(tr.started_in_region, "dim") if res.rate is not None else "-", final, fmt(tr.decay_rate),
+               yes(tr.stayed_in_domain, "bold red" if tr.started_in_region else "yellow"), bound]
+        if res.baseline:
+            b = res.baseline[i]
+            row.append("converged" if b.converged else "[yellow]diverged[/]" if b.diverged
+                       else "[yellow]no[/]")
+        t.add_row(*row, style="bold red" if tr.violates_certificate else None)
+    t.caption = ("in X / in R: the start lies in the domain / in the certified region; stays: the trajectory "
+                 "never leaves X; rate: -slope of log|x-x*| over the tail; bound: the certified bound held at "
+                 "every step, (ratio) = max_t |x(t)-x*| / (sqrt(m+/m-) e^(-rho t) |x0-x*|)"
+                 + (f"; {res.compare}: the baseline from the same start" if res.baseline else ""))
+    t.caption_justify = "left"
+    out.print(t)
+    info = Table(show_header=False, box=None)
+    info.add_row("integrator", res.integrator)
+    if res.rate is not None:
+        info.add_row("certified bound", f"|x(t)-x*| <= {res.overshoot:.4g} exp(-{res.rate:g} t) |x(0)-x*| "
+                     f"(tolerance {sim.REL_TOL:g} relative + integration error estimate)")
+    if res.baseline_gain is not None:
+        info.add_row("LQR gain K", str([[round(v, 4) for v in r] for r in res.baseline_gain]))
+    nn_conv = sum(tr.converged for tr in res.trajectories)
+    info.add_row("neural closed loop", f"{nn_conv}/{len(res.trajectories)} converged (|x(T)-x*| <= 1% of |x0-x*|), "
+                 f"max final |x-x*| = {max(tr.final_distance for tr in res.trajectories):.3g}")
+    if res.baseline:
+        info.add_row(f"baseline {res.compare}", f"{sum(b.converged for b in res.baseline)}/{len(res.baseline)} "
+                     f"converged, {sum(b.diverged for b in res.baseline)} diverged")
+    if output is not None:
+        info.add_row("figure", str(output))
+    if csv_path is not None:
+        info.add_row("csv", f"{csv_path} ({rows} rows)")
+    out.print(info)
+    for w in res.warnings:
+        out.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if res.violations:
+        out.print(Panel(f"[bold red]CERTIFICATE VIOLATED[/]: {len(res.violations)} trajectory(ies) starting in the "
+                        f"certified region break the certified claim: {[tr.index for tr in res.violations]}. "
+                        "The certificate (or the tool) is wrong; please report it.", border_style="red",
+                        expand=False))
+    elif res.rate is not None:
+        inside = sum(tr.started_in_region for tr in res.trajectories)
+        out.print(f"[green]the certified bound held on all {inside} trajectories that start in the certified "
+                  f"region[/]")
+    raise typer.Exit(code)
+
+
 def main() -> None:
     try:
         app()

@@ -197,6 +197,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
                 hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen)] if hard.shape[0] else None
                 loss, stats = box_loss(loop, x, cfg.margin, hb)
                 loss = cfg.nu * loss
+            if float(loss.detach()) == 0.0 and step > 0:
+                break  # every hinge inactive: time for the verifier
             loss.backward()
             opt.step()
         if interrupted:

@@ -1,0 +1,671 @@
+"""Closed-loop rollouts of a certificate's controller, baselines, and figures.
+
+`simulate` integrates the TRUE dynamics xdot = f(x) + g u(x) in float64 from a batch of
+initial states and checks, along every trajectory that starts in the certified region,
+the claim of THEORY.md section 6:
+
+    |x(t) - x*| <= sqrt(m+/m-) exp(-rho t) |x(0) - x*|
+
+(and, for a constant metric, the sharper |x(t) - x*|_M <= exp(-rho t) |x(0) - x*|_M).
+A start in the region whose trajectory breaks it is a counterexample to the certificate.
+
+Integrator: classical fixed-step RK4 with step dt; a companion RK4 run with step 2 dt
+from the same states gives the error estimate e(t) = |x_dt(t) - x_2dt(t)|, which for a
+fourth-order method over-estimates the error of the dt solution about 15-fold. The
+bound is checked at every step time with tolerance 1e-6 relative + e(t) + 1e-12.
+
+Baselines: `lqr`, u = u* - K (x - x*) with K from the (unshifted) Riccati equation of the
+linearization at x* (Q, R from controller.lqr, else identity); `open-loop`, u = u*.
+
+The library never prints: it returns dataclasses, and progress goes to an injected object.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from .certify import NullProgress, in_region
+from .errors import ConfigError
+
+DTYPE = torch.float64
+CONTROLLERS = ("nn", "lqr", "open-loop")
+COMPARE = ("lqr", "open-loop", "none")
+SOURCES = ("roa", "domain")
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
+DIVERGED_NORM = 1e6            # |x| above this (or NaN) stops a trajectory as diverged
+REL_TOL, ABS_TOL = 1e-6, 1e-12  # slack of the bound check, on top of the integration error estimate
+CONVERGED_FRACTION = 1e-2      # converged: |x(T) - x*| <= 1% of |x(0) - x*| (and not diverged)
+UNBOUNDED_RADIUS = 10.0        # sampling radius around x* where the region or domain is unbounded
+MAX_SAMPLES = 1000             # stored samples per trajectory (the checks use every step)
+MAX_STEPS = 2_000_000
+
+
+# ------------------------------------------------------------------ results
+
+
+@dataclass
+class Trajectory:
+    """One rollout. `x`, `u` are NaN after a divergence; distances are Euclidean."""
+
+    index: int
+    controller: str                # nn | lqr | open-loop
+    x0: list
+    t: np.ndarray                  # (S,) stored sample times
+    x: np.ndarray                  # (S, n)
+    u: np.ndarray                  # (S, m)
+    started_in_domain: bool
+    started_in_region: bool
+    initial_distance: float
+    final_distance: float          # inf if diverged
+    diverged: bool
+    diverged_at: float | None
+    stayed_in_domain: bool
+    left_domain_at: float | None
+    converged: bool
+    decay_rate: float | None       # -slope of a least-squares fit of log|x - x*| over the tail
+    mean_rate: float | None        # (log|x0 - x*| - log|x(T) - x*|) / T over the same window
+    bound_held: bool | None        # None: no certified region to check against
+    bound_ratio: float | None      # max_t |x(t) - x*| / (sqrt(m+/m-) exp(-rho t) |x0 - x*|)
+    bound_violated_at: float | None
+    metric_bound_held: bool | None  # constant metric only: the M-norm decays like exp(-rho t)
+    error_estimate: float          # max_t |x_dt(t) - x_2dt(t)|
+
+    @property
+    def violates_certificate(self) -> bool:
+        """A certified start whose trajectory breaks the certified claim."""
+        if self.controller != "nn" or not self.started_in_region:
+            return False
+        return (self.bound_held is False or self.metric_bound_held is False or self.diverged
+                or not self.stayed_in_domain)
+
+    def summary(self) -> dict:
+        keys = ("index", "controller", "x0", "started_in_domain", "started_in_region", "initial_distance",
+                "final_distance", "diverged", "diverged_at", "stayed_in_domain", "left_domain_at", "converged",
+                "decay_rate", "mean_rate", "bound_held", "bound_ratio", "bound_violated_at", "metric_bound_held",
+                "error_estimate")
+        d = {k: getattr(self, k) for k in keys}
+        d["violates_certificate"] = self.violates_certificate
+        return d
+
+
+@dataclass
+class SimulationResult:
+    system: str
+    states: tuple
+    inputs: tuple
+    x_star: list
+    u_star: list
+    domain: list
+    verdict: str
+    rate: float | None             # rho of the certified bound (None: no certified region)
+    overshoot: float | None        # sqrt(m+/m-)
+    region: dict | None
+    sampled_from: str
+    t_final: float
+    dt: float
+    steps: int
+    integrator: str
+    compare: str
+    trajectories: list             # the NN closed loop, one per start
+    baseline: list                 # the baseline from the same starts (empty for compare none)
+    baseline_gain: list | None
+    warnings: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def violations(self) -> list:
+        return [tr for tr in self.trajectories if tr.violates_certificate]
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    def to_dict(self) -> dict:
+        return {"system": self.system, "states": list(self.states), "inputs": list(self.inputs),
+                "x_star": self.x_star, "u_star": self.u_star, "domain": self.domain, "verdict": self.verdict,
+                "rate": self.rate, "overshoot": self.overshoot, "region": self.region,
+                "sampled_from": self.sampled_from, "t_final": self.t_final, "dt": self.dt, "steps": self.steps,
+                "integrator": self.integrator, "compare": self.compare, "baseline_gain": self.baseline_gain,
+                "trajectories": [t.summary() for t in self.trajectories],
+                "baseline": [t.summary() for t in self.baseline],
+                "violations": [t.index for t in self.violations], "ok": self.ok,
+                "warnings": self.warnings, "seconds": self.seconds}
+
+
+# --------------------------------------------------------------- baselines
+
+
+def lqr_gain(cert) -> np.ndarray:
+    """K of the plain LQR u = u* - K (x - x*) for the linearization at x* (unshifted)."""
+    spec, dyn = cert.system, cert.system.dynamics
+    n, m = spec.n, spec.m
+    A = dyn.jacobian(dyn.x_star[None])[0].numpy()
+    B = spec.g
+
+    def weight(key: str, k: int) -> np.ndarray:
+        v = np.asarray(spec.controller.lqr.get(key, [1.0] * k), dtype=float)
+        return np.diag(v) if v.ndim == 1 else v
+
+    Q, R = weight("Q", n), weight("R", m)
+    try:
+        X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ConfigError(f"--compare lqr: the linearization at x* is not stabilizable ({exc})") from None
+    return np.linalg.solve(R, B.T @ X)
+
+
+def _anchored(ctrl, probe: torch.Tensor):
+    """The controller with N(x*) evaluated once instead of at every call (the same formula
+    as `Controller.forward`); used only if it agrees with the controller on `probe`."""
+    if not getattr(ctrl, "anchor", False) or not hasattr(ctrl, "network"):
+        return ctrl
+    with torch.no_grad():
+        n_star = ctrl.network(ctrl.x_star[None])
+
+        def u(x: torch.Tensor) -> torch.Tensor:
+            return ctrl.u_star - (x - ctrl.x_star) @ ctrl.K.T + ctrl.scale * (ctrl.network(x) - n_star)
+
+        ref, got = ctrl(probe), u(probe)
+    same = bool(((ref - got).abs() <= 1e-12 * (1.0 + ref.abs())).all())
+    return u if same else ctrl
+
+
+def _controllers(cert, compare: str, probe: torch.Tensor) -> tuple[dict, list | None]:
+    dyn = cert.system.dynamics
+    x_star, u_star = dyn.x_star, dyn.u_star
+    ctrls = {"nn": _anchored(cert.controller, probe)}
+    gain = None
+    if compare == "lqr":
+        K = torch.tensor(lqr_gain(cert), dtype=DTYPE)
+        gain = K.tolist()
+        ctrls["lqr"] = lambda x: u_star - (x - x_star) @ K.T
+    elif compare == "open-loop":
+        ctrls["open-loop"] = lambda x: u_star.expand(x.shape[0], -1).clone()
+    return ctrls, gain
+
+
+# ------------------------------------------------------- initial conditions
+
+
+def _sample_ball(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
+    """Uniform in the unit ball (N, n)."""
+    z = torch.randn(N, n, generator=gen, dtype=DTYPE)
+    z = z / z.norm(dim=1, keepdim=True).clamp(min=1e-300)
+    return z * torch.rand(N, 1, generator=gen, dtype=DTYPE) ** (1.0 / n)
+
+
+def sample_starts(cert, N: int, source: str, seed: int) -> tuple[torch.Tensor, str, list]:
+    """N initial states from the certified region (the ellipsoid if there is one, else the
+    ball) or from the domain box; returns (x0, description, warnings)."""
+    gen = torch.Generator().manual_seed(seed)
+    dom, xs = cert.domain, cert.x_star
+    n = xs.shape[0]
+    roa = cert.record.get("roa")
+    warnings = []
+    if source == "roa" and roa is None:
+        warnings.append(f"the certificate is not certified (verdict {cert.verdict}): it has no certified region, "
+                        "so the initial states are sampled from the domain instead")
+        source = "domain"
+    if source == "roa":
+        ell = roa.get("ellipsoid")
+        z = _sample_ball(n, N, gen) * (1.0 - 1e-9)  # stay strictly inside the closed region
+        if ell is not None and math.isfinite(ell["level"]):
+            M = torch.tensor(ell["M"], dtype=DTYPE)
+            Linv_T = torch.linalg.inv(torch.linalg.cholesky(M)).T  # d = sqrt(c) L^{-T} z: d'Md = c|z|^2
+            return xs + math.sqrt(ell["level"]) * z @ Linv_T.T, \
+                f"uniform in the certified M-ellipsoid (x-x*)'M(x-x*) <= {ell['level']:.4g}", warnings
+        R = roa["ball_radius"]
+        if math.isfinite(R):
+            return xs + R * z, f"uniform in the certified ball |x-x*| <= {R:.4g}", warnings
+        return xs + UNBOUNDED_RADIUS * z, (f"uniform in the ball |x-x*| <= {UNBOUNDED_RADIUS:g} "
+                                           "(the certified region is unbounded)"), warnings
+    lo, hi = dom[:, 0], dom[:, 1]
+    lo = torch.where(torch.isfinite(lo), lo, xs - UNBOUNDED_RADIUS)
+    hi = torch.where(torch.isfinite(hi), hi, xs + UNBOUNDED_RADIUS)
+    u = torch.rand(N, n, generator=gen, dtype=DTYPE)
+    desc = "uniform in the domain box" + ("" if bool(torch.isfinite(dom).all())
+                                          else f" (unbounded sides: x* +- {UNBOUNDED_RADIUS:g})")
+    return lo + u * (hi - lo), desc, warnings
+
+
+# ---------------------------------------------------------------- integrator
+
+
+def _nice_step(h: float) -> float:
+    """The largest of 1, 2, 5 x 10^k not above h."""
+    e = math.floor(math.log10(h))
+    for c in (5.0, 2.0, 1.0):
+        if c * 10.0**e <= h * (1 + 1e-12):
+            return c * 10.0**e
+    return 10.0**e
+
+
+def default_step(cert, ctrls: dict) -> float:
+    """0.1 / (largest |eigenvalue| of the linearized closed loops at x*), as 1-2-5, <= 0.01."""
+    dyn = cert.system.dynamics
+    xs = dyn.x_star[None].clone().requires_grad_(True)
+    A = dyn.jacobian(dyn.x_star[None])[0]
+    lam = 1.0
+    for ctrl in ctrls.values():
+        J = torch.autograd.functional.jacobian(lambda x: ctrl(x)[0], xs)[:, 0, :]  # (m, n)
+        ev = torch.linalg.eigvals(A + dyn.g @ J.detach())
+        if bool(torch.isfinite(ev.abs()).all()):
+            lam = max(lam, float(ev.abs().max()))
+    return min(0.01, _nice_step(0.1 / lam))
+
+
+def _rk4(rhs, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    k1 = rhs(x)
+    k2 = rhs(x + 0.5 * h * k1)
+    k3 = rhs(x + 0.5 * h * k2)
+    k4 = rhs(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def _decay_rates(t: np.ndarray, d: np.ndarray, floor: float) -> tuple[float | None, float | None]:
+    """Tail fit and endpoint rate of log d over the window where d is above round-off."""
+    above = np.isfinite(d) & (d > floor)
+    if not above[0]:
+        return None, None
+    stop = int(np.argmin(above)) if not above.all() else len(d)
+    tw, dw = t[:stop], d[:stop]
+    if len(tw) < 4 or tw[-1] <= 0:
+        return None, None
+    mean = float((math.log(dw[0]) - math.log(dw[-1])) / tw[-1])
+    half = tw >= 0.5 * tw[-1]
+    if half.sum() < 3:
+        return mean, mean
+    slope = np.polyfit(tw[half], np.log(dw[half]), 1)[0]
+    return float(-slope), mean
+
+
+# ---------------------------------------------------------------- simulate
+
+
+def parse_point(text: str, n: int) -> list:
+    """'a,b,...' -> n floats (the --x0 option)."""
+    try:
+        v = [float(s) for s in text.replace(" ", "").split(",") if s != ""]
+    except ValueError:
+        raise ConfigError(f"--x0 {text!r}: expected {n} comma-separated numbers") from None
+    if len(v) != n or not all(math.isfinite(a) for a in v):
+        raise ConfigError(f"--x0 {text!r}: expected {n} finite comma-separated numbers (one per state), got {len(v)}")
+    return v
+
+
+def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "roa",
+             t_final: float | None = None, compare: str = "none", seed: int = 0, dt: float | None = None,
+             progress=None) -> SimulationResult:
+    """Roll out the certificate's closed loop (and a baseline) from given and/or sampled
+    initial states; check the certified bound along each (module docstring)."""
+    progress = progress or NullProgress()
+    t_start = time.time()
+    if source not in SOURCES:
+        raise ConfigError(f"--from {source!r}: allowed: {', '.join(SOURCES)}")
+    if compare not in COMPARE:
+        raise ConfigError(f"--compare {compare!r}: allowed: {', '.join(COMPARE)}")
+    spec, dyn = cert.system, cert.system.dynamics
+    nx = spec.n
+    given = [torch.tensor(p, dtype=DTYPE) for p in (x0 or [])]
+    if any(p.shape != (nx,) for p in given):
+        raise ConfigError(f"every initial state needs {nx} entries (one per state: {', '.join(spec.states)})")
+    n_sample = (0 if given else 20) if n is None else n
+    if n_sample < 0 or (n_sample == 0 and not given):
+        raise ConfigError(f"--n {n}: need at least one initial state (give --n >= 1 or --x0)")
+    warnings: list[str] = []
+    starts = [torch.stack(given)] if given else []
+    sampled_from = "given (--x0)" if given else ""
+    if n_sample:
+        xs_s, desc, w = sample_starts(cert, n_sample, source, seed)
+        starts.append(xs_s)
+        warnings += w
+        sampled_from = f"{sampled_from} + {n_sample} {desc}" if given else f"{n_sample} {desc}"
+    X0 = torch.cat(starts)
+    N = X0.shape[0]
+
+    roa = cert.record.get("roa")
+    rate = float(roa["rate"]) if roa else None
+    kappa = float(roa["overshoot"]) if roa else None
+    if t_final is None:
+        t_final = min(200.0, max(1.0, math.log(100.0 * kappa) / rate)) if roa else min(200.0, max(1.0, 10.0 / cert.rho))
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ConfigError(f"--t-final {t_final!r}: must be a positive number")
+    ctrls, gain = _controllers(cert, compare, torch.cat([X0, dyn.x_star[None]]))
+    h = default_step(cert, ctrls) if dt is None else dt
+    if not (math.isfinite(h) and h > 0):
+        raise ConfigError(f"--dt {dt!r}: must be a positive number")
+    steps = 2 * max(1, math.ceil(t_final / (2.0 * h) - 1e-9))
+    if steps > MAX_STEPS:
+        raise ConfigError(f"--t-final {t_final:g} with dt = {h:g} needs {steps} steps (limit {MAX_STEPS}); "
+                          "give a larger --dt or a smaller --t-final")
+    h = t_final / steps
+
+    names = list(ctrls)
+    C = len(names)
+    x_star = dyn.x_star
+    dom = cert.domain
+    inside0 = ((X0 >= dom[:, 0]) & (X0 <= dom[:, 1])).all(1)
+    in_reg0 = in_region(roa, X0) if roa else torch.zeros(N, dtype=torch.bool)
+    Xc = X0.repeat(C, 1)  # rows: controller-major, then start
+    groups = [torch.arange(k * N, (k + 1) * N) for k in range(C)]
+    B = C * N
+
+    def rhs_for(idx_groups):
+        def rhs(x):
+            u = torch.empty(x.shape[0], spec.m, dtype=DTYPE)
+            for k, idx in idx_groups:
+                u[idx] = ctrls[names[k]](x[idx])
+            return dyn.f(x) + u @ dyn.g.T
+        return rhs
+
+    rhs_main = rhs_for([(k, groups[k]) for k in range(C)])
+    rhs_both = rhs_for([(k, torch.cat([groups[k], groups[k] + B])) for k in range(C)])
+    hh = torch.cat([torch.full((B, 1), h, dtype=DTYPE), torch.full((B, 1), 2 * h, dtype=DTYPE)])
+
+    metric_M = None
+    if roa and cert.metric.constant:
+        metric_M = cert.metric(x_star[None])[0].detach()
+
+    def mnorm(d):
+        return torch.einsum("bi,ij,bj->b", d, metric_M, d).clamp(min=0).sqrt()
+
+    d0 = (Xc - x_star).norm(dim=1)
+    dm0 = mnorm(Xc - x_star) if metric_M is not None else None
+    scale_tol = ABS_TOL * (1.0 + float(x_star.norm()))
+    alive = torch.ones(B, dtype=torch.bool)
+    diverged_at = torch.full((B,), math.nan, dtype=DTYPE)
+    left_at = torch.full((B,), math.nan, dtype=DTYPE)
+    left_at[~((Xc >= dom[:, 0]) & (Xc <= dom[:, 1])).all(1)] = 0.0
+    viol_at = torch.full((B,), math.nan, dtype=DTYPE)
+    mviol = torch.zeros(B, dtype=torch.bool)
+    ratio = torch.zeros(B, dtype=DTYPE)
+    err_max = torch.zeros(B, dtype=DTYPE)
+    err_nan = torch.zeros(B, dtype=torch.bool)
+    stride = max(1, math.ceil(steps / MAX_SAMPLES))
+    t_store = [0.0]
+    x_store = [Xc.clone()]
+
+    def check(x, t, e):
+        """Bound, domain and divergence checks of the main states x at time t, error e."""
+        nonlocal alive
+        bad = alive & (~torch.isfinite(x).all(1) | (x.norm(dim=1) > DIVERGED_NORM))
+        diverged_at[bad] = t
+        alive = alive & ~bad
+        out = alive & ~((x >= dom[:, 0]) & (x <= dom[:, 1])).all(1) & torch.isnan(left_at)
+        left_at[out] = t
+        if roa:
+            d = (x - x_star).norm(dim=1)
+            env = kappa * math.exp(-rate * t) * d0
+            e0 = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
+            over = alive & (d > env * (1 + REL_TOL) + e0 + scale_tol) & torch.isnan(viol_at)
+            viol_at[over] = t
+            r = torch.where(env > 0, d / env.clamp(min=1e-300), torch.zeros_like(d))
+            ratio.copy_(torch.where(alive, torch.maximum(ratio, r), ratio))
+            if metric_M is not None:
+                envm = math.exp(-rate * t) * dm0
+                slack = envm * REL_TOL + e0 * math.sqrt(float(roa["m_upper"])) + scale_tol
+                mviol.copy_(mviol | (alive & (mnorm(x - x_star) > envm + slack)))
+
+    progress.start(float(steps), "simulating")
+    x = Xc.clone()
+    xc = Xc.clone()  # the companion (step 2h)
+    e_prev = torch.zeros(B, dtype=DTYPE)
+    with torch.no_grad():
+        for j in range(steps // 2):
+            both = _rk4(rhs_both, torch.cat([x, xc]), hh)
+            x_mid, xc = both[:B], both[B:]
+            x_new = _rk4(rhs_main, x_mid, torch.tensor(h, dtype=DTYPE))
+            e = (x_new - xc).norm(dim=1)
+            err_nan |= alive & ~torch.isfinite(e) & torch.isfinite(x_new).all(1)
+            err_max.copy_(torch.where(alive & torch.isfinite(e), torch.maximum(err_max, e), err_max))
+            t1, t2 = (2 * j + 1) * h, (2 * j + 2) * h
+            check(x_mid, t1, torch.maximum(e_prev, e))
+            check(x_new, t2, e)
+            # freeze stopped rows at x* so they stay finite; their samples are NaN
+            dead = ~alive
+            x = torch.where(dead[:, None], x_star, x_new)
+            xc = torch.where(dead[:, None] | ~torch.isfinite(xc).all(1, keepdim=True), x, xc)
+            e_prev = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
+            for k, xk, tk in ((2 * j + 1, x_mid, t1), (2 * j + 2, x_new, t2)):
+                if k % stride == 0 or k == steps:
+                    xk = xk.clone()
+                    xk[torch.isfinite(diverged_at) & (diverged_at <= tk)] = math.nan
+                    t_store.append(tk)
+                    x_store.append(xk)
+            if j % 50 == 0:
+                progress.update(float(2 * j + 2))
+    progress.stop()
+
+    T = np.array(t_store)
+    XS = torch.stack(x_store)  # (S, B, n)
+    with torch.no_grad():
+        U = torch.full((XS.shape[0], B, spec.m), math.nan, dtype=DTYPE)
+        for k in range(C):
+            xk = XS[:, groups[k]].reshape(-1, nx)
+            ok = torch.isfinite(xk).all(1)
+            uk = torch.full((xk.shape[0], spec.m), math.nan, dtype=DTYPE)
+            if bool(ok.any()):
+                uk[ok] = ctrls[names[k]](xk[ok])
+            U[:, groups[k]] = uk.reshape(XS.shape[0], N, spec.m)
+    XS_np, U_np = XS.numpy(), U.numpy()
+    floor = 1e-9 * (1.0 + float(x_star.norm()))
+    trajs: dict[str, list] = {name: [] for name in names}
+    for k, name in enumerate(names):
+        for i in range(N):
+            b = k * N + i
+            xb = XS_np[:, b]
+            dist = np.linalg.norm(xb - x_star.numpy(), axis=1)
+            div = bool(torch.isfinite(diverged_at[b]))
+            dfin = math.inf if div else float(dist[-1])
+            rate_tail, rate_mean = _decay_rates(T, dist, floor)
+            certified = roa is not None
+            trajs[name].append(Trajectory(
+                index=i, controller=name, x0=X0[i].tolist(), t=T, x=xb, u=U_np[:, b],
+                started_in_domain=bool(inside0[i]), started_in_region=bool(in_reg0[i]),
+                initial_distance=float(d0[b]), final_distance=dfin, diverged=div,
+                diverged_at=float(diverged_at[b]) if div else None,
+                stayed_in_domain=not bool(torch.isfinite(left_at[b])),
+                left_domain_at=float(left_at[b]) if bool(torch.isfinite(left_at[b])) else None,
+                converged=(not div) and dfin <= CONVERGED_FRACTION * float(d0[b]) + floor,
+                decay_rate=rate_tail, mean_rate=rate_mean,
+                bound_held=(not div and not bool(torch.isfinite(viol_at[b]))) if certified else None,
+                bound_ratio=float(ratio[b]) if certified and float(d0[b]) > 0 else None,
+                bound_violated_at=float(viol_at[b]) if bool(torch.isfinite(viol_at[b])) else None,
+                metric_bound_held=(not bool(mviol[b]) and not div) if metric_M is not None else None,
+                error_estimate=float(err_max[b])))
+    if bool(err_nan.any()):
+        warnings.append("the step-2dt companion run diverged where the dt run did not: no error estimate there; "
+                        "try a smaller --dt")
+    worst_err = float(err_max.max())
+    if worst_err > 1e-4 * (1.0 + float(d0.max())):
+        warnings.append(f"the integration error estimate reaches {worst_err:.3g}: use a smaller --dt")
+    outside = [i for i in range(N) if not bool(inside0[i])]
+    if outside:
+        warnings.append(f"{len(outside)} initial state(s) lie outside the domain X: {outside}")
+    integrator = (f"fixed-step RK4, dt = {h:.4g} s, {steps} steps to T = {t_final:g} s; error estimate "
+                  f"|x_dt - x_2dt| by step doubling (max {worst_err:.2g})")
+    return SimulationResult(
+        system=spec.name, states=spec.states, inputs=spec.inputs, x_star=x_star.tolist(),
+        u_star=dyn.u_star.tolist(), domain=dom.tolist(), verdict=cert.verdict, rate=rate, overshoot=kappa,
+        region=roa, sampled_from=sampled_from, t_final=float(t_final), dt=h, steps=steps, integrator=integrator,
+        compare=compare, trajectories=trajs["nn"], baseline=trajs[names[1]] if C > 1 else [],
+        baseline_gain=gain, warnings=warnings, seconds=time.time() - t_start)
+
+
+# ---------------------------------------------------------------------- CSV
+
+
+def write_csv(result: SimulationResult, path: str | Path) -> int:
+    """Columns traj, controller, t, x_1..x_n, u_1..u_m; rows after a divergence are left
+    out. Returns the number of data rows."""
+    n, m = len(result.states), len(result.inputs)
+    rows = 0
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["traj", "controller", "t"] + [f"x_{i + 1}" for i in range(n)] + [f"u_{j + 1}" for j in range(m)])
+        for tr in result.trajectories + result.baseline:
+            ok = np.isfinite(tr.x).all(1)
+            for s in np.nonzero(ok)[0]:
+                w.writerow([tr.index, tr.controller, repr(float(tr.t[s]))] + [repr(float(v)) for v in tr.x[s]]
+                           + [repr(float(v)) for v in tr.u[s]])
+                rows += 1
+    return rows
+
+
+# ------------------------------------------------------------------- figure
+
+
+def _region_outline(region: dict, x_star: np.ndarray, k: int = 200) -> list:
+    th = np.linspace(0, 2 * np.pi, k)
+    circle = np.stack([np.cos(th), np.sin(th)], 1)
+    out = []
+    ell = region.get("ellipsoid")
+    if ell is not None and math.isfinite(ell["level"]):
+        L = np.linalg.cholesky(np.asarray(ell["M"]))
+        out.append(("certified M-ellipsoid", x_star + math.sqrt(ell["level"]) * circle @ np.linalg.inv(L)))
+    if math.isfinite(region["ball_radius"]):
+        out.append(("certified ball", x_star + region["ball_radius"] * circle))
+    return out
+
+
+def plot(cert, result: SimulationResult, path: str | Path) -> None:
+    """States against time (one row per state, x* dashed), the normalised distance against
+    the certified envelope, the baseline in a second column, and for n = 2 a phase portrait
+    with the closed-loop vector field, the domain, the certified region and the trajectories."""
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    path = Path(path)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ConfigError(f"-o {path}: the figure format comes from the suffix; allowed: {', '.join(FIGURE_SUFFIXES)}")
+    n = len(result.states)
+    xs = np.asarray(result.x_star)
+    cols = [("neural controller (certified)", result.trajectories)]
+    if result.baseline:
+        cols.append((f"baseline: {result.compare}" + (" (unshifted LQR, same starts)" if result.compare == "lqr"
+                                                      else " u = u* (same starts)"), result.baseline))
+    phase = n == 2
+    ncol = len(cols) + (1 if phase else 0)
+    fig = Figure(figsize=(5.2 * ncol, 2.0 * (n + 1) + 0.9), layout="constrained")
+    gs = fig.add_gridspec(n + 1, ncol)
+    N = len(result.trajectories)
+    cmap = __import__("matplotlib").colormaps["viridis"]
+    colour = [cmap(0.9 * i / max(1, N - 1)) for i in range(N)]
+    verdict = result.verdict if result.rate is not None else f"{result.verdict}: no certified region"
+    fig.suptitle(f"{result.system}: closed-loop simulation ({verdict}; rho = {cert.rho:g})\n{result.integrator}",
+                 fontsize=9)
+    dom = np.asarray(result.domain)
+    axes0 = []
+    for c, (title, trajs) in enumerate(cols):
+        for i in range(n):
+            ax = fig.add_subplot(gs[i, c], sharex=axes0[0] if axes0 else None,
+                                 sharey=axes0[i] if c and len(axes0) > i else None)
+            if c == 0:
+                axes0.append(ax)
+            for tr in trajs:
+                ax.plot(tr.t, tr.x[:, i], color=colour[tr.index], lw=1.1,
+                        ls="-" if tr.started_in_region or result.rate is None else (0, (4, 1.5)))
+                if tr.diverged:
+                    last = np.nonzero(np.isfinite(tr.x[:, i]))[0]
+                    if last.size:
+                        ax.plot(tr.t[last[-1]], tr.x[last[-1], i], "rx", ms=8, mew=2)
+            ax.axhline(xs[i], color="k", ls="--", lw=1)
+            for v in dom[i]:
+                if math.isfinite(v):
+                    ax.axhline(v, color="0.6", ls=":", lw=0.8)
+            ax.set_ylabel(result.states[i])
+            if i == 0:
+                n_div = sum(tr.diverged for tr in trajs)
+                n_conv = sum(tr.converged for tr in trajs)
+                ax.set_title(f"{title}\n{n_conv}/{len(trajs)} converged"
+                             + (f", {n_div} DIVERGED (red x)" if n_div else ""), fontsize=9,
+                             color="red" if n_div else "black")
+        ax = fig.add_subplot(gs[n, c], sharex=axes0[0], sharey=None)
+        lowest = 1.0
+        for tr in trajs:
+            if tr.initial_distance <= 0:
+                continue
+            r = np.linalg.norm(tr.x - xs, axis=1) / tr.initial_distance
+            ok = np.isfinite(r) & (r > 0)
+            if ok.any():
+                lowest = min(lowest, float(r[ok].min()))
+            style = "-" if tr.started_in_region else (0, (4, 1.5))
+            ax.semilogy(tr.t[ok], r[ok], color=colour[tr.index], lw=1.1, ls=style)
+            if tr.diverged and ok.any():
+                ax.semilogy(tr.t[ok][-1], r[ok][-1], "rx", ms=8, mew=2)
+            if tr.controller == "nn" and tr.bound_violated_at is not None and tr.started_in_region:
+                ax.axvline(tr.bound_violated_at, color="red", lw=1.5)
+        if result.rate is not None:
+            t = trajs[0].t
+            ax.semilogy(t, result.overshoot * np.exp(-result.rate * t), "k--", lw=1.2,
+                        label=r"certified bound $\sqrt{m^+/m^-}\,e^{-\rho t}$")
+            ax.legend(fontsize=7, loc="lower left")
+        ax.set_ylim(bottom=max(lowest * 0.5, 1e-12))
+        ax.set_ylabel(r"$|x - x^*| \,/\, |x_0 - x^*|$")
+        ax.set_xlabel("t [s]")
+    if phase:
+        _phase_portrait(fig.add_subplot(gs[:, len(cols)]), cert, result, colour)
+    handles = [Line2D([], [], color="k", ls="--", label="x*"),
+               Line2D([], [], color="0.3", ls="-", label="start in certified region"),
+               Line2D([], [], color="0.3", ls=(0, (4, 1.5)), label="start outside it"),
+               Line2D([], [], color="r", ls="", marker="x", label="diverged (stopped)")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    fig.savefig(path, dpi=130)
+
+
+def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
+    xs = np.asarray(result.x_star)
+    dom = np.asarray(result.domain)
+    pts = [tr.x[np.isfinite(tr.x).all(1)] for tr in result.trajectories + result.baseline]
+    pts = np.concatenate([p for p in pts if p.size] + [xs[None]])
+    lo, hi = pts.min(0), pts.max(0)
+    if np.isfinite(dom).all():
+        span = dom[:, 1] - dom[:, 0]
+        lo = np.maximum(np.minimum(lo, dom[:, 0]), dom[:, 0] - 1.0 * span)
+        hi = np.minimum(np.maximum(hi, dom[:, 1]), dom[:, 1] + 1.0 * span)
+    pad = 0.06 * np.maximum(hi - lo, 1e-6)
+    lo, hi = lo - pad, hi + pad
+    g0, g1 = np.meshgrid(np.linspace(lo[0], hi[0], 31), np.linspace(lo[1], hi[1], 31))
+    grid = torch.tensor(np.stack([g0.ravel(), g1.ravel()], 1), dtype=DTYPE)
+    dyn = cert.system.dynamics
+    with torch.no_grad():
+        v = (dyn.f(grid) + cert.controller(grid) @ dyn.g.T).numpy()
+    speed = np.linalg.norm(v, axis=1).reshape(g0.shape)
+    ax.streamplot(g0, g1, v[:, 0].reshape(g0.shape), v[:, 1].reshape(g0.shape), color="0.75", density=1.1,
+                  linewidth=0.6, arrowsize=0.7)
+    del speed
+    if np.isfinite(dom).all():
+        ax.add_patch(__import__("matplotlib").patches.Rectangle(dom[:, 0], *(dom[:, 1] - dom[:, 0]), fill=False,
+                                                              ec="0.3", lw=1.2, ls="-", label="domain X"))
+    if result.region is not None:
+        for (name, curve), style in zip(_region_outline(result.region, xs), ("-", ":")):
+            ax.plot(curve[:, 0], curve[:, 1], color="tab:green", lw=1.6, ls=style, label=name)
+    for tr in result.trajectories:
+        ax.plot(tr.x[:, 0], tr.x[:, 1], color=colour[tr.index], lw=1.2,
+                ls="-" if tr.started_in_region or result.rate is None else (0, (4, 1.5)))
+        ax.plot(*tr.x0, "o", color=colour[tr.index], ms=4, mfc=colour[tr.index] if tr.started_in_region else "white")
+    for tr in result.baseline:
+        ax.plot(tr.x[:, 0], tr.x[:, 1], color="tab:orange", lw=0.9, ls="--", alpha=0.8)
+    for tr in result.trajectories + result.baseline:
+        if tr.diverged:
+            ok = np.nonzero(np.isfinite(tr.x).all(1))[0]
+            if ok.size:
+                ax.plot(*tr.x[ok[-1]], "rx", ms=8, mew=2)
+    ax.plot(*xs, "k*", ms=12, label="x*")
+    if result.baseline:
+        ax.plot([], [], color="tab:orange", ls="--", label=f"baseline ({result.compare})")
+    ax.plot([], [], color="0.3", label="neural closed loop")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_xlabel(result.states[0])
+    ax.set_ylabel(result.states[1])
+    ax.set_title("phase portrait: neural closed-loop vector field (grey)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
