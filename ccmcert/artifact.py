@@ -12,15 +12,16 @@ import math
 import os
 import platform
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .errors import ArtifactError, CcmcertError
+from .errors import ArtifactError, CcmcertError, shown
 from .nets import Controller, make_metric
-from .spec import SystemSpec, loads_system
+from .spec import MAX_LAYERS, MAX_WIDTH, SystemSpec, loads_system
 
 FORMAT = "ccmcert-certificate"
 SCHEMA_VERSION = 1
@@ -87,8 +88,9 @@ def save(record: dict, path: str | Path) -> None:
         raise
 
 
-def read_record(path: str | Path, max_bytes: int = MAX_BYTES) -> dict:
+def read_record(path: str | Path, max_bytes: int | None = None) -> dict:
     """Read a file safely (weights_only) and check its format and schema version."""
+    max_bytes = MAX_BYTES if max_bytes is None else max_bytes
     p = Path(path)
     try:
         size = p.stat().st_size
@@ -98,14 +100,18 @@ def read_record(path: str | Path, max_bytes: int = MAX_BYTES) -> dict:
         raise ArtifactError(str(p), f"cannot read: {exc}") from None
     if size > max_bytes:
         raise ArtifactError(str(p), f"file is {size} bytes, over the limit of {max_bytes}; refusing to read it")
+    if p.is_dir():
+        raise ArtifactError(str(p), "is a directory, not a certificate file")
     try:
-        rec = torch.load(p, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rec = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure to unpickle safely is the same error to the user
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        pick = [ln for ln in lines if "Unsupported" in ln or "error" in ln.lower()]
-        first = (pick or lines or [type(exc).__name__])[0]
-        raise ArtifactError(str(p), f"not a readable certificate file (truncated, corrupt, or holding "
-                            f"objects other than tensors and plain data; nothing in it was run): {first[:300]}") from None
+        detail = next((ln for ln in lines if ln.startswith("WeightsUnpickler error")), None)
+        detail = detail or (f"{type(exc).__name__}" if len(lines) != 1 else lines[0][:200])
+        raise ArtifactError(str(p), "not a readable certificate file: truncated, corrupt, or holding objects other "
+                            f"than tensors and plain data, which are refused unopened and never run ({detail})") from None
     if not isinstance(rec, dict) or rec.get("format") != FORMAT:
         raise ArtifactError(str(p), f"not a ccmcert certificate (format field is {rec.get('format') if isinstance(rec, dict) else type(rec).__name__!r})")
     if rec.get("schema_version") != SCHEMA_VERSION:
@@ -122,11 +128,32 @@ def read_record(path: str | Path, max_bytes: int = MAX_BYTES) -> dict:
                                 f"{getattr(typ, '__name__', typ)}")
     for key in rec:
         if key not in REQUIRED and key not in OPTIONAL:
-            raise ArtifactError(str(p), f"unknown field {key!r}")
+            raise ArtifactError(str(p), f"unknown field {shown(key)}")
+        if key in OPTIONAL and not isinstance(rec[key], OPTIONAL[key]):
+            raise ArtifactError(str(p), f"field {key!r} has type {type(rec[key]).__name__}")
+    _check_tensors(rec, str(p), "")
+    if rec["roa"] is not None:
+        for k in ("ball_radius", "overshoot", "m_lower", "m_upper", "rate"):
+            v = rec["roa"].get(k)
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise ArtifactError(str(p), f"field roa.{k} = {shown(v)} is not a number")
     for key in ("rho", "delta"):
         if not (math.isfinite(rec[key]) and rec[key] > 0):
             raise ArtifactError(str(p), f"field {key!r} = {rec[key]!r} must be a positive finite number")
     return rec
+
+
+def _check_tensors(obj, path: str, where: str) -> None:
+    """Every tensor in the record is dense (sparse or other layouts are refused)."""
+    if isinstance(obj, torch.Tensor):
+        if obj.layout != torch.strided:
+            raise ArtifactError(path, f"tensor {where or '(top)'} has layout {obj.layout}; only dense tensors are allowed")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_tensors(v, path, f"{where}.{k}" if where else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_tensors(v, path, f"{where}[{i}]")
 
 
 @dataclass
@@ -228,8 +255,12 @@ def load_certificate(path: str | Path) -> Certificate:
     if not isinstance(cc, dict):
         raise ArtifactError(path, "field controller.config is missing")
     hidden = cc.get("hidden")
-    if not isinstance(hidden, list) or not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= 65536 for h in hidden):
-        raise ArtifactError(path, f"field controller.config.hidden = {hidden!r} must be a list of layer widths")
+    if (not isinstance(hidden, list) or not hidden or len(hidden) > MAX_LAYERS
+            or not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= MAX_WIDTH for h in hidden)):
+        raise ArtifactError(path, f"field controller.config.hidden = {shown(hidden)} must be a list of at most "
+                            f"{MAX_LAYERS} layer widths, each at most {MAX_WIDTH}")
+    if not isinstance(cc.get("anchor", True), bool):
+        raise ArtifactError(path, f"field controller.config.anchor = {shown(cc.get('anchor'))} must be true or false")
     if _int(cc, "n", "controller", path) != n or _int(cc, "m", "controller", path) != m:
         raise ArtifactError(path, f"controller dimensions ({cc.get('n')}, {cc.get('m')}) do not match the system ({n}, {m})")
     alpha, scale = cc.get("alpha"), cc.get("scale")
@@ -255,6 +286,8 @@ def load_certificate(path: str | Path) -> Certificate:
     hid = mc.get("hidden", 16) if mc["kind"] == "neural" else 16
     if mc["kind"] == "neural":
         hid = _int(mc, "hidden", "metric", path)
+        if hid > MAX_WIDTH:
+            raise ArtifactError(path, f"field metric.config.hidden = {hid} is over the limit {MAX_WIDTH}")
     metric = make_metric(mc["kind"], n, eps, torch.tensor(spec.kernel, dtype=DTYPE), x_star, None, hidden=hid)
     _load_state(metric, rec["metric"].get("state", {}), "metric", path)
     if mc["kind"] == "neural" and not torch.allclose(metric.kernel, torch.tensor(spec.kernel, dtype=DTYPE), atol=1e-12):

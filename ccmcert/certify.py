@@ -248,7 +248,7 @@ def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: 
                       f"(worst {worst:.4g} on box {worst_box}); `verify --search` looks again",
                       evidence=ev, seconds=time.time() - t0)
     diff = np.abs(new - proof.margins)
-    mismatch = diff > tolerance * (1.0 + np.abs(new))
+    mismatch = ~(diff <= tolerance * (1.0 + np.abs(new)))  # NaN in the file counts as a mismatch
     ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
     if mismatch.any():
         return Report(UNKNOWN, "box", loop.rho,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import signal
 import sys
 import time
@@ -15,6 +16,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.panel import Panel
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -100,10 +102,10 @@ def _print_json(data) -> None:
 
 def _verdict_panel(report, title: str) -> Panel:
     style = VERDICT_STYLE.get(report.verdict, "bold")
-    body = f"[{style}]{report.verdict}[/]  ({report.method}, rho = {report.rho:g})\n{report.reason}"
+    body = f"[{style}]{report.verdict}[/]  ({report.method}, rho = {report.rho:g})\n{escape(report.reason)}"
     if report.counterexample is not None:
         body += f"\ncounterexample x = {report.counterexample}, lambda_max(Q(x)) = {report.counterexample_lambda:.6g}"
-    return Panel(body, title=title, expand=False)
+    return Panel(body, title=escape(title), expand=False)
 
 
 def _roa_table(roa: dict | None) -> Table | None:
@@ -165,8 +167,10 @@ def train(
     from .train import record_from_training, train as run_train
 
     try:
+        if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
+            raise CcmcertError(f"--time-limit {time_limit}: must be a positive number of seconds")
         spec = _load_spec(system, method, rho)
-        output = output or Path(f"{spec.name}.pt")
+        output = output or Path(re.sub(r"[^A-Za-z0-9_.-]", "_", spec.name).lstrip(".") + ".pt")
         ckpt = _checkpoint_path(output)
         state = None
         if resume:
@@ -282,6 +286,8 @@ def grid_bound_cmd(
     try:
         if resolution < 2:
             raise CcmcertError(f"--resolution {resolution}: must be at least 2")
+        if rho is not None and not (math.isfinite(rho) and rho > 0):
+            raise CcmcertError(f"--rho {rho}: must be a positive number")
         if source.suffix == ".pt":
             cert = artifact.load_certificate(source)
             spec, metric, domain, r = cert.system, cert.metric, cert.domain, cert.rho
@@ -295,7 +301,7 @@ def grid_bound_cmd(
     if as_json:
         _print_json({"source": str(source), "metric": getattr(metric, "kind", "identity"), **rep.to_dict()})
         raise typer.Exit(EXIT_OK)
-    t = Table(title=f"{spec.name}: c1 and c2 over the domain (metric: {getattr(metric, 'kind', 'identity')})")
+    t = Table(title=escape(f"{spec.name}: c1 and c2 over the domain (metric: {getattr(metric, 'kind', 'identity')})"))
     t.add_column("quantity")
     t.add_column("value", justify="right")
     t.add_row("c2 (used: the smaller sound bound)", f"{rep.c2:.6g}")
@@ -317,14 +323,15 @@ def grid_bound_cmd(
 @app.command()
 def simulate(
     certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
-    x0: Optional[list[str]] = typer.Option(None, "--x0", help="An initial state 'a,b,...' (one number per state); "
-                                           "repeatable. Use --x0=-1,2 for a leading minus sign."),
+    x0: Optional[list[str]] = typer.Option(None, "--x0", metavar="A,B,...", help="An initial state, one number per "
+                                           "state, comma-separated; repeatable."),
     n: Optional[int] = typer.Option(None, "--n", help="Initial states to sample [default: 20, or 0 when --x0 is given]."),
     source: str = typer.Option("roa", "--from", help="Sample from roa (the certified region: ellipsoid if any, else "
                                "ball; the domain if the file is not certified) or domain (the box X)."),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="Simulated seconds [default: ln(100 "
-                                            "sqrt(m+/m-)) / rho, the time the certified bound guarantees a 100-fold "
-                                            "decrease, within 1..200]."),
+                                            "sqrt(m+/m-)) / rho, the time by which the certified bound guarantees a "
+                                            "100-fold decrease (10 / rho without a region), rounded up to two "
+                                            "digits, within 1..200]."),
     dt: Optional[float] = typer.Option(None, "--dt", help="RK4 step [default: 0.1 / the largest |eigenvalue| of "
                                        "the closed loops linearized at x*, as 1, 2 or 5 x 10^k, at most 0.01]."),
     compare: str = typer.Option("none", "--compare", help="Baseline from the same starts: lqr (plain LQR at x*, "
@@ -372,16 +379,17 @@ def simulate(
     from rich import box
 
     t = Table(title=f"{res.system}: {len(res.trajectories)} trajectories over T = {res.t_final:.4g} s; "
-                    f"starts: {res.sampled_from}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for col in ("#", "x0", "in X", "in R", "|x(T)-x*|", "rate", "stays", "bound (ratio)"):
-        t.add_column(col, justify="left" if col == "x0" else "right", no_wrap=True)
+                    f"starts: {res.sampled_from}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False,
+              show_edge=False)
+    for col in ("#", "x0", "in X", "in R", "|x(T)-x*|", "rate", "stays", "bound"):
+        t.add_column(col, justify="left" if col == "x0" else "right", no_wrap=col != "x0")
     if res.baseline:
         t.add_column(f"{res.compare}", justify="right", no_wrap=True)
     for i, tr in enumerate(res.trajectories):
         final = "[red]diverged[/]" if tr.diverged else fmt(tr.final_distance, ".2e")
         bound = yes(tr.bound_held, "bold red" if tr.started_in_region else "yellow")
         if tr.bound_ratio is not None:
-            bound += f" ({tr.bound_ratio:.2g})"
+            bound += f" {tr.bound_ratio:.2f}"
         if tr.metric_bound_held is False and tr.started_in_region:
             bound += " [bold red]M-norm broken[/]"
         row = [str(tr.index), ", ".join(f"{v:.3g}" for v in tr.x0), yes(tr.started_in_domain, "yellow"),
@@ -389,13 +397,13 @@ def simulate(
                yes(tr.stayed_in_domain, "bold red" if tr.started_in_region else "yellow"), bound]
         if res.baseline:
             b = res.baseline[i]
-            row.append("converged" if b.converged else "[yellow]diverged[/]" if b.diverged
+            row.append("yes" if b.converged else "[yellow]diverged[/]" if b.diverged
                        else "[yellow]no[/]")
         t.add_row(*row, style="bold red" if tr.violates_certificate else None)
     t.caption = ("in X / in R: the start lies in the domain / in the certified region; stays: the trajectory "
                  "never leaves X; rate: -slope of log|x-x*| over the tail; bound: the certified bound held at "
-                 "every step, (ratio) = max_t |x(t)-x*| / (sqrt(m+/m-) e^(-rho t) |x0-x*|)"
-                 + (f"; {res.compare}: the baseline from the same start" if res.baseline else ""))
+                 "every step, followed by max_t |x(t)-x*| / (sqrt(m+/m-) e^(-rho t) |x0-x*|)"
+                 + (f"; {res.compare}: the baseline from the same start converged" if res.baseline else ""))
     t.caption_justify = "left"
     out.print(t)
     info = Table(show_header=False, box=None)
@@ -409,8 +417,9 @@ def simulate(
     info.add_row("neural closed loop", f"{nn_conv}/{len(res.trajectories)} converged (|x(T)-x*| <= 1% of |x0-x*|), "
                  f"max final |x-x*| = {max(tr.final_distance for tr in res.trajectories):.3g}")
     if res.baseline:
+        div = [b.diverged_at for b in res.baseline if b.diverged]
         info.add_row(f"baseline {res.compare}", f"{sum(b.converged for b in res.baseline)}/{len(res.baseline)} "
-                     f"converged, {sum(b.diverged for b in res.baseline)} diverged")
+                     f"converged, {len(div)} diverged" + (f" (the first at t = {min(div):.3g} s)" if div else ""))
     if output is not None:
         info.add_row("figure", str(output))
     if csv_path is not None:
@@ -425,8 +434,13 @@ def simulate(
                         expand=False))
     elif res.rate is not None:
         inside = sum(tr.started_in_region for tr in res.trajectories)
-        out.print(f"[green]the certified bound held on all {inside} trajectories that start in the certified "
-                  f"region[/]")
+        if inside:
+            out.print(f"[green]the certified bound held on all {inside} trajectories that start in the certified "
+                      f"region[/]")
+        else:
+            out.print("no trajectory starts in the certified region: nothing was checked against the certificate")
+    else:
+        out.print(f"[yellow]the certificate is {res.verdict}: it certifies no region, so no bound was checked[/]")
     raise typer.Exit(code)
 
 

@@ -3,6 +3,23 @@ the CLI turns it into a one-line message and exit code 2."""
 
 from __future__ import annotations
 
+import reprlib
+
+_repr = reprlib.Repr()
+_repr.maxstring, _repr.maxother, _repr.maxlist, _repr.maxdict, _repr.maxlevel = 80, 80, 8, 8, 3
+MAX_MESSAGE = 600
+
+
+def shown(value) -> str:
+    """A bounded repr of a user's value for messages (a hostile value cannot flood the output)."""
+    return _repr.repr(value)
+
+
+def one_line(text: str) -> str:
+    """Messages are one line and bounded in length."""
+    text = str(text).replace("\r", "\\r").replace("\n", "\\n")
+    return text if len(text) <= MAX_MESSAGE else text[: MAX_MESSAGE - 3] + "..."
+
 
 class CcmcertError(Exception):
     """Base class: a problem with the user's input, never a bug."""
@@ -12,8 +29,8 @@ class SpecError(CcmcertError):
     """A system file is malformed. The message names the file, the key and the bad value."""
 
     def __init__(self, path: str, key: str, message: str):
-        self.path, self.key = str(path), key
-        super().__init__(f"{path}: {key}: {message}")
+        self.path, self.key = str(path), one_line(key)
+        super().__init__(one_line(f"{path}: {self.key}: {message}"))
 
 
 class UnsupportedOpError(CcmcertError):
@@ -25,7 +42,7 @@ class ArtifactError(CcmcertError):
 
     def __init__(self, path: str, message: str):
         self.path = str(path)
-        super().__init__(f"{path}: {message}")
+        super().__init__(one_line(f"{path}: {message}"))
 
 
 class ConfigError(CcmcertError):

@@ -335,7 +335,9 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     rate = float(roa["rate"]) if roa else None
     kappa = float(roa["overshoot"]) if roa else None
     if t_final is None:
-        t_final = min(200.0, max(1.0, math.log(100.0 * kappa) / rate)) if roa else min(200.0, max(1.0, 10.0 / cert.rho))
+        t_final = math.log(100.0 * kappa) / rate if roa else 10.0 / cert.rho
+        unit = 10.0 ** (math.floor(math.log10(t_final)) - 1)  # round up to two significant digits
+        t_final = min(200.0, max(1.0, math.ceil(t_final / unit - 1e-9) * unit))
     if not (math.isfinite(t_final) and t_final > 0):
         raise ConfigError(f"--t-final {t_final!r}: must be a positive number")
     ctrls, gain = _controllers(cert, compare, torch.cat([X0, dyn.x_star[None]]))
@@ -346,7 +348,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     if steps > MAX_STEPS:
         raise ConfigError(f"--t-final {t_final:g} with dt = {h:g} needs {steps} steps (limit {MAX_STEPS}); "
                           "give a larger --dt or a smaller --t-final")
-    h = t_final / steps
+    t_final = steps * h  # an even number of whole steps (step doubling), at or just past the asked T
 
     names = list(ctrls)
     C = len(names)
@@ -399,6 +401,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         bad = alive & (~torch.isfinite(x).all(1) | (x.norm(dim=1) > DIVERGED_NORM))
         diverged_at[bad] = t
         alive = alive & ~bad
+        new_div.append(bool(bad.any()))
         out = alive & ~((x >= dom[:, 0]) & (x <= dom[:, 1])).all(1) & torch.isnan(left_at)
         left_at[out] = t
         if roa:
@@ -418,6 +421,18 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     x = Xc.clone()
     xc = Xc.clone()  # the companion (step 2h)
     e_prev = torch.zeros(B, dtype=DTYPE)
+    stored = {0}
+    new_div: list[bool] = []
+
+    def store(k: int, xk: torch.Tensor, tk: float) -> None:
+        if k in stored:
+            return
+        stored.add(k)
+        xk = xk.clone()
+        xk[torch.isfinite(diverged_at) & (diverged_at <= tk)] = math.nan
+        t_store.append(tk)
+        x_store.append(xk)
+
     with torch.no_grad():
         for j in range(steps // 2):
             both = _rk4(rhs_both, torch.cat([x, xc]), hh)
@@ -426,20 +441,21 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
             e = (x_new - xc).norm(dim=1)
             err_nan |= alive & ~torch.isfinite(e) & torch.isfinite(x_new).all(1)
             err_max.copy_(torch.where(alive & torch.isfinite(e), torch.maximum(err_max, e), err_max))
-            t1, t2 = (2 * j + 1) * h, (2 * j + 2) * h
+            t0, t1, t2 = 2 * j * h, (2 * j + 1) * h, (2 * j + 2) * h
+            new_div.clear()
             check(x_mid, t1, torch.maximum(e_prev, e))
             check(x_new, t2, e)
+            # a trajectory that diverges keeps its last finite state among the samples
+            if new_div[0]:
+                store(2 * j, x, t0)
+            for k, xk, tk, force in ((2 * j + 1, x_mid, t1, new_div[1]), (2 * j + 2, x_new, t2, False)):
+                if force or k % stride == 0 or k == steps:
+                    store(k, xk, tk)
             # freeze stopped rows at x* so they stay finite; their samples are NaN
             dead = ~alive
             x = torch.where(dead[:, None], x_star, x_new)
             xc = torch.where(dead[:, None] | ~torch.isfinite(xc).all(1, keepdim=True), x, xc)
             e_prev = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
-            for k, xk, tk in ((2 * j + 1, x_mid, t1), (2 * j + 2, x_new, t2)):
-                if k % stride == 0 or k == steps:
-                    xk = xk.clone()
-                    xk[torch.isfinite(diverged_at) & (diverged_at <= tk)] = math.nan
-                    t_store.append(tk)
-                    x_store.append(xk)
             if j % 50 == 0:
                 progress.update(float(2 * j + 2))
     progress.stop()
@@ -484,14 +500,15 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     if bool(err_nan.any()):
         warnings.append("the step-2dt companion run diverged where the dt run did not: no error estimate there; "
                         "try a smaller --dt")
-    worst_err = float(err_max.max())
+    finite_rows = ~torch.isfinite(diverged_at)  # a diverging run has no meaningful error estimate
+    worst_err = float(err_max[finite_rows].max()) if bool(finite_rows.any()) else 0.0
     if worst_err > 1e-4 * (1.0 + float(d0.max())):
         warnings.append(f"the integration error estimate reaches {worst_err:.3g}: use a smaller --dt")
     outside = [i for i in range(N) if not bool(inside0[i])]
     if outside:
         warnings.append(f"{len(outside)} initial state(s) lie outside the domain X: {outside}")
     integrator = (f"fixed-step RK4, dt = {h:.4g} s, {steps} steps to T = {t_final:g} s; error estimate "
-                  f"|x_dt - x_2dt| by step doubling (max {worst_err:.2g})")
+                  f"|x_dt - x_2dt| by step doubling (max {worst_err:.2g} over the runs that did not diverge)")
     return SimulationResult(
         system=spec.name, states=spec.states, inputs=spec.inputs, x_star=x_star.tolist(),
         u_star=dyn.u_star.tolist(), domain=dom.tolist(), verdict=cert.verdict, rate=rate, overshoot=kappa,
@@ -548,7 +565,7 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
         raise ConfigError(f"-o {path}: the figure format comes from the suffix; allowed: {', '.join(FIGURE_SUFFIXES)}")
     n = len(result.states)
     xs = np.asarray(result.x_star)
-    cols = [("neural controller (certified)", result.trajectories)]
+    cols = [("neural controller" + (" (certified)" if result.rate is not None else ""), result.trajectories)]
     if result.baseline:
         cols.append((f"baseline: {result.compare}" + (" (unshifted LQR, same starts)" if result.compare == "lqr"
                                                       else " u = u* (same starts)"), result.baseline))
@@ -566,8 +583,7 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     axes0 = []
     for c, (title, trajs) in enumerate(cols):
         for i in range(n):
-            ax = fig.add_subplot(gs[i, c], sharex=axes0[0] if axes0 else None,
-                                 sharey=axes0[i] if c and len(axes0) > i else None)
+            ax = fig.add_subplot(gs[i, c], sharex=axes0[0] if axes0 else None)
             if c == 0:
                 axes0.append(ax)
             for tr in trajs:
@@ -603,7 +619,7 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
                 ax.semilogy(tr.t[ok][-1], r[ok][-1], "rx", ms=8, mew=2)
             if tr.controller == "nn" and tr.bound_violated_at is not None and tr.started_in_region:
                 ax.axvline(tr.bound_violated_at, color="red", lw=1.5)
-        if result.rate is not None:
+        if result.rate is not None and c == 0:
             t = trajs[0].t
             ax.semilogy(t, result.overshoot * np.exp(-result.rate * t), "k--", lw=1.2,
                         label=r"certified bound $\sqrt{m^+/m^-}\,e^{-\rho t}$")
@@ -668,4 +684,4 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     ax.set_xlabel(result.states[0])
     ax.set_ylabel(result.states[1])
     ax.set_title("phase portrait: neural closed-loop vector field (grey)", fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, frameon=False)

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 import yaml
 
-from .errors import SpecError
+from .errors import SpecError, shown
 
 # ------------------------------------------------------------------ expressions
 
@@ -29,6 +29,8 @@ FUNCTIONS = {
     "sqrt": ca.sqrt, "tanh": ca.tanh, "sinh": ca.sinh, "cosh": ca.cosh, "atan": ca.atan,
 }
 CONSTANTS = {"pi": math.pi, "e": math.e}
+MAX_EXPR_CHARS = 20_000
+MAX_LAYERS, MAX_WIDTH = 16, 4096
 _BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
            ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
 
@@ -40,27 +42,31 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
     parentheses and the calls in FUNCTIONS. Anything else is a SpecError.
     """
     if isinstance(text, bool) or text is None:
-        raise SpecError(path, key, f"expected a number or an expression, got {text!r}")
+        raise SpecError(path, key, f"expected a number or an expression, got {shown(text)}")
     if isinstance(text, (int, float)):
         if not math.isfinite(float(text)):
-            raise SpecError(path, key, f"value {text!r} is not finite")
+            raise SpecError(path, key, f"value {shown(text)} is not finite")
         return ca.SX(float(text))
     if not isinstance(text, str):
-        raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {text!r}")
+        raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {shown(text)}")
     src = text.strip()
     if not src:
         raise SpecError(path, key, "empty expression")
+    if len(src) > MAX_EXPR_CHARS:
+        raise SpecError(path, key, f"expression of {len(src)} characters is longer than the limit {MAX_EXPR_CHARS}")
     try:
         tree = ast.parse(src, mode="eval")
     except SyntaxError as exc:
-        raise SpecError(path, key, f"cannot parse expression {src!r}: {exc.msg}") from None
+        raise SpecError(path, key, f"cannot parse expression {shown(src)}: {exc.msg}") from None
+    except (RecursionError, MemoryError, ValueError) as exc:
+        raise SpecError(path, key, f"cannot parse expression {shown(src)}: {type(exc).__name__}") from None
 
     def build(node: ast.AST) -> ca.SX:
         if isinstance(node, ast.Expression):
             return build(node.body)
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-                raise SpecError(path, key, f"constant {node.value!r} in {src!r} is not a number")
+                raise SpecError(path, key, f"constant {shown(node.value)} in {shown(src)} is not a number")
             return ca.SX(float(node.value))
         if isinstance(node, ast.Name):
             if node.id in names:
@@ -68,12 +74,12 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
             if node.id in CONSTANTS:
                 return ca.SX(CONSTANTS[node.id])
             known = sorted(set(names) | set(CONSTANTS))
-            raise SpecError(path, key, f"unknown symbol {node.id!r} in {src!r}; known: {', '.join(known)}")
+            raise SpecError(path, key, f"unknown symbol {shown(node.id)} in {shown(src)}; known: {', '.join(known)}")
         if isinstance(node, ast.BinOp):
             op = _BINOPS.get(type(node.op))
             if op is None:
                 hint = " (use ** for powers)" if isinstance(node.op, ast.BitXor) else ""
-                raise SpecError(path, key, f"operator {type(node.op).__name__} is not allowed in {src!r}{hint}")
+                raise SpecError(path, key, f"operator {type(node.op).__name__} is not allowed in {shown(src)}{hint}")
             return op(build(node.left), build(node.right))
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
             v = build(node.operand)
@@ -81,17 +87,20 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
         if isinstance(node, ast.Call):
             fname = node.func.id if isinstance(node.func, ast.Name) else None
             if fname not in FUNCTIONS:
-                shown = fname if fname else ast.unparse(node.func)
-                raise SpecError(path, key, f"function {shown!r} is not allowed in {src!r}; "
+                fn_text = fname if fname else ast.unparse(node.func)
+                raise SpecError(path, key, f"function {shown(fn_text)} is not allowed in {shown(src)}; "
                                 f"allowed: {', '.join(FUNCTIONS)}")
             if node.keywords or len(node.args) != 1:
-                raise SpecError(path, key, f"{fname}() takes exactly one argument in {src!r}")
+                raise SpecError(path, key, f"{fname}() takes exactly one argument in {shown(src)}")
             return FUNCTIONS[fname](build(node.args[0]))
         if isinstance(node, ast.Attribute):
-            raise SpecError(path, key, f"attribute access {ast.unparse(node)!r} is not allowed in {src!r}")
-        raise SpecError(path, key, f"{type(node).__name__} is not allowed in {src!r}")
+            raise SpecError(path, key, f"attribute access {shown(ast.unparse(node))} is not allowed in {shown(src)}")
+        raise SpecError(path, key, f"{type(node).__name__} is not allowed in {shown(src)}")
 
-    return build(tree)
+    try:
+        return build(tree)
+    except RecursionError:
+        raise SpecError(path, key, f"expression {shown(src)} is nested too deeply") from None
 
 
 def _constant(expr: ca.SX, path: str, key: str) -> float:
@@ -154,7 +163,7 @@ def build_config(cls, data: Any, path: str, section: str):
     if data is None:
         return cls()
     if not isinstance(data, dict):
-        raise SpecError(path, section, f"expected a mapping, got {data!r}")
+        raise SpecError(path, section, f"expected a mapping, got {shown(data)}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values = {}
     for k, v in data.items():
@@ -164,33 +173,70 @@ def build_config(cls, data: Any, path: str, section: str):
         where = f"{section}.{k}"
         if isinstance(default, bool):
             if not isinstance(v, bool):
-                raise SpecError(path, where, f"expected true or false, got {v!r}")
+                raise SpecError(path, where, f"expected true or false, got {shown(v)}")
         elif isinstance(default, (int, float)):
+            if isinstance(v, str):  # YAML 1.1 reads 1e-6 (no dot) as a string
+                try:
+                    v = float(v)
+                except ValueError:
+                    pass
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                raise SpecError(path, where, f"expected a finite number, got {v!r}")
+                raise SpecError(path, where, f"expected a finite number, got {shown(v)}")
             if isinstance(default, int) and not float(v).is_integer():
-                raise SpecError(path, where, f"expected an integer, got {v!r}")
+                raise SpecError(path, where, f"expected an integer, got {shown(v)}")
             v = type(default)(v)
             if v <= 0 and k not in ("margin",):
-                raise SpecError(path, where, f"must be positive, got {v!r}")
+                raise SpecError(path, where, f"must be positive, got {shown(v)}")
         elif isinstance(default, str):
             choices = _CHOICES.get((section, k))
             if not isinstance(v, str) or (choices and v not in choices):
-                raise SpecError(path, where, f"got {v!r}; allowed: {', '.join(choices or ())}")
+                raise SpecError(path, where, f"got {shown(v)}; allowed: {', '.join(choices or ())}")
         elif isinstance(default, tuple):
             if isinstance(v, int) and not isinstance(v, bool):
                 v = [v]
             if not isinstance(v, list) or not v or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in v):
-                raise SpecError(path, where, f"expected a list of positive layer widths, got {v!r}")
+                raise SpecError(path, where, f"expected a list of positive layer widths, got {shown(v)}")
             v = tuple(v)
         elif isinstance(default, dict):
             if not isinstance(v, dict):
-                raise SpecError(path, where, f"expected a mapping, got {v!r}")
+                raise SpecError(path, where, f"expected a mapping, got {shown(v)}")
         values[k] = v
     cfg = cls(**values)
-    if isinstance(cfg, ControllerConfig) and not 0.0 < cfg.alpha < 1.0:
-        raise SpecError(path, "controller.alpha", f"must lie in (0, 1), got {cfg.alpha!r}")
+    if isinstance(cfg, ControllerConfig):
+        if not 0.0 < cfg.alpha < 1.0:
+            raise SpecError(path, "controller.alpha", f"must lie in (0, 1), got {shown(cfg.alpha)}")
+        if len(cfg.hidden) > MAX_LAYERS or max(cfg.hidden) > MAX_WIDTH:
+            raise SpecError(path, "controller.hidden", f"{shown(list(cfg.hidden))} is too large: at most "
+                            f"{MAX_LAYERS} layers of at most {MAX_WIDTH} neurons")
     return cfg
+
+
+def _lqr_weights(raw: dict, n: int, m: int, path: str) -> dict:
+    """controller.lqr: Q (n diagonal entries or n x n) and R (m diagonal entries or m x m), SPD."""
+    out = {}
+    for key, size in (("Q", n), ("R", m)):
+        if key not in raw:
+            continue
+        v = raw[key]
+        where = f"controller.lqr.{key}"
+        ok = isinstance(v, list) and v and all(
+            (isinstance(e, (int, float)) and not isinstance(e, bool)) or
+            (isinstance(e, list) and all(isinstance(q, (int, float)) and not isinstance(q, bool) for q in e)) for e in v)
+        if not ok:
+            raise SpecError(path, where, f"expected {size} numbers or a {size}x{size} matrix, got {shown(v)}")
+        a = np.asarray(v, dtype=float) if all(not isinstance(e, list) for e in v) or all(
+            isinstance(e, list) and len(e) == size for e in v) else None
+        if a is None or not ((a.ndim == 1 and a.shape == (size,)) or a.shape == (size, size)):
+            raise SpecError(path, where, f"expected {size} numbers or a {size}x{size} matrix, got {shown(v)}")
+        mat = np.diag(a) if a.ndim == 1 else a
+        if not np.all(np.isfinite(mat)) or not np.allclose(mat, mat.T):
+            raise SpecError(path, where, f"must be finite and symmetric, got {shown(v)}")
+        ev = np.linalg.eigvalsh(mat)
+        if (key == "R" and ev[0] <= 0) or (key == "Q" and ev[0] < 0):
+            raise SpecError(path, where, f"must be positive {'definite' if key == 'R' else 'semi-definite'}, "
+                            f"got eigenvalues {shown(ev.tolist())}")
+        out[key] = mat.tolist()
+    return out
 
 
 # ------------------------------------------------------------------ the system
@@ -252,13 +298,13 @@ _RESERVED = set(FUNCTIONS) | set(CONSTANTS)
 
 def _names(raw: Any, path: str, key: str) -> tuple[str, ...]:
     if not isinstance(raw, list) or not raw:
-        raise SpecError(path, key, f"expected a non-empty list of names, got {raw!r}")
+        raise SpecError(path, key, f"expected a non-empty list of names, got {shown(raw)}")
     out = []
     for i, s in enumerate(raw):
         if not isinstance(s, str) or not s.isidentifier() or s in _RESERVED or s.startswith("_"):
-            raise SpecError(path, f"{key}[{i}]", f"{s!r} is not a usable name (identifier, not {', '.join(sorted(_RESERVED))})")
+            raise SpecError(path, f"{key}[{i}]", f"{shown(s)} is not a usable name (identifier, not {', '.join(sorted(_RESERVED))})")
         if s in out:
-            raise SpecError(path, f"{key}[{i}]", f"duplicate name {s!r}")
+            raise SpecError(path, f"{key}[{i}]", f"duplicate name {shown(s)}")
         out.append(s)
     return tuple(out)
 
@@ -283,10 +329,10 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
 
     name = data["name"]
     if not isinstance(name, str) or not name.strip():
-        raise SpecError(path, "name", f"expected a non-empty string, got {name!r}")
+        raise SpecError(path, "name", f"expected a non-empty string, got {shown(name)}")
     description = data.get("description") or ""
     if not isinstance(description, str):
-        raise SpecError(path, "description", f"expected a string, got {description!r}")
+        raise SpecError(path, "description", f"expected a string, got {shown(description)}")
     states = _names(data["states"], path, "states")
     inputs = _names(data["inputs"], path, "inputs")
     n, m = len(states), len(inputs)
@@ -297,17 +343,17 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     # Parameters: numbers or expressions of earlier parameters, pi and e.
     params_raw = data.get("parameters") or {}
     if not isinstance(params_raw, dict):
-        raise SpecError(path, "parameters", f"expected a mapping name: value, got {params_raw!r}")
+        raise SpecError(path, "parameters", f"expected a mapping name: value, got {shown(params_raw)}")
     params: dict[str, float] = {}
     for k, v in params_raw.items():
         key = f"parameters.{k}"
         if not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs:
-            raise SpecError(path, key, f"{k!r} is not a usable parameter name")
+            raise SpecError(path, key, f"{shown(k)} is not a usable parameter name")
         if isinstance(v, float) and not math.isfinite(v):
-            raise SpecError(path, key, f"value {v!r} is not finite")
+            raise SpecError(path, key, f"value {shown(v)} is not finite")
         val = _constant(parse_expr(v, {p: ca.SX(q) for p, q in params.items()}, path, key), path, key)
         if not math.isfinite(val):
-            raise SpecError(path, key, f"value {v!r} evaluates to {val}, not a finite number")
+            raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
         params[k] = val
 
     x = ca.SX.sym("x", n)
@@ -317,29 +363,29 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
 
     f_raw = data["f"]
     if not isinstance(f_raw, list):
-        raise SpecError(path, "f", f"expected a list of {n} expressions, got {f_raw!r}")
+        raise SpecError(path, "f", f"expected a list of {n} expressions, got {shown(f_raw)}")
     if len(f_raw) != n:
         raise SpecError(path, "f", f"has {len(f_raw)} entries but there are {n} states")
     f = ca.vertcat(*[parse_expr(e, names, path, f"f[{i}]") for i, e in enumerate(f_raw)])
 
     g_raw = data["g"]
     if not isinstance(g_raw, list) or len(g_raw) != n:
-        raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {g_raw!r}")
+        raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {shown(g_raw)}")
     g = np.zeros((n, m))
     for i, row in enumerate(g_raw):
         if not isinstance(row, list):
             row = [row] if m == 1 else row
         if not isinstance(row, list) or len(row) != m:
-            raise SpecError(path, f"g[{i}]", f"expected {m} entries (one per input), got {row!r}")
+            raise SpecError(path, f"g[{i}]", f"expected {m} entries (one per input), got {shown(row)}")
         for j, e in enumerate(row):
             key = f"g[{i}][{j}]"
             ex = parse_expr(e, names, path, key)
             if ca.depends_on(ex, x):
-                raise SpecError(path, key, f"{e!r} depends on the state; g must be constant "
+                raise SpecError(path, key, f"{shown(e)} depends on the state; g must be constant "
                                 f"(state-dependent input matrices are out of scope)")
             g[i, j] = _constant(ex, path, key)
             if not math.isfinite(g[i, j]):
-                raise SpecError(path, key, f"{e!r} is not finite")
+                raise SpecError(path, key, f"{shown(e)} is not finite")
     if np.linalg.matrix_rank(g) < m:
         raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g)} < {m} inputs; g must have full column rank")
 
@@ -347,7 +393,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     # Domain: one [lo, hi] per state; .inf / -.inf allowed.
     dom_raw = data["domain"]
     if not isinstance(dom_raw, dict):
-        raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {dom_raw!r}")
+        raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {shown(dom_raw)}")
     for k in dom_raw:
         if k not in states:
             raise SpecError(path, f"domain.{k}", f"unknown state; states: {', '.join(states)}")
@@ -358,12 +404,12 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
             raise SpecError(path, key, "missing: give [lo, hi] for every state")
         pair = dom_raw[s]
         if not isinstance(pair, list) or len(pair) != 2:
-            raise SpecError(path, key, f"expected [lo, hi], got {pair!r}")
+            raise SpecError(path, key, f"expected [lo, hi], got {shown(pair)}")
         for j, e in enumerate(pair):
             if isinstance(e, float) and math.isinf(e):
                 domain[i, j] = e
             elif isinstance(e, float) and math.isnan(e):
-                raise SpecError(path, key, f"bound {e!r} is NaN")
+                raise SpecError(path, key, f"bound {shown(e)} is NaN")
             else:
                 domain[i, j] = _constant(parse_expr(e, const_names, path, key), path, key)
         if not domain[i, 0] < domain[i, 1]:
@@ -372,13 +418,13 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     # Equilibrium: x* and, if absent, u* by least squares.
     eq = data["equilibrium"]
     if not isinstance(eq, dict) or "x" not in eq:
-        raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {eq!r}")
+        raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {shown(eq)}")
     for k in eq:
         if k not in ("x", "u"):
             raise SpecError(path, f"equilibrium.{k}", "unknown key; allowed: x, u")
     xs_raw = eq["x"]
     if not isinstance(xs_raw, list) or len(xs_raw) != n:
-        raise SpecError(path, "equilibrium.x", f"expected {n} values, got {xs_raw!r}")
+        raise SpecError(path, "equilibrium.x", f"expected {n} values, got {shown(xs_raw)}")
     x_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.x[{i}]"), path, f"equilibrium.x[{i}]")
                        for i, e in enumerate(xs_raw)])
     if not np.all((domain[:, 0] <= x_star) & (x_star <= domain[:, 1])):
@@ -389,7 +435,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     if "u" in eq:
         u_raw = eq["u"]
         if not isinstance(u_raw, list) or len(u_raw) != m:
-            raise SpecError(path, "equilibrium.u", f"expected {m} values, got {u_raw!r}")
+            raise SpecError(path, "equilibrium.u", f"expected {m} values, got {shown(u_raw)}")
         u_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.u[{i}]"), path, f"equilibrium.u[{i}]")
                            for i, e in enumerate(u_raw)])
     else:
@@ -413,6 +459,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
         for k in controller.lqr:
             if k not in ("Q", "R"):
                 raise SpecError(path, f"controller.lqr.{k}", "unknown key; allowed: Q, R")
+        controller = dataclasses.replace(controller, lqr=_lqr_weights(controller.lqr, n, m, path))
 
     return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
                       x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,

@@ -46,15 +46,6 @@ class TrainResult:
     lqr_gain: list | None = None
 
 
-def _matrix(v, n: int, key: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.ndim == 1 and a.shape[0] == n:
-        return np.diag(a)
-    if a.shape == (n, n):
-        return a
-    raise ConfigError(f"controller.lqr.{key} must be {n} diagonal entries or an {n}x{n} matrix")
-
-
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, shift: float = 0.0):
     """LQR gain K and Riccati solution X for (A + shift I, B): the closed loop A - B K then
     has every eigenvalue's real part below -shift (prescribed degree of stability)."""
@@ -75,8 +66,8 @@ def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
     K = None
     M0 = None
     if cc.prestabilize == "lqr":
-        Qw = _matrix(cc.lqr.get("Q", [1.0] * n), n, "Q")
-        Rw = _matrix(cc.lqr.get("R", [1.0] * m), m, "R")
+        Qw = np.asarray(cc.lqr.get("Q", np.eye(n)), dtype=float)  # validated by spec._lqr_weights
+        Rw = np.asarray(cc.lqr.get("R", np.eye(m)), dtype=float)
         try:
             K_np, X = lqr(A, B, Qw, Rw, shift=1.5 * cert.rho)
         except (np.linalg.LinAlgError, ValueError) as exc:
