@@ -4,7 +4,7 @@ ingredients of Q(x), the exact Q(x) at points, and the structured definiteness t
     Q(x) = Mdot(x) + Sym[M(x) A(x)] + 2 rho M(x),   A(x) = df/dx(x) + g du/dx(x)
 
 `q_upper_bound` returns, for each box B, a number that is >= lambda_max(Q(x)) for
-every x in B (THEORY.md section 5): Q is affine in the entries of df/dx and du/dx,
+every x in B (docs/theory.md, section 5): Q is affine in the entries of df/dx and du/dx,
 which range over their enclosures; the matrix is rotated into the eigenbasis of Q
 at the box centre and tested with Gershgorin on the rotated centre-radius form and,
 where that fails and n is small, Rohn's exact vertex test.

@@ -121,7 +121,7 @@ def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
 def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
                   batch: int = 4096, progress=None, time_limit: float | None = None,
                   keep_failed: int = 4096, should_stop=lambda: False) -> Report:
-    """Branch and bound over sub-boxes of `domain` (n, 2) (THEORY.md section 5)."""
+    """Branch and bound over sub-boxes of `domain` (n, 2) (docs/theory.md, section 5)."""
     progress = progress or NullProgress()
     t0 = time.time()
     scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
@@ -315,8 +315,14 @@ def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int
 # --------------------------------------------------------------- Theorem 2
 
 
-def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201) -> dict:
-    """The quantities of Theorem 2 (THEORY.md section 4): Algorithm 1's bounds of du/dx,
+# Grid size behind the c1, c2 that a certificate file records and verify recomputes: fine for
+# Theorem 2, whose verdict rests on them; coarse for the box method, where they are only reported.
+RECORD_GRID_POINTS = {"thm2": 1_000_000, "box": 100_000}
+
+
+def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201,
+                     max_points: int = RECORD_GRID_POINTS["thm2"]) -> dict:
+    """The quantities of Theorem 2 (docs/theory.md, section 4): Algorithm 1's bounds of du/dx,
     element-wise bounds [L, U] of Y = M g du/dx + Mdot / 2 over X, and c1, c2."""
     dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
     with torch.no_grad():
@@ -330,7 +336,7 @@ def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 2
             Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole))
             theta = iv.matmul(Interval(Mb.lo[0], Mb.hi[0]), gdu)
             Y = iv.add(theta, iv.scale(0.5, Interval(mdot.lo[0], mdot.hi[0])))
-        gb = grid_bound(dyn, metric, loop.rho, domain, resolution)
+        gb = grid_bound(dyn, metric, loop.rho, domain, resolution, max_points=max_points)
     return {"L": Y.lo, "U": Y.hi, "du_L": du.lo, "du_U": du.hi, "c1": gb.c1, "c2": gb.c2, "grid_bound": gb}
 
 
@@ -348,7 +354,7 @@ def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numb
     rows = rows + 8 * (n + 4) * UNIT * (2.0 * U.diagonal().abs() + off.sum(1) + abs(c1) + abs(c2))
     evidence = {"c1": c1, "c2": c2, "eta": -(c1 + c2), "rows": rows.tolist(), "grid_bound": gb.to_dict()}
     if bool(torch.isfinite(rows).all()) and bool((rows < 0).all()):
-        scope = "all of R^n" if not bool(torch.isfinite(domain).all()) else "X"
+        scope = "all of R^n" if not bool(torch.isfinite(domain).any()) else "X"
         return Report(CERTIFIED, "thm2", loop.rho,
                       f"Theorem 2 holds on {scope}: every row 2 U_ii + sum_j max(|L_ij+L_ji|, |U_ij+U_ji|) + c1 + c2 < 0 "
                       f"(worst row {float(rows.max()):.4g}, c1 = {c1:.4g}, c2 = {c2:.4g})",
@@ -370,7 +376,7 @@ def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numb
 
 
 def region_of_attraction(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor) -> dict:
-    """THEORY.md section 6: with m- <= lambda(M) <= m+ on X, the ball of radius
+    """docs/theory.md, section 6: with m- <= lambda(M) <= m+ on X, the ball of radius
     R = sqrt(m-/m+) dist(x*, boundary X) is a certified region; with a constant metric,
     so is the largest M-ellipsoid (x - x*)^T M (x - x*) <= c inside X."""
     n = x_star.shape[0]

@@ -135,10 +135,15 @@ def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
             raise CcmcertError(f"--rho {rho!r}: must be a positive number")
         changes["rho"] = rho
     if changes:
-        cert = dataclasses.replace(spec.certificate, **changes)
-        if cert.method == "box" and not spec.bounded:
-            raise CcmcertError(f"{path}: domain: method box needs a bounded domain")
-        spec = spec.with_overrides(certificate=cert)
+        # The certificate embeds the system text it certifies, so the override goes into the text.
+        import yaml
+
+        from .spec import loads_system
+        data = yaml.safe_load(spec.source)
+        data["certificate"] = {**(data.get("certificate") or {}), **changes}
+        flags = " ".join(f"--{k} {v}" for k, v in changes.items())
+        text = f"# {path}, with {flags} from the command line\n" + yaml.safe_dump(data, sort_keys=False)
+        spec = loads_system(text, str(path))
     return spec
 
 

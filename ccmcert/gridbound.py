@@ -1,4 +1,4 @@
-"""c1 and c2 of Theorem 2 (THEORY.md section 7): by gridding with Lipschitz constants
+"""c1 and c2 of Theorem 2 (docs/theory.md, section 7): by gridding with Lipschitz constants
 (the paper's Proposition 1) and by interval enclosure over cells. Both are sound upper
 bounds; callers use the smaller.
 
@@ -59,11 +59,13 @@ def _active_dims(dyn, domain: torch.Tensor, metric) -> list[bool]:
     return active
 
 
-def _axes(domain: torch.Tensor, active: list[bool], resolution: int, cells: bool) -> list[torch.Tensor]:
-    """Per coordinate the grid points (or cell edges when `cells`)."""
+def _axes(domain: torch.Tensor, active: list[bool], resolution: int, cells: bool,
+          max_points: int = MAX_POINTS) -> list[torch.Tensor]:
+    """Per coordinate the grid points (or cell edges when `cells`); the resolution is
+    lowered until the grid has at most `max_points` points."""
     n_act = max(1, sum(1 for k, a in enumerate(active) if a and math.isfinite(float(domain[k, 1] - domain[k, 0]))))
     N = resolution
-    while N > 2 and (N ** n_act) > MAX_POINTS:
+    while N > 2 and (N ** n_act) > max_points:
         N -= 1
     axes = []
     for k in range(domain.shape[0]):
@@ -103,8 +105,8 @@ def _sym_lambda_upper(S: Interval) -> torch.Tensor:
 
 
 def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, resolution: int = 201,
-               batch: int = 65536) -> GridBoundReport:
-    """c1 and c2 over the domain by both methods (THEORY.md section 7)."""
+               batch: int = 65536, max_points: int = MAX_POINTS) -> GridBoundReport:
+    """c1 and c2 over the domain by both methods (docs/theory.md, section 7)."""
     domain = dyn.domain if domain is None else domain
     n = dyn.n
     active = _active_dims(dyn, domain, metric)
@@ -113,7 +115,7 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     c1 = 2.0 * rho * lam_M * (1 + 4 * UNIT)
 
     # Interval enclosure over cells.
-    edges = _axes(domain, active, resolution, cells=True)
+    edges = _axes(domain, active, resolution, cells=True, max_points=max_points)
     lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
     highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
     c2_int = -math.inf
@@ -131,7 +133,7 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric.
     rep = dict(c2_grid=None, covering_radius=None, lipschitz_h=None, grid_max=None, grid_argmax=None, S_df=None)
     lips = [0.0] * n
-    axes = _axes(domain, active, resolution, cells=False)
+    axes = _axes(domain, active, resolution, cells=False, max_points=max_points)
     spacing = [float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes]
     if metric.constant and bool(torch.isfinite(domain).all()):
         whole = Interval(domain[None, :, 0], domain[None, :, 1])

@@ -1,7 +1,7 @@
 """The slope-restricted controller (paper, eq. (controller)) and the contraction metrics
-(identity, constant, neural; THEORY.md section 2). All float64, no global torch flags.
+(identity, constant, neural; docs/theory.md, section 2). All float64, no global torch flags.
 
-Controller (THEORY.md section 8):
+Controller (docs/theory.md, section 8):
 
     u(x) = u* - K (x - x*) + s (N(x) - N(x*))      (anchor: the equilibrium holds exactly)
     u(x) =      - K (x - x*) + s N(x)              (anchor off: the paper's form, trained with l1)

@@ -2,7 +2,7 @@
 
 `simulate` integrates the TRUE dynamics xdot = f(x) + g u(x) in float64 from a batch of
 initial states and checks, along every trajectory that starts in the certified region,
-the claim of THEORY.md section 6:
+the claim of docs/theory.md, section 6:
 
     |x(t) - x*| <= sqrt(m+/m-) exp(-rho t) |x(0) - x*|
 
@@ -557,6 +557,7 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     """States against time (one row per state, x* dashed), the normalised distance against
     the certified envelope, the baseline in a second column, and for n = 2 a phase portrait
     with the closed-loop vector field, the domain, the certified region and the trajectories."""
+    import matplotlib
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
@@ -574,11 +575,15 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     fig = Figure(figsize=(5.2 * ncol, 2.0 * (n + 1) + 0.9), layout="constrained")
     gs = fig.add_gridspec(n + 1, ncol)
     N = len(result.trajectories)
-    cmap = __import__("matplotlib").colormaps["viridis"]
+    cmap = matplotlib.colormaps["viridis"]
     colour = [cmap(0.9 * i / max(1, N - 1)) for i in range(N)]
     verdict = result.verdict if result.rate is not None else f"{result.verdict}: no certified region"
     fig.suptitle(f"{result.system}: closed-loop simulation ({verdict}; rho = {cert.rho:g})\n{result.integrator}",
                  fontsize=9)
+    if result.violations:
+        fig.text(0.01, 0.99, f"CERTIFICATE VIOLATED from {len(result.violations)} certified start(s): "
+                 f"{[tr.index for tr in result.violations]}", color="red", fontsize=10, weight="bold",
+                 ha="left", va="top")
     dom = np.asarray(result.domain)
     axes0 = []
     for c, (title, trajs) in enumerate(cols):
@@ -633,11 +638,15 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
                Line2D([], [], color="0.3", ls="-", label="start in certified region"),
                Line2D([], [], color="0.3", ls=(0, (4, 1.5)), label="start outside it"),
                Line2D([], [], color="r", ls="", marker="x", label="diverged (stopped)")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    if result.violations:
+        handles.append(Line2D([], [], color="red", lw=1.5, label="certified bound first broken"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
     fig.savefig(path, dpi=130)
 
 
 def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
+    from matplotlib.patches import Rectangle
+
     xs = np.asarray(result.x_star)
     dom = np.asarray(result.domain)
     pts = [tr.x[np.isfinite(tr.x).all(1)] for tr in result.trajectories + result.baseline]
@@ -654,13 +663,10 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     dyn = cert.system.dynamics
     with torch.no_grad():
         v = (dyn.f(grid) + cert.controller(grid) @ dyn.g.T).numpy()
-    speed = np.linalg.norm(v, axis=1).reshape(g0.shape)
     ax.streamplot(g0, g1, v[:, 0].reshape(g0.shape), v[:, 1].reshape(g0.shape), color="0.75", density=1.1,
                   linewidth=0.6, arrowsize=0.7)
-    del speed
     if np.isfinite(dom).all():
-        ax.add_patch(__import__("matplotlib").patches.Rectangle(dom[:, 0], *(dom[:, 1] - dom[:, 0]), fill=False,
-                                                              ec="0.3", lw=1.2, ls="-", label="domain X"))
+        ax.add_patch(Rectangle(dom[:, 0], *(dom[:, 1] - dom[:, 0]), fill=False, ec="0.3", lw=1.2, label="domain X"))
     if result.region is not None:
         for (name, curve), style in zip(_region_outline(result.region, xs), ("-", ":")):
             ax.plot(curve[:, 0], curve[:, 1], color="tab:green", lw=1.6, ls=style, label=name)
@@ -681,6 +687,11 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     ax.plot([], [], color="0.3", label="neural closed loop")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
+    outside = sum(bool(((tr.x[np.isfinite(tr.x).all(1)] < lo) | (tr.x[np.isfinite(tr.x).all(1)] > hi)).any())
+                  for tr in result.trajectories + result.baseline)
+    if outside:
+        ax.text(0.01, 0.01, f"{outside} trajectory(ies) leave this view: see the time plots", transform=ax.transAxes,
+                fontsize=7, color="red", ha="left", va="bottom")
     ax.set_xlabel(result.states[0])
     ax.set_ylabel(result.states[1])
     ax.set_title("phase portrait: neural closed-loop vector field (grey)", fontsize=9)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import keyword
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -44,6 +45,10 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
     if isinstance(text, bool) or text is None:
         raise SpecError(path, key, f"expected a number or an expression, got {shown(text)}")
     if isinstance(text, (int, float)):
+        try:
+            float(text)
+        except OverflowError:
+            raise SpecError(path, key, f"number {shown(text)} is too large") from None
         if not math.isfinite(float(text)):
             raise SpecError(path, key, f"value {shown(text)} is not finite")
         return ca.SX(float(text))
@@ -67,7 +72,13 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
                 raise SpecError(path, key, f"constant {shown(node.value)} in {shown(src)} is not a number")
-            return ca.SX(float(node.value))
+            try:
+                value = float(node.value)
+            except OverflowError:
+                raise SpecError(path, key, f"number {shown(node.value)} in {shown(src)} is too large") from None
+            if not math.isfinite(value):
+                raise SpecError(path, key, f"number {shown(node.value)} in {shown(src)} is not finite")
+            return ca.SX(value)
         if isinstance(node, ast.Name):
             if node.id in names:
                 return names[node.id]
@@ -107,6 +118,8 @@ def _constant(expr: ca.SX, path: str, key: str) -> float:
     if not expr.is_constant():
         raise SpecError(path, key, f"must be a constant, got {expr}")
     v = float(ca.evalf(expr))
+    if not math.isfinite(v):
+        raise SpecError(path, key, f"evaluates to {v}, not a finite number")
     return v
 
 
@@ -132,11 +145,6 @@ class ControllerConfig:
     anchor: bool = True          # subtract N(x*): the equilibrium holds exactly
     scale: float = 1.0           # output scale s of the network
     lqr: dict = field(default_factory=dict)  # {Q: [...], R: [...]} (diagonals or matrices)
-
-
-@dataclass(frozen=True)
-class MetricNetConfig:
-    hidden: int = 16
 
 
 @dataclass(frozen=True)
@@ -185,8 +193,8 @@ def build_config(cls, data: Any, path: str, section: str):
             if isinstance(default, int) and not float(v).is_integer():
                 raise SpecError(path, where, f"expected an integer, got {shown(v)}")
             v = type(default)(v)
-            if v <= 0 and k not in ("margin",):
-                raise SpecError(path, where, f"must be positive, got {shown(v)}")
+            if v < 0 or (v == 0 and k != "margin"):
+                raise SpecError(path, where, f"must be {'non-negative' if k == 'margin' else 'positive'}, got {shown(v)}")
         elif isinstance(default, str):
             choices = _CHOICES.get((section, k))
             if not isinstance(v, str) or (choices and v not in choices):
@@ -301,7 +309,7 @@ def _names(raw: Any, path: str, key: str) -> tuple[str, ...]:
         raise SpecError(path, key, f"expected a non-empty list of names, got {shown(raw)}")
     out = []
     for i, s in enumerate(raw):
-        if not isinstance(s, str) or not s.isidentifier() or s in _RESERVED or s.startswith("_"):
+        if not isinstance(s, str) or not s.isidentifier() or s in _RESERVED or s.startswith("_") or keyword.iskeyword(s):
             raise SpecError(path, f"{key}[{i}]", f"{shown(s)} is not a usable name (identifier, not {', '.join(sorted(_RESERVED))})")
         if s in out:
             raise SpecError(path, f"{key}[{i}]", f"duplicate name {shown(s)}")
@@ -347,7 +355,8 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     params: dict[str, float] = {}
     for k, v in params_raw.items():
         key = f"parameters.{k}"
-        if not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs:
+        if (not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs
+                or k.startswith("_") or keyword.iskeyword(k)):
             raise SpecError(path, key, f"{shown(k)} is not a usable parameter name")
         if isinstance(v, float) and not math.isfinite(v):
             raise SpecError(path, key, f"value {shown(v)} is not finite")
@@ -441,7 +450,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     else:
         u_star = np.linalg.lstsq(g, -f_star, rcond=None)[0]
     residual = float(np.linalg.norm(f_star + g @ u_star))
-    if residual > 1e-9 * (1.0 + float(np.linalg.norm(f_star))):
+    if not residual <= 1e-9 * (1.0 + float(np.linalg.norm(f_star))):
         raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: the best u* = "
                         f"{u_star.tolist()} leaves |f(x*) + g u*| = {residual:.3g}")
 

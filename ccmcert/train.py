@@ -1,12 +1,12 @@
 """Training: co-train the controller and the metric, with the verifier in the loop.
 
-Method `box` (THEORY.md section 8): the hinge of lambda_max(Q(x)) / lambda_max(M) + margin on
+Method `box` (docs/theory.md, section 8): the hinge of lambda_max(Q(x)) / lambda_max(M) + margin on
 points sampled from X and from the boxes the verifier could not yet certify, plus the
 interval hinge of the verifier's own bound on those boxes; in rounds, each ending with a
 verifier run, until CERTIFIED or the budget is spent.
 
 Method `thm2` (paper, eq. (training_problem)): l1 + nu * l2 with l2 the SUM of the per-row
-hinges of the corrected Theorem 2 rows (THEORY.md section 4), never their mean.
+hinges of the corrected Theorem 2 rows (docs/theory.md, section 4), never their mean.
 
 The library never prints: progress goes through an injected object, and interruption
 through a `should_stop` callable checked between steps.
@@ -57,7 +57,7 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, shift: float
 
 def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
     """The untrained closed loop: controller (LQR-prestabilized by default) and metric,
-    warm-started from the Riccati solution of the linearization (THEORY.md section 8)."""
+    warm-started from the Riccati solution of the linearization (docs/theory.md, section 8)."""
     dyn = spec.dynamics
     cc, cert = spec.controller, spec.certificate
     n, m = spec.n, spec.m
@@ -166,7 +166,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             gb = grid_bound(dyn, loop.metric, loop.rho, domain)
         c12 = gb.c1 + gb.c2
         if spec.m < spec.n and c12 >= 0 and cert.metric == "identity":
-            rounds = start_round  # structural limit (THEORY.md section 4): no training can make the rows hold
+            rounds = start_round  # structural limit (docs/theory.md, section 4): no training can make the rows hold
 
     report: Report | None = None
     rnd = start_round
@@ -261,10 +261,10 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
 def record_from_training(spec, result: TrainResult, seed: int) -> dict:
     """The certificate file's content for a finished training run (ccmcert.artifact)."""
     from .artifact import build_record
-    from .certify import region_of_attraction, theorem2_numbers
+    from .certify import RECORD_GRID_POINTS, region_of_attraction, theorem2_numbers
 
     loop = result.loop
-    nums = theorem2_numbers(loop, loop.dynamics.domain)
+    nums = theorem2_numbers(loop, loop.dynamics.domain, max_points=RECORD_GRID_POINTS[spec.certificate.method])
     roa = region_of_attraction(loop, loop.dynamics.domain, loop.dynamics.x_star) if result.report.certified else None
     result.report.roa = roa
     training = {"rounds": result.rounds, "seconds": result.seconds, "history": result.history,

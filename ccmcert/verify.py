@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .artifact import Certificate, unpack_bits
-from .certify import (CERTIFIED, FALSIFIED, UNKNOWN, Proof, Report, falsify, recheck_leaves,
+from .certify import (CERTIFIED, FALSIFIED, RECORD_GRID_POINTS, UNKNOWN, Proof, Report, falsify, recheck_leaves,
                       region_of_attraction, region_search, theorem2, theorem2_numbers)
 
 DTYPE = torch.float64
@@ -67,7 +67,7 @@ def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int =
     domain = cert.domain
     disagreements: list[str] = []
 
-    nums = theorem2_numbers(loop, domain)
+    nums = theorem2_numbers(loop, domain, max_points=RECORD_GRID_POINTS.get(cert.method, RECORD_GRID_POINTS["thm2"]))
     for key in ("L", "U", "du_L", "du_U", "c1", "c2"):
         if key in rec and not _close(nums[key].tolist() if torch.is_tensor(nums[key]) else nums[key],
                                      rec[key].tolist() if torch.is_tensor(rec[key]) else rec[key], tolerance):
