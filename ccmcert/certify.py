@@ -131,7 +131,6 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
     margins: list[np.ndarray] = []
     examined, depth, certified_vol = 0, 0, 0.0
     worst_box, worst_bound = None, -math.inf
-    failed_sample = torch.zeros(0, domain.shape[0], 2, dtype=DTYPE)
     progress.start(1.0, "verifying")
     while level.shape[0]:
         ub = _bounds_chunked(loop, level, batch)
@@ -379,7 +378,6 @@ def region_of_attraction(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.T
     """docs/theory.md, section 6: with m- <= lambda(M) <= m+ on X, the ball of radius
     R = sqrt(m-/m+) dist(x*, boundary X) is a certified region; with a constant metric,
     so is the largest M-ellipsoid (x - x*)^T M (x - x*) <= c inside X."""
-    n = x_star.shape[0]
     with torch.no_grad():
         if loop.metric.constant:
             M = loop.metric(x_star[None])[0]

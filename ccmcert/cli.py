@@ -10,7 +10,6 @@ import math
 import re
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -352,6 +351,7 @@ def simulate(
     Integrates xdot = f(x) + g u(x) (fixed-step RK4, error estimated by step doubling) and
     checks |x(t) - x*| <= sqrt(m+/m-) exp(-rho t) |x(0) - x*| at every step for starts in the
     certified region. Exit 1 if such a start breaks the bound (a wrong certificate), else 0."""
+    from . import figures
     from . import simulate as sim
 
     try:
@@ -363,7 +363,7 @@ def simulate(
         res = sim.simulate(cert, x0=points, n=n, source=source, t_final=t_final, compare=compare, seed=seed,
                            dt=dt, progress=RichProgress(err if as_json else out))
         if output is not None:
-            sim.plot(cert, res, output)
+            figures.plot(cert, res, output)
         rows = sim.write_csv(res, csv_path) if csv_path is not None else None
     except CcmcertError as exc:
         _fail(exc)

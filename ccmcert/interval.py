@@ -63,11 +63,15 @@ def point(x: Tensor) -> Interval:
 
 
 def _down(v: Tensor) -> Tensor:
-    return v - (v.abs() * REL + TINY)
+    """v minus the round-off margin; an overflowed +inf bound becomes -inf (sound: the true
+    value is only known to be large), NaN stays NaN for `outward` to replace."""
+    w = v - (v.abs() * REL + TINY)
+    return torch.where(torch.isnan(w), torch.full_like(w, -math.inf), w)
 
 
 def _up(v: Tensor) -> Tensor:
-    return v + (v.abs() * REL + TINY)
+    w = v + (v.abs() * REL + TINY)
+    return torch.where(torch.isnan(w), torch.full_like(w, math.inf), w)
 
 
 def outward(lo: Tensor, hi: Tensor) -> Interval:
@@ -132,7 +136,9 @@ def inv(a: Interval) -> Interval:
 
 
 def div(a: Interval, b: Interval) -> Interval:
-    return mul(a, inv(b))
+    """a / b; the whole line when 0 is in b, also for a = 0 (0/0 is undefined)."""
+    bad = (b.lo <= 0) & (b.hi >= 0)
+    return _fail_where(bad, mul(a, inv(b)))
 
 
 def sq(a: Interval) -> Interval:
@@ -171,8 +177,9 @@ def powc(a: Interval, c: float) -> Interval:
 
 
 def pow_(a: Interval, b: Interval) -> Interval:
-    """a**b with both uncertain: exp(b log a), defined for a > 0 only."""
-    return exp(mul(b, log(a)))
+    """a**b with both uncertain: exp(b log a) for a > 0; the whole line unless a > 0
+    (a negative base has real powers only at integer exponents: fail closed)."""
+    return _fail_where(a.lo <= 0, exp(mul(b, log(a))))
 
 
 def _monotone_inc(fn, a: Interval) -> Interval:
@@ -265,9 +272,15 @@ def tan(a: Interval) -> Interval:
 # ------------------------------------------------- the activation of the controller
 
 
+def softplus(s: Tensor) -> Tensor:
+    """log(1 + e^s) to full precision for every s (torch's softplus returns s above a
+    threshold of 20, an error of up to 2e-9 that no round-off margin covers)."""
+    return torch.clamp(s, min=0.0) + torch.log1p(torch.exp(-s.abs()))
+
+
 def leaky_softplus(s: Tensor, alpha: float) -> Tensor:
     """The paper's smooth leaky ReLU sigma(s) = alpha s + (1 - alpha) log(1 + e^s)."""
-    return alpha * s + (1.0 - alpha) * torch.nn.functional.softplus(s)
+    return alpha * s + (1.0 - alpha) * softplus(s)
 
 
 def leaky_softplus_slope(s: Tensor, alpha: float) -> Tensor:

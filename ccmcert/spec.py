@@ -188,6 +188,8 @@ def build_config(cls, data: Any, path: str, section: str):
                     v = float(v)
                 except ValueError:
                     pass
+            if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 2**53:
+                raise SpecError(path, where, f"{shown(v)} is too large")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
                 raise SpecError(path, where, f"expected a finite number, got {shown(v)}")
             if isinstance(default, int) and not float(v).is_integer():

@@ -14,7 +14,6 @@ through a `should_stop` callable checked between steps.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +23,7 @@ import torch
 
 from . import interval as iv
 from .bounds import ClosedLoop, algorithm1, q_upper_bound
-from .certify import (CERTIFIED, FALSIFIED, NullProgress, Report, falsify, region_search, sample_domain,
+from .certify import (FALSIFIED, NullProgress, Report, falsify, region_search, sample_domain,
                       theorem2)
 from .gridbound import grid_bound
 from .errors import ConfigError

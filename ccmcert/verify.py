@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .artifact import Certificate, unpack_bits
-from .certify import (CERTIFIED, FALSIFIED, RECORD_GRID_POINTS, UNKNOWN, Proof, Report, falsify, recheck_leaves,
+from .certify import (FALSIFIED, RECORD_GRID_POINTS, UNKNOWN, Proof, Report, falsify, recheck_leaves,
                       region_of_attraction, region_search, theorem2, theorem2_numbers)
 
 DTYPE = torch.float64

@@ -1,0 +1,291 @@
+"""ccmcert.bounds: Algorithm 1, the per-box controller Jacobian enclosure and the
+structured upper bound of lambda_max(Q(x)) over a box (THEORY.md sections 3 and 5).
+
+Soundness is checked against sampled points, made adversarial by a few steps of
+projected gradient ascent of lambda_max(Q(x)) inside each box.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import pytest
+import torch
+
+from ccmcert.bounds import ClosedLoop, algorithm1, controller_jacobian_box, q_upper_bound
+from ccmcert.interval import Interval
+from ccmcert.nets import ConstantMetric, Controller, IdentityMetric, NeuralMetric
+from ccmcert.spec import load_system
+
+F64 = torch.float64
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = {name: load_system(ROOT / "systems" / f"{name}.yaml")
+         for name in ("pendulum", "manchester3d", "inverted_pendulum", "coupled_oscillators")}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Batched tiny matmuls are ~50x slower with several threads on a loaded 2-core box;
+    set one thread for this module only, and restore the setting afterwards."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def random_controller(spec, seed, hidden=(12, 10), alpha=0.3, scale=None, anchor=True):
+    dyn = spec.dynamics
+    g = torch.Generator().manual_seed(seed)
+    K = torch.randn(spec.m, spec.n, generator=g, dtype=F64) * 3
+    s = float(torch.rand(1, generator=g, dtype=F64)) * 3 + 0.5 if scale is None else scale
+    return Controller(spec.n, spec.m, hidden, alpha, dyn.x_star, dyn.u_star, K=K, scale=s,
+                      anchor=anchor, seed=seed, out_gain=1.0)
+
+
+def random_metric(spec, kind, seed):
+    n = spec.n
+    g = torch.Generator().manual_seed(seed + 77)
+    if kind == "identity":
+        return IdentityMetric(n)
+    A = torch.randn(n, n, generator=g, dtype=F64)
+    M0 = A @ A.T + 0.2 * torch.eye(n, dtype=F64)
+    if kind == "constant":
+        return ConstantMetric(n, 0.01, M0)
+    metric = NeuralMetric(n, spec.dynamics.kernel, spec.dynamics.x_star, hidden=8, eps=0.01, M0=M0, seed=seed)
+    with torch.no_grad():
+        metric.W2.data.normal_(0, 0.5, generator=g)
+        metric.b1.data.normal_(0, 0.5, generator=g)
+    return metric
+
+
+def domain_of(spec):
+    return torch.tensor(spec.domain, dtype=F64).clamp(-10, 10)
+
+
+def random_boxes(spec, count, rel, seed):
+    """Random boxes inside the domain with sides up to rel times the domain's (0: points)."""
+    g = torch.Generator().manual_seed(seed)
+    d = domain_of(spec)
+    span = d[:, 1] - d[:, 0]
+    c = d[:, 0] + torch.rand(count, spec.n, generator=g, dtype=F64) * span
+    w = torch.rand(count, spec.n, generator=g, dtype=F64) * rel * span / 2
+    return Interval(torch.maximum(c - w, d[:, 0]), torch.minimum(c + w, d[:, 1]))
+
+
+def points_in(box: Interval, per_box: int, seed: int) -> torch.Tensor:
+    """(B, P, n): all corners, the centre and random points of each box."""
+    g = torch.Generator().manual_seed(seed)
+    B, n = box.lo.shape
+    corners = torch.tensor(list(itertools.product((0.0, 1.0), repeat=n)), dtype=F64)
+    t = torch.cat([corners, torch.full((1, n), 0.5, dtype=F64)])
+    t = torch.cat([t.expand(B, -1, -1), torch.rand(B, per_box, n, generator=g, dtype=F64)], dim=1)
+    lo, hi = box.lo[:, None], box.hi[:, None]
+    return torch.minimum(torch.maximum(lo + t * (hi - lo), lo), hi)
+
+
+def worst_lambda(loop: ClosedLoop, box: Interval, per_box=64, seed=0, steps=15) -> torch.Tensor:
+    """A lower estimate of max_{x in box} lambda_max(Q(x)): samples, then projected gradient ascent."""
+    P = points_in(box, per_box, seed)
+    B, S, n = P.shape
+    lam = loop.lambda_max(P.reshape(-1, n)).reshape(B, S).detach()
+    best = lam.max(1).values
+    # ascend from the best 4 points of each box
+    idx = lam.topk(min(4, S), dim=1).indices
+    x = torch.gather(P, 1, idx[..., None].expand(-1, -1, n)).clone()
+    lo, hi = box.lo[:, None], box.hi[:, None]
+    step = (hi - lo) / 8
+    for _ in range(steps):
+        x.requires_grad_(True)
+        val = loop.lambda_max(x.reshape(-1, n))
+        (grad,) = torch.autograd.grad(val.sum(), x)
+        with torch.no_grad():
+            best = torch.maximum(best, val.reshape(B, -1).max(1).values)
+            x = torch.minimum(torch.maximum(x + step * grad.sign(), lo), hi)
+            step = step * 0.7
+    with torch.no_grad():
+        best = torch.maximum(best, loop.lambda_max(x.reshape(-1, n)).reshape(B, -1).max(1).values)
+    return best.detach()
+
+
+# ----------------------------------------------------------------- Algorithm 1
+
+
+@pytest.mark.parametrize("name", ["pendulum", "manchester3d", "coupled_oscillators"])
+@pytest.mark.parametrize("hidden,alpha", [((12,), 0.3), ((12, 10), 0.05), ((6, 5, 4), 0.9)])
+def test_algorithm1_contains_jacobian_everywhere(name, hidden, alpha):
+    spec = SPECS[name]
+    ctrl = random_controller(spec, seed=len(hidden), hidden=hidden, alpha=alpha)
+    b = algorithm1(ctrl)
+    assert b.lo.shape == (spec.m, spec.n)
+    assert bool(torch.isfinite(b.lo).all() and torch.isfinite(b.hi).all())
+    g = torch.Generator().manual_seed(0)
+    X = torch.cat([torch.randn(300, spec.n, generator=g, dtype=F64) * 3,
+                   torch.randn(200, spec.n, generator=g, dtype=F64) * 1e3,
+                   (torch.rand(100, spec.n, generator=g, dtype=F64) * 2 - 1) * 1e6])
+    with torch.no_grad():
+        J = ctrl.jacobian(X)
+    assert bool((b.lo <= J).all() and (J <= b.hi).all()), (b, J.min(0).values, J.max(0).values)
+
+
+def test_algorithm1_is_exact_for_one_hidden_layer():
+    # one layer, K = 0: du/dx = s W_o diag(d) W with d in (alpha, 1): each entry's range
+    # is the sum of the per-neuron extremes, which Func1, Func2, Func1 compute exactly.
+    spec = SPECS["manchester3d"]
+    ctrl = random_controller(spec, seed=3, hidden=(7,), alpha=0.2, scale=1.5)
+    ctrl.K.zero_()
+    W, _ = ctrl.layers()[0]
+    terms = 1.5 * ctrl.W_o.detach()[:, :, None] * W.detach()[None]  # (m, H, n)
+    lo = torch.minimum(0.2 * terms, terms).sum(1)
+    hi = torch.maximum(0.2 * terms, terms).sum(1)
+    b = algorithm1(ctrl)
+    torch.testing.assert_close(b.lo, lo, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(b.hi, hi, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------ per-box controller Jacobian
+
+
+@pytest.mark.parametrize("rel", [1.0, 0.1, 1e-3, 0.0])
+@pytest.mark.parametrize("name", ["pendulum", "manchester3d"])
+def test_controller_jacobian_box_encloses_and_beats_algorithm1(name, rel):
+    spec = SPECS[name]
+    ctrl = random_controller(spec, seed=5)
+    box = random_boxes(spec, 40, rel, seed=1)
+    with torch.no_grad():
+        r = controller_jacobian_box(ctrl, box)
+        assert r.lo.shape == (40, spec.m, spec.n)
+        P = points_in(box, 40, seed=2)
+        J = ctrl.jacobian(P.reshape(-1, spec.n)).reshape(40, -1, spec.m, spec.n)
+        assert bool((r.lo[:, None] <= J).all() and (J <= r.hi[:, None]).all())
+        a1 = algorithm1(ctrl)
+    tiny = 1e-12 * (1 + a1.mag)
+    assert bool((r.lo >= a1.lo - tiny).all() and (r.hi <= a1.hi + tiny).all()), "looser than Algorithm 1"
+    if rel == 0.0:  # point boxes: the enclosure collapses onto the point Jacobian
+        assert float((r.hi - r.lo).max()) < 1e-10
+        torch.testing.assert_close(r.mid, J[:, 0], rtol=1e-10, atol=1e-10)
+
+
+def test_controller_jacobian_box_far_away_boxes():
+    spec = SPECS["manchester3d"]
+    ctrl = random_controller(spec, seed=6)
+    g = torch.Generator().manual_seed(0)
+    c = torch.randn(20, 3, generator=g, dtype=F64) * 1e3
+    box = Interval(c - 5.0, c + 5.0)
+    with torch.no_grad():
+        r = controller_jacobian_box(ctrl, box)
+        P = points_in(box, 20, seed=1)
+        J = ctrl.jacobian(P.reshape(-1, 3)).reshape(20, -1, 1, 3)
+        a1 = algorithm1(ctrl)
+    assert bool((r.lo[:, None] <= J).all() and (J <= r.hi[:, None]).all())
+    tiny = 1e-12 * (1 + a1.mag)
+    assert bool((r.lo >= a1.lo - tiny).all() and (r.hi <= a1.hi + tiny).all())
+
+
+def test_controller_jacobian_box_shrinks_with_the_box():
+    spec = SPECS["pendulum"]
+    ctrl = random_controller(spec, seed=8)
+    c = torch.tensor([[0.5, 1.0]], dtype=F64)
+    widths = []
+    with torch.no_grad():
+        for w in (1.0, 1e-1, 1e-2, 1e-3, 1e-4):
+            r = controller_jacobian_box(ctrl, Interval(c - w, c + w))
+            widths.append(float((r.hi - r.lo).max()))
+    for a, b in zip(widths, widths[1:]):
+        assert b < a
+    assert widths[-1] < 1e-3 * widths[0]
+
+
+# -------------------------------------------------- the bound of lambda_max(Q)
+
+
+CASES = [(name, kind) for name in ("pendulum", "manchester3d") for kind in ("constant", "neural")]
+CASES += [("inverted_pendulum", "neural"), ("pendulum", "identity")]
+
+
+@pytest.mark.parametrize("name,kind", CASES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_q_upper_bound_is_sound(name, kind, seed):
+    spec = SPECS[name]
+    ctrl = random_controller(spec, seed)
+    metric = random_metric(spec, kind, seed)
+    rho = [0.1, 0.5][seed]
+    loop = ClosedLoop(spec.dynamics, ctrl, metric, rho)
+    for i, rel in enumerate((0.5, 0.1, 0.01, 1e-4, 0.0)):
+        box = random_boxes(spec, 12, rel, seed=100 * seed + i)
+        with torch.no_grad():
+            ub = q_upper_bound(loop, box)
+        assert ub.shape == (12,)
+        assert not bool(torch.isnan(ub).any())
+        worst = worst_lambda(loop, box, seed=i)
+        slack = 1e-9 * (1 + worst.abs())
+        bad = ub < worst - slack
+        assert not bool(bad.any()), (f"{name}/{kind} width {rel}: bound {ub[bad].tolist()} < sampled "
+                                     f"lambda_max {worst[bad].tolist()} on box {box.lo[bad].tolist()}..{box.hi[bad].tolist()}")
+        if rel == 0.0:  # a point box: the bound is the point value up to round-off margins
+            assert bool(((ub - worst).abs() <= 1e-8 * (1 + worst.abs())).all()), (ub, worst)
+
+
+@pytest.mark.parametrize("name,kind", [("pendulum", "neural"), ("manchester3d", "constant"), ("manchester3d", "neural")])
+def test_q_upper_bound_sound_with_rohn_and_in_training_mode(name, kind):
+    spec = SPECS[name]
+    ctrl = random_controller(spec, 3)
+    metric = random_metric(spec, kind, 3)
+    box = random_boxes(spec, 16, 0.05, seed=9)
+    worst = worst_lambda(ClosedLoop(spec.dynamics, ctrl, metric, 0.2), box, seed=9)
+    slack = 1e-9 * (1 + worst.abs())
+    with torch.no_grad():
+        cheap = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2, delta=-1e30), box)  # no Rohn
+        rohn = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2, delta=1e30), box)   # Rohn everywhere
+    train = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2), box, train=True)
+    for ub in (cheap, rohn, train.detach()):
+        assert bool((ub >= worst - slack).all())
+    assert bool((rohn <= cheap + 1e-9 * (1 + cheap.abs())).all())  # Rohn's test only tightens
+    # the training bound is differentiable in the controller's weights
+    train.sum().backward()
+    assert ctrl.W_o.grad is not None and bool(torch.isfinite(ctrl.W_o.grad).all())
+
+
+@pytest.mark.parametrize("name,kind", CASES)
+def test_q_upper_bound_gap_shrinks_with_the_box(name, kind):
+    spec = SPECS[name]
+    ctrl = random_controller(spec, 4)
+    metric = random_metric(spec, kind, 4)
+    loop = ClosedLoop(spec.dynamics, ctrl, metric, 0.3)
+    d = domain_of(spec)
+    g = torch.Generator().manual_seed(4)
+    c = d[:, 0] + (0.25 + 0.5 * torch.rand(3, spec.n, generator=g, dtype=F64)) * (d[:, 1] - d[:, 0])
+    gaps = []
+    for w in (1e-1, 1e-2, 1e-3, 1e-4):
+        box = Interval(c - w, c + w)
+        with torch.no_grad():
+            ub = q_upper_bound(loop, box)
+        worst = worst_lambda(loop, box, per_box=16, steps=5)
+        assert bool((ub >= worst - 1e-9 * (1 + worst.abs())).all())
+        gaps.append(ub - worst)
+    for a, b in zip(gaps, gaps[1:]):
+        assert bool((b <= a + 1e-9).all()), gaps
+    assert bool((gaps[-1] <= 2e-2 * gaps[0] + 1e-9).all()), gaps  # about linear in the width
+    with torch.no_grad():
+        point = q_upper_bound(loop, Interval(c, c))
+        exact = loop.lambda_max(c)
+    assert bool(((point - exact).abs() <= 1e-8 * (1 + exact.abs())).all())
+
+
+def test_q_matrix_is_the_definition():
+    # Q(x) = Mdot + Sym[M A] + 2 rho M with A = df/dx + g du/dx, for the neural metric
+    spec = SPECS["manchester3d"]
+    dyn = spec.dynamics
+    ctrl = random_controller(spec, 2)
+    metric = random_metric(spec, "neural", 2)
+    loop = ClosedLoop(dyn, ctrl, metric, 0.25)
+    X = random_boxes(spec, 10, 0.0, seed=3).lo
+    with torch.no_grad():
+        A = dyn.jacobian(X) + dyn.g @ ctrl.jacobian(X)
+        M = metric(X)
+        u = ctrl(X)
+    dM = torch.func.vmap(torch.func.jacrev(lambda x: metric(x[None])[0]))(X).detach()
+    Mdot = torch.einsum("bijk,bk->bij", dM, dyn.closed_loop(X, u))
+    want = Mdot + M @ A + (M @ A).transpose(-1, -2) + 0.5 * M
+    with torch.no_grad():
+        torch.testing.assert_close(loop.q_matrix(X), want, rtol=1e-10, atol=1e-10)
