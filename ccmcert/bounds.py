@@ -228,3 +228,18 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
             ub[todo] = torch.minimum(ub[todo], _rohn_lambda_max(C[todo], R[todo]))
     ub = torch.where(bad, torch.full_like(ub, float("inf")), ub)
     return torch.where(torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
+
+
+def bytes_per_box(loop: ClosedLoop) -> int:
+    """An upper estimate of the working memory of `q_upper_bound` per box (bytes), from the
+    largest temporaries: the rotated radius terms (n^4 and m n^3), the interval Jacobian
+    through the network (n per neuron), Rohn's vertex matrices, the neural metric's
+    interval products. Measured peaks were 50-70% of this on the shipped systems."""
+    n, m = loop.dynamics.n, loop.dynamics.m
+    neurons = sum(loop.controller.hidden)
+    words = 3 * n**4 + 3 * m * n**3 + 12 * n * neurons + 64 * n * n
+    if n <= ROHN_MAX_N:
+        words += 3 * 2 ** (n - 1) * n * n
+    if not loop.metric.constant:
+        words += 12 * n**3 * (loop.metric.r + 2) + 12 * loop.metric.hidden * n * n
+    return 8 * words

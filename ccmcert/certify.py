@@ -17,12 +17,31 @@ import numpy as np
 import torch
 
 from . import interval as iv
-from .bounds import ClosedLoop, algorithm1, neural_metric_box, q_upper_bound
+from .bounds import ClosedLoop, algorithm1, bytes_per_box, neural_metric_box, q_upper_bound
+from .errors import ConfigError
 from .gridbound import grid_bound
 from .interval import UNIT, Interval
 
 DTYPE = torch.float64
 CERTIFIED, FALSIFIED, UNKNOWN = "CERTIFIED", "FALSIFIED", "UNKNOWN"
+DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
+MAX_BATCH = 8192
+
+
+def plan_batch(loop: ClosedLoop, max_boxes: int, max_memory: int) -> int:
+    """Boxes per torch call such that the search fits in `max_memory` bytes: the stored
+    boxes of a level (at most `max_boxes`, three copies while splitting, plus one margin
+    each) take their share first, the batch's working memory the rest. Refuses up front,
+    with what to change, when even one box does not fit."""
+    n = loop.dynamics.n
+    store = max_boxes * (3 * 2 * n * 8 + 16)
+    per_box = bytes_per_box(loop)
+    free = max_memory - store - (256 << 20)  # interpreter, torch and the model itself
+    if free < per_box:
+        raise ConfigError(f"the verifier needs about {(store + per_box + (256 << 20)) >> 20} MiB for "
+                          f"certificate.max_boxes = {max_boxes} boxes of a {n}-state system, over the limit of "
+                          f"{max_memory >> 20} MiB: raise --max-memory or lower certificate.max_boxes")
+    return int(max(1, min(MAX_BATCH, free // per_box)))
 
 
 class NullProgress:
@@ -119,10 +138,12 @@ def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
 
 
 def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
-                  batch: int = 4096, progress=None, time_limit: float | None = None,
-                  keep_failed: int = 4096, should_stop=lambda: False) -> Report:
-    """Branch and bound over sub-boxes of `domain` (n, 2) (docs/theory.md, section 5)."""
+                  batch: int | None = None, progress=None, time_limit: float | None = None,
+                  keep_failed: int = 4096, should_stop=lambda: False, max_memory: int = DEFAULT_MAX_MEMORY) -> Report:
+    """Branch and bound over sub-boxes of `domain` (n, 2) (docs/theory.md, section 5),
+    within `max_memory` bytes (see `plan_batch`)."""
     progress = progress or NullProgress()
+    batch = min(batch or MAX_BATCH, plan_batch(loop, max_boxes, max_memory))
     t0 = time.time()
     scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
     loop.delta = delta
@@ -209,13 +230,15 @@ def decode_leaves(bits: np.ndarray, domain: torch.Tensor, max_nodes: int):
         raise ValueError(f"the proof's split tree has {total - pos} bits left over")
 
 
-def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: float, batch: int = 8192,
-                   max_nodes: int = 50_000_000, tolerance: float = 1e-9, progress=None) -> Report:
+def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: float, batch: int | None = None,
+                   max_nodes: int = 50_000_000, tolerance: float = 1e-9, progress=None,
+                   max_memory: int = DEFAULT_MAX_MEMORY) -> Report:
     """Re-check a stored proof without searching: decode the leaves (which partition X
     by construction), recompute each leaf's bound, require <= -delta, and compare with
     the recorded margins."""
     progress = progress or NullProgress()
     t0 = time.time()
+    batch = min(batch or MAX_BATCH, plan_batch(loop, int(proof.bits.shape[0]), max_memory))
     loop.delta = delta
     got: list[torch.Tensor] = []
     worst, worst_box, failed = -math.inf, None, 0

@@ -146,6 +146,12 @@ def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
     return spec
 
 
+def _mib(value: int) -> int:
+    if value <= 0:
+        raise CcmcertError(f"--max-memory {value}: must be a positive number of MiB")
+    return int(value) << 20
+
+
 def _checkpoint_path(output: Path) -> Path:
     return output.with_name(output.stem + ".ckpt.pt")
 
@@ -161,6 +167,8 @@ def train(
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds of training before the final "
                                                "verification [default: train.time_limit]."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the checkpoint OUTPUT.ckpt.pt."),
+    max_memory: int = typer.Option(4096, "--max-memory", help="MiB the verifier may use; it works in batches that "
+                                   "fit, or refuses up front."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Co-train controller and metric, verify, and write the certificate file.
@@ -201,7 +209,8 @@ def train(
     console = err if as_json else out
     try:
         result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
-                           should_stop=lambda: stop["flag"], checkpoint=save_ckpt, resume=state)
+                           should_stop=lambda: stop["flag"], checkpoint=save_ckpt, resume=state,
+                           max_memory=_mib(max_memory))
         if result.interrupted:
             console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
                           f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
@@ -237,6 +246,8 @@ def verify(
     falsify: int = typer.Option(0, "--falsify", help="Also sample N points and run gradient ascent on "
                                 "lambda_max(Q(x)); a positive value is a counterexample (FALSIFIED)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the falsifier."),
+    max_memory: int = typer.Option(4096, "--max-memory", help="MiB the verifier may use; it works in batches that "
+                                   "fit, or refuses up front."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Re-check a certificate offline from its weights alone.
@@ -249,7 +260,7 @@ def verify(
     try:
         cert = artifact.load_certificate(certificate)
         res = verify_certificate(cert, search=search, falsify_n=falsify, seed=seed,
-                                 progress=RichProgress(err if as_json else out))
+                                 progress=RichProgress(err if as_json else out), max_memory=_mib(max_memory))
     except CcmcertError as exc:
         _fail(exc)
     rep = res.report

@@ -23,7 +23,7 @@ import torch
 
 from . import interval as iv
 from .bounds import ClosedLoop, algorithm1, q_upper_bound
-from .certify import (FALSIFIED, NullProgress, Report, falsify, region_search, sample_domain,
+from .certify import (DEFAULT_MAX_MEMORY, FALSIFIED, NullProgress, plan_batch, Report, falsify, region_search, sample_domain,
                       theorem2)
 from .gridbound import grid_bound
 from .errors import ConfigError
@@ -122,7 +122,7 @@ def thm2_loss(loop: ClosedLoop, c12: float, margin: float, nu: float) -> tuple[t
 
 
 def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
-          checkpoint=None, resume: dict | None = None, verify_batch: int = 4096) -> TrainResult:
+          checkpoint=None, resume: dict | None = None, max_memory: int | None = None) -> TrainResult:
     """Train until the verifier certifies, the rounds or the time run out, or `should_stop()`.
 
     `checkpoint(state: dict)` is called periodically and on interruption with a
@@ -133,6 +133,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     loop, K = build_loop(spec, seed)
+    if cert.method == "box":
+        plan_batch(loop, cert.max_boxes, max_memory or DEFAULT_MAX_MEMORY)  # refuse up front, before training
     dyn = loop.dynamics
     domain = dyn.domain
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
@@ -206,7 +208,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             remaining = max(5.0, time_limit - elapsed)
             # Early rounds get a small budget: their job is to find the boxes to train on.
             budget = cert.max_boxes if rnd >= cfg.rounds - 1 else max(20_000, cert.max_boxes // 8)
-            report = region_search(loop, domain, cert.delta, budget, cert.max_depth, batch=verify_batch,
+            report = region_search(loop, domain, cert.delta, budget, cert.max_depth, 
+                                   max_memory=max_memory or DEFAULT_MAX_MEMORY,
                                    time_limit=min(remaining, max(10.0, 0.25 * time_limit)), should_stop=should_stop)
             entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
             entry["boxes"] = report.evidence.get("boxes")
@@ -242,7 +245,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
         if cert.method == "thm2":
             report = theorem2(loop, domain)
         else:
-            report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth, batch=verify_batch,
+            report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth, 
+                                   max_memory=max_memory or DEFAULT_MAX_MEMORY,
                                    time_limit=max(30.0, time_limit - (time.time() - t0)), should_stop=should_stop)
             if should_stop():
                 if checkpoint is not None:

@@ -112,3 +112,20 @@ def test_theorem2_certifies_fully_actuated_linear_system_with_margin():
     assert rep.certified, rep.reason
     spec, loop = linear_loop(A, B, K, 1.01 * rstar)
     assert not theorem2(loop, loop.dynamics.domain).certified
+
+
+def test_memory_limit_batches_or_refuses():
+    from ccmcert.certify import plan_batch
+    from ccmcert.errors import ConfigError
+    A, B, K, M = CASES[0]
+    spec, loop = linear_loop(A, B, K, 0.9 * threshold_rho(A, B, K, M), M)
+    with pytest.raises(ConfigError, match="--max-memory"):
+        plan_batch(loop, 10_000_000, 300 << 20)
+    small = plan_batch(loop, 1000, (256 << 20) + (1 << 20))
+    assert 1 <= small < plan_batch(loop, 1000, 4 << 30)
+    # the same verdict and proof in small batches
+    a = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12)
+    b = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, max_memory=(256 << 20) + (8 << 20))
+    assert a.certified and b.certified
+    assert np.array_equal(a.proof.bits, b.proof.bits)
+    np.testing.assert_array_equal(a.proof.margins, b.proof.margins)
