@@ -23,8 +23,8 @@ import torch
 
 from . import interval as iv
 from .bounds import ClosedLoop, algorithm1, q_upper_bound
-from .certify import (DEFAULT_MAX_MEMORY, FALSIFIED, NullProgress, plan_batch, Report, falsify, region_search, sample_domain,
-                      theorem2)
+from .certify import (DEFAULT_MAX_MEMORY, FALSIFIED, NullProgress, Report, falsify, plan_batch, region_search,
+                      sample_domain, theorem2)
 from .gridbound import grid_bound
 from .errors import ConfigError
 from .interval import Interval
@@ -67,13 +67,18 @@ def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
     if cc.prestabilize == "lqr":
         Qw = np.asarray(cc.lqr.get("Q", np.eye(n)), dtype=float)  # validated by spec._lqr_weights
         Rw = np.asarray(cc.lqr.get("R", np.eye(m)), dtype=float)
-        try:
-            K_np, X = lqr(A, B, Qw, Rw, shift=1.5 * cert.rho)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise ConfigError(f"{spec.path}: controller.prestabilize: lqr: the linearization at x* is not stabilizable"
-                              f" with rate {1.5 * cert.rho:g} ({exc}); set prestabilize: none") from None
-        K = torch.tensor(K_np, dtype=DTYPE)
-        M0 = torch.tensor(X / np.linalg.eigvalsh(X)[-1], dtype=DTYPE)
+        # Prescribed degree of stability 1.5 rho; if the linearization cannot reach it, a
+        # weaker one, and failing that no prestabilization: training and the verifier then
+        # say what holds (an uncontrollable mode slower than rho makes the claim false at x*).
+        for shift in (1.5 * cert.rho, 1.05 * cert.rho, 0.0):
+            try:
+                K_np, X = lqr(A, B, Qw, Rw, shift=shift)
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+            if np.all(np.isfinite(K_np)) and np.all(np.isfinite(X)):
+                K = torch.tensor(K_np, dtype=DTYPE)
+                M0 = torch.tensor(X / np.linalg.eigvalsh(X)[-1], dtype=DTYPE)
+                break
     ctrl = Controller(n, m, cc.hidden, cc.alpha, dyn.x_star, dyn.u_star, K, cc.scale, cc.anchor, seed)
     if cert.metric == "identity":
         M0 = None
@@ -170,6 +175,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             rounds = start_round  # structural limit (docs/theory.md, section 4): no training can make the rows hold
 
     report: Report | None = None
+    final_done = False  # whether a full-budget search already ran
     rnd = start_round
     progress.start(float(rounds), "training")
     interrupted = False
@@ -178,6 +184,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             if should_stop():
                 interrupted = True
                 break
+            if step and time.time() - t0 > time_limit:
+                break  # out of time: this round's verifier run decides
             opt.zero_grad()
             if cert.method == "thm2":
                 loss, stats = thm2_loss(loop, c12, cfg.margin, cfg.nu)
@@ -204,13 +212,15 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
                 c12 = gb.c1 + gb.c2
             report = theorem2(loop, domain) if stats["rows_ok"] == spec.n else None
             entry["certified_fraction"] = 1.0 if report is not None and report.certified else 0.0
-        elif stats["sampled_max"] < 0 or rnd == cfg.rounds - 1:
+        elif stats["sampled_max"] < 0 or rnd == rounds - 1 or elapsed > time_limit:
             remaining = max(5.0, time_limit - elapsed)
             # Early rounds get a small budget: their job is to find the boxes to train on.
-            budget = cert.max_boxes if rnd >= cfg.rounds - 1 else max(20_000, cert.max_boxes // 8)
-            report = region_search(loop, domain, cert.delta, budget, cert.max_depth, 
-                                   max_memory=max_memory or DEFAULT_MAX_MEMORY,
-                                   time_limit=min(remaining, max(10.0, 0.25 * time_limit)), should_stop=should_stop)
+            final = rnd >= rounds - 1 or elapsed > time_limit
+            final_done = final
+            budget = cert.max_boxes if final else max(20_000, cert.max_boxes // 8)
+            report = region_search(loop, domain, cert.delta, budget, cert.max_depth,
+                                   max_memory=max_memory or DEFAULT_MAX_MEMORY, should_stop=should_stop,
+                                   time_limit=remaining if final else min(remaining, max(10.0, 0.25 * time_limit)))
             entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
             entry["boxes"] = report.evidence.get("boxes")
             if report.verdict == FALSIFIED:
@@ -241,13 +251,13 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
         return TrainResult(loop, None, None, history, time.time() - t0, rnd, True, K)
 
     # Final verdict: search once more with the full budget if needed, then the falsifier.
-    if report is None or not report.certified:
+    if report is None or not (report.certified or final_done):
         if cert.method == "thm2":
             report = theorem2(loop, domain)
         else:
-            report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth, 
-                                   max_memory=max_memory or DEFAULT_MAX_MEMORY,
-                                   time_limit=max(30.0, time_limit - (time.time() - t0)), should_stop=should_stop)
+            report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth,
+                                   max_memory=max_memory or DEFAULT_MAX_MEMORY, should_stop=should_stop,
+                                   time_limit=max(10.0, time_limit - (time.time() - t0)))
             if should_stop():
                 if checkpoint is not None:
                     checkpoint(state(rnd + 1))

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ccmcert.bounds import ClosedLoop, algorithm1, controller_jacobian_box, q_upper_bound
+from ccmcert.bounds import ClosedLoop, algorithm1, controller_jacobian_box, neural_metric_box, q_upper_bound
 from ccmcert.interval import Interval
 from ccmcert.nets import ConstantMetric, Controller, IdentityMetric, NeuralMetric
 from ccmcert.spec import load_system
@@ -194,6 +194,31 @@ def test_controller_jacobian_box_shrinks_with_the_box():
     for a, b in zip(widths, widths[1:]):
         assert b < a
     assert widths[-1] < 1e-3 * widths[0]
+
+
+# ------------------------------------------------ the neural metric over boxes
+
+
+@pytest.mark.parametrize("rel", [0.3, 0.02, 0.0])
+@pytest.mark.parametrize("name", ["pendulum", "manchester3d"])
+def test_neural_metric_box_encloses_M_and_Mdot(name, rel):
+    spec = SPECS[name]
+    dyn = spec.dynamics
+    metric = random_metric(spec, "neural", 5)
+    box = random_boxes(spec, 16, rel, seed=21)
+    with torch.no_grad():
+        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box))
+        assert M_box.lo.shape == mdot_box.lo.shape == (16, spec.n, spec.n)
+        P = points_in(box, 30, seed=22)
+        X = P.reshape(-1, spec.n)
+        M = metric(X).reshape(16, -1, spec.n, spec.n)
+        Md = metric.mdot(X, dyn.f(X)).reshape(16, -1, spec.n, spec.n)
+    for name_, r, v in (("M", M_box, M), ("Mdot", mdot_box, Md)):
+        assert not bool(torch.isnan(r.lo).any() or torch.isnan(r.hi).any())
+        ok = (r.lo[:, None] <= v) & (v <= r.hi[:, None])
+        assert bool(ok.all()), f"{name_} not enclosed: {v[~ok][:3].tolist()}"
+    if rel == 0.0:
+        assert float((M_box.hi - M_box.lo).max()) < 1e-9 * (1 + float(M.abs().max()))
 
 
 # -------------------------------------------------- the bound of lambda_max(Q)

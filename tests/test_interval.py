@@ -202,6 +202,39 @@ def test_mul(data):
                  lambda x, y: exact(x) * exact(y), "mul")
 
 
+SIGN_KINDS = ("neg", "pos", "straddle", "touch0_lo", "touch0_hi", "point", "zero")
+
+
+@st.composite
+def signed_intervals(draw, kind, size=3, mag=100.0):
+    """Intervals of one sign structure, with random magnitudes: the cases of Func2 and Func3."""
+    out = []
+    for _ in range(size):
+        u, v = sorted((draw(fin(1e-3, mag)), draw(fin(1e-3, mag))))
+        out.append({"neg": (-v, -u), "pos": (u, v), "straddle": (-u, v), "touch0_lo": (0.0, v),
+                    "touch0_hi": (-v, 0.0), "point": (u, u) if draw(st.booleans()) else (-u, -u),
+                    "zero": (0.0, 0.0)}[kind])
+    return out
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+@pytest.mark.parametrize("ka", SIGN_KINDS)
+@pytest.mark.parametrize("kb", SIGN_KINDS)
+def test_mul_every_sign_case(ka, kb, data):
+    # every combination of the operands' sign structures (the paper's Func3 misses neg x pos)
+    pa, pb = data.draw(signed_intervals(ka)), data.draw(signed_intervals(kb))
+    check_binary(iv.mul, pa, pb, data.draw(fractions01(2)), data.draw(fractions01(2)),
+                 lambda x, y: exact(x) * exact(y), "mul")
+    A = Interval(T([p[0] for p in pa])[:, None, None], T([p[1] for p in pa])[:, None, None])
+    B = Interval(T([p[0] for p in pb])[:, None, None], T([p[1] for p in pb])[:, None, None])
+    r = iv.matmul(A, B)  # 1 x 1 matrices: the corrected Func3 on the same cases
+    for i, ((al, ah), (bl, bh)) in enumerate(zip(pa, pb)):
+        for x in (al, ah):
+            for y in (bl, bh):
+                assert_encloses(r, (i, 0, 0), exact(x) * exact(y), "matmul 1x1")
+
+
 def _exact_inv(x):
     return UNDEF if x == 0 else 1 / exact(x)
 

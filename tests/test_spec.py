@@ -284,9 +284,9 @@ def test_fuzz_arbitrary_text(text):
     must_be_spec_or_spec_error(text)
 
 
-# Integers are kept within float range: the overflow of larger ones is
-# test_huge_integer_is_a_spec_error's (a known bug).
-scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**300, 10**300), st.floats(),
+# Integers include ones beyond float range (10**400), which once escaped as OverflowError.
+scalars = st.one_of(st.none(), st.booleans(), st.integers(), st.sampled_from([10**400, -10**400, 2**53 + 1]),
+                    st.floats(),
                     st.text(max_size=12), st.sampled_from(["theta", "omega", "pi", "sin(theta)", "1/0", "tau",
                                                            "x**2", "thm2", "box", "neural", "identity"]))
 structures = st.recursive(scalars, lambda kids: st.one_of(st.lists(kids, max_size=4),
@@ -350,7 +350,8 @@ def test_fuzz_expressions(src):
 BIG = 10**400  # a YAML integer too large for float64
 
 
-# (the first three escaped as OverflowError until spec.py guarded parse_expr's float())
+# (these escaped as OverflowError, "int too large to convert to float", until spec.py guarded
+# the float() calls in parse_expr and build_config)
 @pytest.mark.parametrize("where", ["parameter", "expression", "domain"])
 def test_huge_integer_is_a_spec_error(where):
     text = {
@@ -365,8 +366,11 @@ def test_huge_integer_is_a_spec_error(where):
 @pytest.mark.parametrize("setting", ["train: {rounds: BIG}", "certificate: {method: box, max_boxes: BIG}",
                                      "controller: {hidden: [32, 32], scale: BIG}"])
 def test_huge_integer_setting_is_a_spec_error(setting):
-    text = variant(lambda d: d.pop(setting.split(":")[0], None)) + setting.replace("BIG", str(BIG)) + "\n"
-    must_be_spec_or_spec_error(text)
+    section = setting.split(":")[0]
+    text = variant(lambda d: d.pop(section, None)) + setting.replace("BIG", str(BIG)) + "\n"
+    with pytest.raises(SpecError) as e:
+        loads_system(text)
+    assert e.value.key.startswith(section + ".")
 
 
 # (escaped as RecursionError until spec.py caught it in ast.parse and build())
