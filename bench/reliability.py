@@ -91,8 +91,8 @@ def main() -> None:
     for kind in KINDS:
         c = res.get(kind, {})
         print(f"| {kind} | {sum(c.values())} | {c.get('passed', 0)} | {c.get('failed', 0)} |")
-    print(f"| sampling sweep of every shipped system: points checked against f, df/dx and Q(B) enclosures "
-          f"| {sweep['points']} | {sweep['points'] - (1 if sweep['violations'] else 0) * 0} | {sweep['violations']} violations |")
+    print(f"| sampling sweep: points of every shipped system checked against the f, df/dx and Q(B) enclosures "
+          f"| {sweep['points']} | {sweep['points'] - sweep['violations']} | {sweep['violations']} |")
     print("machine:", machine())
     write_json("reliability", {"tests": {k: dict(v) for k, v in res.items()}, "sweep": sweep, "machine": machine()})
 
