@@ -24,14 +24,7 @@ SPECS = {name: load_system(ROOT / "systems" / f"{name}.yaml")
          for name in ("pendulum", "manchester3d", "inverted_pendulum", "coupled_oscillators")}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Batched tiny matmuls are ~50x slower with several threads on a loaded 2-core box;
-    set one thread for this module only, and restore the setting afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_controller(spec, seed, hidden=(12, 10), alpha=0.3, scale=None, anchor=True):

@@ -23,14 +23,7 @@ def spec_of(name):
 SPECS = {name: spec_of(name) for name in ("pendulum", "manchester3d", "inverted_pendulum", "coupled_oscillators")}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Batched tiny matmuls are ~50x slower with several threads on a loaded 2-core box;
-    set one thread for this module only, and restore the setting afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_controller(n, m, seed, anchor=True, hidden=(8, 6), alpha=0.3, scale=None, x_star=None, u_star=None):
