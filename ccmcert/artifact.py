@@ -310,7 +310,8 @@ def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float,
     """Everything a certificate file holds, as tensors and plain data."""
     proof = None
     if report.proof is not None:
-        proof = {**pack_bits(report.proof.bits), "margins": torch.from_numpy(report.proof.margins.astype(np.float64))}
+        proof = {**pack_bits(report.proof.bits), "margins": torch.from_numpy(report.proof.margins.astype(np.float64)),
+                 "dims": torch.from_numpy(report.proof.dims.astype(np.uint8))}
     verdict = plain({"verdict": report.verdict, "reason": report.reason, "method": report.method,
                      "counterexample": report.counterexample, "counterexample_lambda": report.counterexample_lambda,
                      "evidence": {k: v for k, v in report.evidence.items() if k not in ("L", "U", "du_lower", "du_upper")}})

@@ -221,6 +221,12 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     gersh = diagC + diagR + off
     gersh = gersh + 4 * (n + 2) * UNIT * (diagC.abs() + diagR + off)  # round-off of these sums
     ub = gersh.max(-1).values
+    # Weyl + Perron-Frobenius: every symmetric E with |E| <= R has |E|_2 <= lambda_max(R), so
+    # lambda_max <= lambda_max(C) + lambda_max(R); often far tighter than row sums for large n.
+    lamC = torch.linalg.eigvalsh(C)[..., -1]
+    lamR = torch.linalg.eigvalsh(R)[..., -1]
+    slack = 16 * n * UNIT * (C.flatten(-2).norm(dim=-1) + R.flatten(-2).norm(dim=-1)) + 1e-300
+    ub = torch.minimum(ub, lamC + lamR + slack)
     if n <= ROHN_MAX_N and not train:
         todo = (ub > -loop.delta) & ~bad
         if bool(todo.any()):

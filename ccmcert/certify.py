@@ -55,10 +55,11 @@ class NullProgress:
 @dataclass
 class Proof:
     """A partition of X as a split tree: one bit per node in breadth-first order
-    (1 = split along the widest scaled side, 0 = leaf), and each leaf's bound."""
+    (1 = bisected, 0 = leaf), the side bisected at each split node, and each leaf's bound."""
 
     bits: np.ndarray        # uint8 of 0/1, one per node
     margins: np.ndarray     # float64, lambda_max(Q) upper bound of each leaf, in leaf order
+    dims: np.ndarray        # uint8, the side bisected at each split node, in node order
 
     @property
     def n_leaves(self) -> int:
@@ -93,17 +94,53 @@ class Report:
 # --------------------------------------------------------------- the partition
 
 
-def split(boxes: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Bisect each box (N, n, 2) along its widest scaled side (lowest index on ties).
-    Children in order: lower half, upper half. Deterministic: the decoder calls this too."""
-    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
-    k = width.argmax(dim=1)
-    mid = 0.5 * (boxes[torch.arange(boxes.shape[0]), k, 0] + boxes[torch.arange(boxes.shape[0]), k, 1])
-    lower, upper = boxes.clone(), boxes.clone()
+def widest_side(boxes: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """The widest scaled side of each box (lowest index on ties)."""
+    return ((boxes[:, :, 1] - boxes[:, :, 0]) / scale).argmax(dim=1)
+
+
+def split(boxes: torch.Tensor, dims: torch.Tensor) -> torch.Tensor:
+    """Bisect each box (N, n, 2) along its side dims[i]. Children in order: lower half,
+    upper half. The decoder of a proof calls this with the recorded dims."""
     idx = torch.arange(boxes.shape[0])
-    lower[idx, k, 1] = mid
-    upper[idx, k, 0] = mid
+    mid = 0.5 * (boxes[idx, dims, 0] + boxes[idx, dims, 1])
+    lower, upper = boxes.clone(), boxes.clone()
+    lower[idx, dims, 1] = mid
+    upper[idx, dims, 0] = mid
     return torch.stack([lower, upper], dim=1).reshape(-1, *boxes.shape[1:])
+
+
+def choose_splits(loop: ClosedLoop, boxes: torch.Tensor, scale: torch.Tensor, batch: int,
+                  rule: str = "best") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The side to bisect for each failing box, its children and their bounds.
+
+    `best` tries every side and keeps the one whose worse child has the smaller bound
+    (ties to the widest scaled side): it costs n bound evaluations per box instead of
+    one, and stops the search from splitting coordinates the bound does not depend on.
+    `widest` bisects the widest scaled side. Either way the chosen sides are recorded in
+    the proof, so the re-check does not depend on the rule."""
+    N, n = boxes.shape[0], boxes.shape[1]
+    widest = widest_side(boxes, scale)
+    if rule == "widest" or n == 1:
+        kids = split(boxes, widest)
+        return widest, kids, _bounds_chunked(loop, kids, batch)
+    scores, kid_ubs = [], []
+    for k in range(n):
+        dims = torch.full((N,), k, dtype=torch.long)
+        ub = _bounds_chunked(loop, split(boxes, dims), batch).reshape(N, 2)
+        # a side of zero width cannot be split; prefer the widest side on equal scores
+        score = torch.where(boxes[:, k, 1] > boxes[:, k, 0], ub.max(dim=1).values, torch.full((N,), math.inf, dtype=DTYPE))
+        scores.append(score)
+        kid_ubs.append(ub)
+    S = torch.stack(scores, dim=1)  # (N, n)
+    S = torch.where(torch.isnan(S), torch.full_like(S, math.inf), S)
+    best = S.min(dim=1, keepdim=True).values
+    tie = S <= best  # sides achieving the best score
+    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
+    dims = torch.where(tie, width, torch.full_like(width, -1.0)).argmax(dim=1)
+    dims = torch.where(torch.isinf(best[:, 0]), widest, dims)
+    ubs = torch.stack(kid_ubs, dim=1)[torch.arange(N), dims]  # (N, 2)
+    return dims, split(boxes, dims), ubs.reshape(-1)
 
 
 def _as_interval(boxes: torch.Tensor) -> Interval:
@@ -139,7 +176,8 @@ def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
 
 def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
                   batch: int | None = None, progress=None, time_limit: float | None = None,
-                  keep_failed: int = 4096, should_stop=lambda: False, max_memory: int = DEFAULT_MAX_MEMORY) -> Report:
+                  keep_failed: int = 4096, should_stop=lambda: False, max_memory: int = DEFAULT_MAX_MEMORY,
+                  split_rule: str = "best") -> Report:
     """Branch and bound over sub-boxes of `domain` (n, 2) (docs/theory.md, section 5),
     within `max_memory` bytes (see `plan_batch`)."""
     progress = progress or NullProgress()
@@ -153,8 +191,10 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
     examined, depth, certified_vol = 0, 0, 0.0
     worst_box, worst_bound = None, -math.inf
     progress.start(1.0, "verifying")
+    level_ub = None
+    dims_all: list[np.ndarray] = []
     while level.shape[0]:
-        ub = _bounds_chunked(loop, level, batch)
+        ub = _bounds_chunked(loop, level, batch) if level_ub is None else level_ub
         examined += level.shape[0]
         ok = ub <= -delta
         fail = ~ok
@@ -186,10 +226,15 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
             return _unknown(loop, why, examined, depth, certified_vol, worst_box, worst_bound,
                             failing[order], delta, t0)
         bits.append(fail.to(torch.uint8).numpy())
-        level = split(failing, scale) if failing.shape[0] else failing
+        if failing.shape[0]:
+            dims, level, level_ub = choose_splits(loop, failing, scale, batch, split_rule)
+            dims_all.append(dims.to(torch.uint8).numpy())
+        else:
+            level = failing
         depth += 1
     progress.stop()
-    proof = Proof(np.concatenate(bits), np.concatenate(margins))
+    proof = Proof(np.concatenate(bits), np.concatenate(margins),
+                  np.concatenate(dims_all) if dims_all else np.zeros(0, dtype=np.uint8))
     return Report(CERTIFIED, "box", loop.rho,
                   f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= -{delta:g}",
                   evidence={"boxes": examined, "leaves": proof.n_leaves, "depth": depth, "delta": delta,
@@ -209,15 +254,19 @@ def _unknown(loop, why, examined, depth, vol, worst_box, worst_bound, open_boxes
     return r
 
 
-def decode_leaves(bits: np.ndarray, domain: torch.Tensor, max_nodes: int):
+def decode_leaves(bits: np.ndarray, dims: np.ndarray, domain: torch.Tensor, max_nodes: int):
     """Regenerate the leaves of a split tree, level by level: yields (N, n, 2) tensors.
-    Raises ValueError if the bits do not describe a finished tree."""
-    scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
+    Raises ValueError if the bits and sides do not describe a finished tree of X."""
+    n = domain.shape[0]
     level = domain[None].clone()
-    pos = 0
-    total = int(bits.shape[0])
+    pos, dpos = 0, 0
+    total, n_dims = int(bits.shape[0]), int(dims.shape[0])
     if total > max_nodes:
         raise ValueError(f"the proof has {total} nodes, over the limit {max_nodes}")
+    if bits.size and int(bits.max()) > 1:
+        raise ValueError("the proof's split bits are not 0 or 1")
+    if dims.size and int(dims.max()) >= n:
+        raise ValueError(f"the proof names a side {int(dims.max())} of a {n}-state box")
     while level.shape[0]:
         k = level.shape[0]
         if pos + k > total:
@@ -225,9 +274,16 @@ def decode_leaves(bits: np.ndarray, domain: torch.Tensor, max_nodes: int):
         b = torch.from_numpy(bits[pos:pos + k].astype(bool))
         pos += k
         yield level[~b]
-        level = split(level[b], scale) if bool(b.any()) else level[:0]
+        s = int(b.sum())
+        if dpos + s > n_dims:
+            raise ValueError("the proof records fewer split sides than split nodes")
+        d = torch.from_numpy(dims[dpos:dpos + s].astype(np.int64))
+        dpos += s
+        level = split(level[b], d) if s else level[:0]
     if pos != total:
         raise ValueError(f"the proof's split tree has {total - pos} bits left over")
+    if dpos != n_dims:
+        raise ValueError(f"the proof records {n_dims - dpos} split sides too many")
 
 
 def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: float, batch: int | None = None,
@@ -244,7 +300,7 @@ def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: 
     worst, worst_box, failed = -math.inf, None, 0
     progress.start(float(proof.n_leaves), "re-checking leaves")
     try:
-        for leaves in decode_leaves(proof.bits, domain, max_nodes):
+        for leaves in decode_leaves(proof.bits, proof.dims, domain, max_nodes):
             ub = _bounds_chunked(loop, leaves, batch)
             got.append(ub)
             bad = ub > -delta

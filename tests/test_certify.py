@@ -57,26 +57,42 @@ def test_identity_metric_never_certifies_the_pendulum():
 def test_split_tree_roundtrip_partitions_domain():
     dom = torch.tensor([[-1.0, 2.0], [0.0, 1.0], [-3.0, 3.0]], dtype=torch.float64)
     gen = np.random.default_rng(0)
-    # a random tree: split each node with probability 0.6 down to depth 6
+    # a random tree: split each node with probability 0.6 along a random side, down to depth 6
     level = dom[None]
-    bits, leaves = [], []
+    bits, dims, leaves = [], [], []
     for depth in range(7):
         b = gen.random(level.shape[0]) < (0.6 if depth < 6 else 0.0)
+        b[0] = b[0] or depth == 0  # the root is split
         bits.append(b.astype(np.uint8))
         leaves.append(level[torch.from_numpy(~b)])
-        level = split(level[torch.from_numpy(b)], dom[:, 1] - dom[:, 0]) if b.any() else level[:0]
+        d = gen.integers(0, 3, int(b.sum())).astype(np.uint8)
+        dims.append(d)
+        level = split(level[torch.from_numpy(b)], torch.from_numpy(d.astype(np.int64))) if b.any() else level[:0]
         if not level.shape[0]:
             break
-    bits = np.concatenate(bits)
-    got = torch.cat(list(decode_leaves(bits, dom, 10**6)))
+    bits, dims = np.concatenate(bits), np.concatenate(dims)
+    assert dims.size >= 3
+    got = torch.cat(list(decode_leaves(bits, dims, dom, 10**6)))
     want = torch.cat(leaves)
     assert torch.equal(got, want)
     vol = ((got[:, :, 1] - got[:, :, 0]).prod(1)).sum()
     assert float(vol) == pytest.approx(float((dom[:, 1] - dom[:, 0]).prod()), rel=1e-12)
-    with pytest.raises(ValueError):
-        list(decode_leaves(bits[:-1], dom, 10**6))
-    with pytest.raises(ValueError):
-        list(decode_leaves(np.concatenate([bits, [0]]), dom, 10**6))
+    for bad_bits, bad_dims in ((bits[:-1], dims), (np.concatenate([bits, [0]]), dims), (bits, dims[:-1]),
+                               (bits, np.concatenate([dims, [0]])), (bits, np.concatenate([[3], dims[1:]]).astype(np.uint8))):
+        with pytest.raises(ValueError):
+            list(decode_leaves(bad_bits, bad_dims, dom, 10**6))
+
+
+def test_best_split_skips_sides_the_bound_ignores():
+    """On a linear system with a box of one irrelevant wide side, the recorded sides are
+    never that side when the bound does not depend on it, and re-checking works."""
+    A, B, K, M = CASES[0]
+    spec, loop = linear_loop(A, B, K, 0.9 * threshold_rho(A, B, K, M), M)
+    best = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, split_rule="best")
+    widest = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, split_rule="widest")
+    assert best.certified and widest.certified
+    assert best.proof.n_leaves <= widest.proof.n_leaves
+    assert recheck_leaves(loop, loop.dynamics.domain, best.proof, 1e-9).certified
 
 
 def test_recheck_rejects_a_proof_for_a_weakened_controller():
