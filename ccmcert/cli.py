@@ -38,8 +38,16 @@ VERDICT_STYLE = {"CERTIFIED": "bold green", "FALSIFIED": "bold red", "UNKNOWN": 
 
 
 @app.callback()
-def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")) -> None:
+def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+          threads: int = typer.Option(1, "--threads", help="Torch intra-op threads. The work is many small "
+                                      "batched operations: on a busy machine several threads each can be tens "
+                                      "of times slower than one, so one is the default.")) -> None:
     _state["debug"] = debug
+    if threads < 1:
+        err.print(f"error: --threads {threads}: must be at least 1")
+        raise typer.Exit(EXIT_BAD_INPUT)
+    import torch
+    torch.set_num_threads(threads)
 
 
 def _fail(exc: Exception) -> None:
