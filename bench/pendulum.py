@@ -12,6 +12,8 @@ from pathlib import Path
 
 import torch
 
+torch.set_num_threads(1)  # as the CLI does: many small batched ops
+
 from _common import ROOT, machine, run_cli, table, write_json
 from ccmcert.artifact import load_certificate
 from ccmcert.bounds import controller_jacobian_box, q_upper_bound

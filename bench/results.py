@@ -18,6 +18,8 @@ import torch
 from _common import ROOT, machine, run_cli, table, write_json
 from ccmcert.certify import in_region
 
+TIME_LIMIT = 300  # seconds of training per run (--time-limit)
+
 
 def _with_domain(text: str, domain: dict[str, str]) -> str:
     for state, pair in domain.items():
@@ -66,7 +68,7 @@ def families() -> dict:
             (f"inverted pendulum [x* +- pi] x [-{w}, {w}]", _with_domain(inv, {"theta": "[2 - pi, 2 + pi]", "omega": f"[-{w}, {w}]"}), None)
             for w in (8, 16)],
         "manchester3d": [(f"manchester3d [-{h}, {h}]^3", _with_domain(m3, {s: f"[-{h}, {h}]" for s in ("x1", "x2", "x3")}),
-                          [10.0, 10.0, 10.0]) for h in (2, 3, 4, 5, 6)],
+                          [10.0, 10.0, 10.0]) for h in (2, 3, 4, 5)],
         "others": [(p.stem, p.read_text(), None) for p in sorted((ROOT / "systems").glob("*.yaml"))
                    if p.stem in ("vanderpol", "pvtol", "coupled_oscillators")],
     }
@@ -79,7 +81,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for fam in which:
             for name, text, pt in families()[fam]:
-                row = run(re.sub(r"[^A-Za-z0-9_]+", "_", name), text, 600, Path(tmp), pt)
+                row = run(re.sub(r"[^A-Za-z0-9_]+", "_", name), text, TIME_LIMIT, Path(tmp), pt)
                 row["run"] = name
                 rows.append(row)
                 print(row, flush=True)
@@ -87,7 +89,7 @@ def main() -> None:
             "ellipsoid_axes", "x0_in_region"]
     print(table(rows, cols))
     print("machine:", machine())
-    print("wrote", write_json("results", {"rows": rows, "machine": machine()}))
+    print("wrote", write_json("results-" + "-".join(which), {"rows": rows, "machine": machine()}))
 
 
 if __name__ == "__main__":
