@@ -163,7 +163,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     def state(rnd: int) -> dict:
         return {"controller": loop.controller.state_dict(), "metric": loop.metric.state_dict(),
                 "optimizer": opt.state_dict(), "round": rnd, "elapsed": time.time() - t0,
-                "hard_boxes": hard, "history": history, "seed": seed, "margin": margin}
+                "hard_boxes": hard, "history": history, "seed": seed}
 
     c12 = None
     rounds = cfg.rounds
@@ -176,9 +176,6 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
 
     report: Report | None = None
     final_done = False  # whether a full-budget search already ran
-    # The hinge margin doubles (up to 1) whenever every sample already meets it but the
-    # verifier still cannot certify: a larger margin is what the interval bounds need.
-    margin = float(resume.get("margin", cfg.margin)) if resume is not None else cfg.margin
     rnd = start_round
     progress.start(float(rounds), "training")
     interrupted = False
@@ -198,7 +195,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
                 if k_hard:
                     x = torch.cat([x, _sample_in(hard, k_hard, gen)])
                 hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen)] if hard.shape[0] else None
-                loss, stats = box_loss(loop, x, margin, hb)
+                loss, stats = box_loss(loop, x, cfg.margin, hb)
                 loss = cfg.nu * loss
             if float(loss.detach()) == 0.0 and step > 0:
                 break  # every hinge inactive: time for the verifier
@@ -207,7 +204,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
         if interrupted:
             break
         elapsed = time.time() - t0
-        entry = {"round": rnd + 1, "loss": float(loss.detach()), "elapsed": elapsed, "margin": margin, **stats}
+        entry = {"round": rnd + 1, "loss": float(loss.detach()), "elapsed": elapsed, **stats}
         if cert.method == "thm2":
             if c12 is not None and cert.metric == "constant":
                 with torch.no_grad():
@@ -232,8 +229,6 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
                 hard = torch.cat([hard, torch.stack([cex - w, cex + w], -1)[None]])[-4096:]
             elif not report.certified:
                 hard = torch.cat([hard, report.open_boxes])[-4096:]
-                if stats["sampled_max"] < -margin:
-                    margin = min(1.0, 2.0 * max(margin, 1e-3))
         else:
             entry["certified_fraction"] = 0.0
             report = None
