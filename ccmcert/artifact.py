@@ -298,8 +298,16 @@ def load_certificate(path: str | Path) -> Certificate:
             raise ArtifactError(path, f"field metric.config.hidden = {hid} is over the limit {MAX_WIDTH}")
     metric = make_metric(mc["kind"], n, eps, torch.tensor(spec.kernel, dtype=DTYPE), x_star, None, hidden=hid)
     _load_state(metric, rec["metric"].get("state", {}), "metric", path)
-    if mc["kind"] == "neural" and not torch.allclose(metric.kernel, torch.tensor(spec.kernel, dtype=DTYPE), atol=1e-12):
-        raise ArtifactError(path, "metric.state.kernel is not the basis of Ker(g^T) of the embedded system")
+    if mc["kind"] == "neural":
+        kernel = torch.tensor(spec.kernel, dtype=DTYPE)
+        if not torch.allclose(metric.kernel, kernel, atol=1e-12):
+            raise ArtifactError(path, "metric.state.kernel is not the basis of Ker(g^T) of the embedded system")
+        # The claim is about M(V^T (x - x*)) with the system's own V, whose V^T g is zero to
+        # round-off; the file's copy is only checked, never used.
+        with torch.no_grad():
+            metric.kernel.copy_(kernel)
+        if not torch.equal(metric.x_star, x_star):
+            raise ArtifactError(path, "metric.state.x_star disagrees with field 'x_star'")
     ctrl.requires_grad_(False)
     metric.requires_grad_(False)
     return Certificate(path, rec, spec, ctrl, metric)

@@ -97,7 +97,9 @@ def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int =
             bits = unpack_bits(pr["bits"], int(pr["n_bits"]))
             margins = pr["margins"].numpy().astype(np.float64)
             dims = pr["dims"].numpy().astype(np.uint8)
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        except KeyError as exc:
+            report = Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: it has no {exc} entry")
+        except (TypeError, ValueError, AttributeError) as exc:
             report = Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
         else:
             report = recheck_leaves(loop, domain, Proof(bits, margins, dims), cert.delta, tolerance=tolerance,
