@@ -28,12 +28,13 @@ DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
 MAX_BATCH = 8192
 
 
-def plan_batch(loop: ClosedLoop, max_boxes: int, max_memory: int) -> int:
+def plan_batch(loop: ClosedLoop, max_boxes: int, max_memory: int | None = None) -> int:
     """Boxes per torch call such that the search fits in `max_memory` bytes: the stored
     boxes of a level (at most `max_boxes`, three copies while splitting, plus one margin
     each) take their share first, the batch's working memory the rest. Refuses up front,
     with what to change, when even one box does not fit."""
     n = loop.dynamics.n
+    max_memory = max_memory or DEFAULT_MAX_MEMORY
     store = max_boxes * (3 * 2 * n * 8 + 16)
     per_box = bytes_per_box(loop)
     free = max_memory - store - (256 << 20)  # interpreter, torch and the model itself
@@ -94,11 +95,6 @@ class Report:
 # --------------------------------------------------------------- the partition
 
 
-def widest_side(boxes: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """The widest scaled side of each box (lowest index on ties)."""
-    return ((boxes[:, :, 1] - boxes[:, :, 0]) / scale).argmax(dim=1)
-
-
 def split(boxes: torch.Tensor, dims: torch.Tensor) -> torch.Tensor:
     """Bisect each box (N, n, 2) along its side dims[i]. Children in order: lower half,
     upper half. The decoder of a proof calls this with the recorded dims."""
@@ -120,7 +116,8 @@ def choose_splits(loop: ClosedLoop, boxes: torch.Tensor, scale: torch.Tensor, ba
     `widest` bisects the widest scaled side. Either way the chosen sides are recorded in
     the proof, so the re-check does not depend on the rule."""
     N, n = boxes.shape[0], boxes.shape[1]
-    widest = widest_side(boxes, scale)
+    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
+    widest = width.argmax(dim=1)  # lowest index on ties
     if rule == "widest" or n == 1:
         kids = split(boxes, widest)
         return widest, kids, _bounds_chunked(loop, kids, batch)
@@ -136,7 +133,6 @@ def choose_splits(loop: ClosedLoop, boxes: torch.Tensor, scale: torch.Tensor, ba
     S = torch.where(torch.isnan(S), torch.full_like(S, math.inf), S)
     best = S.min(dim=1, keepdim=True).values
     tie = S <= best  # sides achieving the best score
-    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
     dims = torch.where(tie, width, torch.full_like(width, -1.0)).argmax(dim=1)
     dims = torch.where(torch.isinf(best[:, 0]), widest, dims)
     ubs = torch.stack(kid_ubs, dim=1)[torch.arange(N), dims]  # (N, 2)
@@ -176,7 +172,7 @@ def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
 
 def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxes: int, max_depth: int,
                   batch: int | None = None, progress=None, time_limit: float | None = None,
-                  keep_failed: int = 4096, should_stop=lambda: False, max_memory: int = DEFAULT_MAX_MEMORY,
+                  keep_failed: int = 4096, should_stop=lambda: False, max_memory: int | None = None,
                   split_rule: str = "best") -> Report:
     """Branch and bound over sub-boxes of `domain` (n, 2) (docs/theory.md, section 5),
     within `max_memory` bytes (see `plan_batch`)."""
@@ -288,7 +284,7 @@ def decode_leaves(bits: np.ndarray, dims: np.ndarray, domain: torch.Tensor, max_
 
 def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: float, batch: int | None = None,
                    max_nodes: int = 50_000_000, tolerance: float = 1e-9, progress=None,
-                   max_memory: int = DEFAULT_MAX_MEMORY) -> Report:
+                   max_memory: int | None = None) -> Report:
     """Re-check a stored proof without searching: decode the leaves (which partition X
     by construction), recompute each leaf's bound, require <= -delta, and compare with
     the recorded margins."""

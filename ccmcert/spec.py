@@ -234,8 +234,10 @@ def _lqr_weights(raw: dict, n: int, m: int, path: str) -> dict:
             (isinstance(e, list) and all(isinstance(q, (int, float)) and not isinstance(q, bool) for q in e)) for e in v)
         if not ok:
             raise SpecError(path, where, f"expected {size} numbers or a {size}x{size} matrix, got {shown(v)}")
-        a = np.asarray(v, dtype=float) if all(not isinstance(e, list) for e in v) or all(
-            isinstance(e, list) and len(e) == size for e in v) else None
+        try:
+            a = np.asarray(v, dtype=float)
+        except ValueError:  # ragged rows
+            a = None
         if a is None or not ((a.ndim == 1 and a.shape == (size,)) or a.shape == (size, size)):
             raise SpecError(path, where, f"expected {size} numbers or a {size}x{size} matrix, got {shown(v)}")
         mat = np.diag(a) if a.ndim == 1 else a

@@ -23,7 +23,7 @@ import torch
 
 from . import interval as iv
 from .bounds import ClosedLoop, algorithm1, q_upper_bound
-from .certify import (DEFAULT_MAX_MEMORY, FALSIFIED, NullProgress, Report, falsify, plan_batch, region_search,
+from .certify import (FALSIFIED, NullProgress, Report, falsify, plan_batch, region_search,
                       sample_domain, theorem2)
 from .gridbound import grid_bound
 from .errors import ConfigError
@@ -139,7 +139,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     gen = torch.Generator().manual_seed(seed)
     loop, K = build_loop(spec, seed)
     if cert.method == "box":
-        plan_batch(loop, cert.max_boxes, max_memory or DEFAULT_MAX_MEMORY)  # refuse up front, before training
+        plan_batch(loop, cert.max_boxes, max_memory)  # refuse up front, before training
     dyn = loop.dynamics
     domain = dyn.domain
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
@@ -219,7 +219,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             final_done = final
             budget = cert.max_boxes if final else max(20_000, cert.max_boxes // 8)
             report = region_search(loop, domain, cert.delta, budget, cert.max_depth,
-                                   max_memory=max_memory or DEFAULT_MAX_MEMORY, should_stop=should_stop,
+                                   max_memory=max_memory, should_stop=should_stop,
                                    time_limit=remaining if final else min(remaining, max(10.0, 0.25 * time_limit)))
             entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
             entry["boxes"] = report.evidence.get("boxes")
@@ -256,7 +256,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             report = theorem2(loop, domain)
         else:
             report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth,
-                                   max_memory=max_memory or DEFAULT_MAX_MEMORY, should_stop=should_stop,
+                                   max_memory=max_memory, should_stop=should_stop,
                                    time_limit=max(10.0, time_limit - (time.time() - t0)))
             if should_stop():
                 if checkpoint is not None:

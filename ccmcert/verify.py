@@ -62,7 +62,6 @@ def equilibrium_residual(loop) -> float:
 def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int = 0, seed: int = 0,
                        tolerance: float = 1e-9, progress=None, max_boxes: int | None = None,
                        max_memory: int | None = None) -> VerifyResult:
-    mem = {"max_memory": max_memory} if max_memory else {}
     t0 = time.time()
     rec, spec = cert.record, cert.system
     loop = cert.loop()
@@ -87,7 +86,7 @@ def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int =
         report = theorem2(loop, domain, numbers=nums)
     elif search:
         report = region_search(loop, domain, cert.delta, max_boxes or spec.certificate.max_boxes,
-                               spec.certificate.max_depth, progress=progress, **mem)
+                               spec.certificate.max_depth, progress=progress, max_memory=max_memory)
     elif rec["proof"] is None:
         report = Report(UNKNOWN, "box", cert.rho, "the file holds no proof (no certified partition of X); "
                         "`ccmcert verify --search` searches for one")
@@ -103,7 +102,7 @@ def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int =
             report = Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
         else:
             report = recheck_leaves(loop, domain, Proof(bits, margins, dims), cert.delta, tolerance=tolerance,
-                                    progress=progress, **mem)
+                                    progress=progress, max_memory=max_memory)
 
     if resid > 1e-9 * scale and report.certified:
         report = Report(UNKNOWN, report.method, cert.rho,
