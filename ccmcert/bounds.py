@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import affine as af
 from . import interval as iv
 from .interval import UNIT, Interval
 from .nets import Controller, NeuralMetric
@@ -43,19 +44,16 @@ def algorithm1(ctrl: Controller) -> Interval:
     return iv.add(J, iv.point(-ctrl.K))
 
 
-def controller_jacobian_box(ctrl: Controller, box: Interval) -> Interval:
-    """Enclosure of du/dx over each box (B, n) -> (B, m, n).
-
-    Interval bound propagation gives each neuron's pre-activation interval [l, h];
-    sigma' is increasing, so its slope lies in [sigma'(l), sigma'(h)] within (alpha, 1).
-    Never looser than Algorithm 1, and shrinks to the point Jacobian with the box.
-    """
+def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[Interval]]:
+    """Interval bound propagation of du/dx, and the pre-activation intervals per layer."""
     B = box.lo.shape[0]
     z = box
     J: Interval | None = None
+    pres: list[Interval] = []
     for W, b in ctrl.layers():
         pre = iv.add(iv.matmul_point(W, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))), iv.point(b.unsqueeze(-1)))
         pre = Interval(pre.lo[..., 0], pre.hi[..., 0])  # (B, h)
+        pres.append(pre)
         slope = iv.activation_slope(pre, ctrl.alpha)
         if J is None:
             WJ = iv.point(W.expand(B, *W.shape))
@@ -67,7 +65,62 @@ def controller_jacobian_box(ctrl: Controller, box: Interval) -> Interval:
         out = iv.point(ctrl.W_o.expand(B, *ctrl.W_o.shape))
     else:
         out = iv.matmul_point(ctrl.W_o, J)
-    return iv.add(iv.scale(ctrl.scale, out), iv.point(-ctrl.K))
+    return iv.add(iv.scale(ctrl.scale, out), iv.point(-ctrl.K)), pres
+
+
+def _rows(a: af.Affine) -> af.Affine:
+    """A per-neuron form (B, h) as a column (B, h, 1), to scale the rows of a matrix."""
+    return af.Affine(a.c.unsqueeze(-1), a.G.unsqueeze(-2), a.e.unsqueeze(-1))
+
+
+def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Interval] | None = None) -> af.Affine:
+    """du/dx over each box as an affine form in the box's coordinates: (B, m, n) with n noise symbols.
+
+    The same forward pass as the interval propagation, in affine arithmetic: the
+    pre-activations are affine in x, sigma and sigma' are linearised by the mean value
+    theorem (with sigma' and sigma'' enclosed over the pre-activation's range, tightened by
+    `pres`), and the products D_l (W_l T_{l-1}) keep their linear parts. The error is
+    second order in the box's width, so on small boxes the enclosure approaches the true
+    range of each entry (docs/theory.md, section 5)."""
+    alpha = ctrl.alpha
+    sigma = lambda t: iv.leaky_softplus(t, alpha)  # noqa: E731
+    dsigma = lambda t: iv.leaky_softplus_slope(t, alpha)  # noqa: E731
+    slope = lambda t: iv.activation_slope_pieces(t, alpha)  # noqa: E731
+    curvature = lambda t: iv.activation_curvature_pieces(t, alpha)  # noqa: E731
+    layers = ctrl.layers()
+    z = af.from_box(box)
+    T: af.Affine | None = None
+    for l, (W, b) in enumerate(layers):
+        p = af.linear(W, z, b)  # (B, h)
+        P = p.interval() if pres is None else intersect(p.interval(), pres[l])
+        d = af.apply_univariate(p, P, dsigma, curvature)
+        T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
+        if l + 1 < len(layers):
+            z = af.apply_univariate(p, P, sigma, slope)
+    if T is None:
+        B, n = box.lo.shape
+        T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),
+                      torch.zeros(B, n, n, dtype=DTYPE))
+    return af.scale_add(ctrl.scale, af.linear(ctrl.W_o, T), -ctrl.K)
+
+
+def controller_jacobian_box(ctrl: Controller, box: Interval, affine: bool = True) -> Interval:
+    """Enclosure of du/dx over each box (B, n) -> (B, m, n).
+
+    Interval bound propagation gives each neuron's pre-activation interval [l, h];
+    sigma' is increasing, so its slope lies in [sigma'(l), sigma'(h)] within (alpha, 1).
+    Never looser than Algorithm 1, and shrinks to the point Jacobian with the box. With
+    `affine`, intersected with the affine form's enclosure (`controller_jacobian_affine`):
+    both contain every du/dx(x), x in B, so their intersection does too."""
+    nat, pres = _jacobian_natural(ctrl, box)
+    if not affine:
+        return nat
+    return intersect(nat, controller_jacobian_affine(ctrl, box, pres).interval())
+
+
+def intersect(a: Interval, b: Interval) -> Interval:
+    """The intersection of two enclosures of the same quantity."""
+    return Interval(torch.maximum(a.lo, b.lo), torch.minimum(a.hi, b.hi))
 
 
 # ------------------------------------------------------- metric over boxes

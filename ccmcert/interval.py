@@ -298,6 +298,42 @@ def activation_slope(a: Interval, alpha: float) -> Interval:
     return Interval(torch.clamp(r.lo, min=alpha), torch.clamp(r.hi, max=1.0))
 
 
+def _sigmoid_pieces(t: Tensor) -> tuple[Tensor, Tensor]:
+    """Enclosures of sigmoid over the pieces [t_i, t_{i+1}] of a non-decreasing grid t."""
+    s = torch.sigmoid(t)
+    m = s * REL + TINY
+    return (s[..., :-1] - m[..., :-1]).clamp(0.0, 1.0), (s[..., 1:] + m[..., 1:]).clamp(0.0, 1.0)
+
+
+def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma' = alpha + (1 - alpha) sigmoid over the pieces of the grid t: increasing."""
+    slo, shi = _sigmoid_pieces(t)
+    lo, hi = alpha + (1.0 - alpha) * slo, alpha + (1.0 - alpha) * shi
+    return (lo - (lo.abs() * REL + TINY)).clamp(min=alpha), (hi + (hi.abs() * REL + TINY)).clamp(max=1.0)
+
+
+def _curvature(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    # q(s) = s (1 - s) is concave with its peak 1/4 at s = 1/2: over [slo, shi] its minimum
+    # is at an end, its maximum at the end nearer 1/2 or at 1/2 itself.
+    qlo, qhi = slo * (1.0 - slo), shi * (1.0 - shi)
+    low = torch.minimum(qlo, qhi)
+    high = torch.where(shi <= 0.5, qhi, torch.where(slo >= 0.5, qlo, torch.full_like(qlo, 0.25)))
+    low, high = (1.0 - alpha) * low, (1.0 - alpha) * high
+    return (low - (low.abs() * REL + TINY)).clamp(min=0.0), \
+        (high + (high.abs() * REL + TINY)).clamp(max=0.25 * (1.0 - alpha) * (1 + REL))
+
+
+def activation_curvature(a: Interval, alpha: float) -> Interval:
+    """Enclosure of sigma'' = (1 - alpha) s (1 - s), s = sigmoid, over a (s is increasing)."""
+    s = _monotone_inc(torch.sigmoid, a)
+    return Interval(*_curvature(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0), alpha))
+
+
+def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma'' over the pieces of the grid t."""
+    return _curvature(*_sigmoid_pieces(t), alpha)
+
+
 # ----------------------------------------------------------------- matrix products
 
 

@@ -602,6 +602,32 @@ def test_activation_slope(pairs, ts, alpha):
     assert bool((r.lo >= alpha).all()) and bool((r.hi <= 1.0).all())
 
 
+def exact_curvature(s: float, alpha: float) -> float:
+    q = 1.0 / (1.0 + math.exp(-s))
+    return (1.0 - alpha) * q * (1.0 - q)
+
+
+@SETTINGS
+@given(scalar_intervals(-60.0, 60.0, specials=(0.0, 1e-3, -1e-3, 2.0)), fractions01(), fin(0.0, 0.95))
+def test_activation_curvature(pairs, ts, alpha):
+    r = check_unary(lambda a: iv.activation_curvature(a, alpha), pairs, ts,
+                    lambda s: exact_curvature(s, alpha), "sigma''")
+    assert bool((r.lo >= 0.0).all())
+
+
+@SETTINGS
+@given(st.lists(fin(-40.0, 40.0), min_size=2, max_size=9), fractions01(), fin(0.0, 0.95))
+def test_activation_pieces_enclose_each_piece(grid, ts, alpha):
+    t = T(sorted(grid))
+    for rule, exact in ((iv.activation_slope_pieces, exact_slope), (iv.activation_curvature_pieces, exact_curvature)):
+        lo, hi = rule(t, alpha)
+        assert lo.shape == (len(grid) - 1,)
+        for i in range(len(grid) - 1):
+            for p in inside_points(float(t[i]), float(t[i + 1]), ts):
+                v = exact(p, alpha)
+                assert float(lo[i]) <= v <= float(hi[i]), (rule.__name__, p, float(lo[i]), float(hi[i]))
+
+
 # ----------------------------------------------------------------- matrix products
 
 
