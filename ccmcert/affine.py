@@ -14,7 +14,7 @@ function is O(r^2), where the interval rules' dependency error is O(r).
 
 Round-off (docs/theory.md, "Round-off"): c and G are computed in plain float64; every
 rule adds to e Higham's bound gamma_k * (sum of the magnitudes it added up), and the
-sums that form e are themselves rounded up by `_up_sum`. A non-finite value anywhere
+sums that form e are themselves rounded up by `up_sum`. A non-finite value anywhere
 makes the concretised interval the whole line (fail closed).
 
 Smooth univariate functions (the activation sigma and its slope sigma') are split as
@@ -40,7 +40,7 @@ def _gamma(k: int) -> float:
     return (k + 2) * UNIT / (1.0 - (k + 2) * UNIT)
 
 
-def _up_sum(v: Tensor, terms: int) -> Tensor:
+def up_sum(v: Tensor, terms: int) -> Tensor:
     """A float sum of `terms` non-negative numbers, rounded up to cover its own round-off."""
     return v * (1.0 + 2.0 * _gamma(terms)) + TINY
 
@@ -53,7 +53,7 @@ class Affine(NamedTuple):
     @property
     def spread(self) -> Tensor:
         """max |value - c| over the set: sum |G| + e (rounded up)."""
-        return _up_sum(self.G.abs().sum(-1) + self.e, self.G.shape[-1] + 1)
+        return up_sum(self.G.abs().sum(-1) + self.e, self.G.shape[-1] + 1)
 
     def interval(self) -> Interval:
         """The concretisation: an interval enclosing every value."""
@@ -90,7 +90,7 @@ def linear(W: Tensor, a: Affine, b: Tensor | None = None) -> Affine:
     mag_G = torch.einsum("hj,bj...->bh...", absW, a.G.abs().sum(-1))
     e = torch.einsum("hj,bj...->bh...", absW, a.e)
     e = e + _gamma(j + 1) * (mag_c + mag_G)
-    return Affine(c, G, _up_sum(e, j + 3))
+    return Affine(c, G, up_sum(e, j + 3))
 
 
 def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
@@ -98,14 +98,14 @@ def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
     c = s * a.c + shift
     G = s * a.G
     e = abs(s) * a.e + 2.0 * UNIT * (abs(s) * a.c.abs() + shift.abs() + G.abs().sum(-1))
-    return Affine(c, G, _up_sum(e, a.G.shape[-1] + 3))
+    return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
 
 
 def add(a: Affine, b: Affine) -> Affine:
     c = a.c + b.c
     G = a.G + b.G
     e = a.e + b.e + UNIT * (c.abs() + G.abs().sum(-1))
-    return Affine(c, G, _up_sum(e, a.G.shape[-1] + 3))
+    return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
 
 
 def mul_point(a: Affine, w: Tensor) -> Affine:
@@ -113,7 +113,7 @@ def mul_point(a: Affine, w: Tensor) -> Affine:
     c = a.c * w
     G = a.G * w.unsqueeze(-1)
     e = a.e * w.abs() + UNIT * (c.abs() + G.abs().sum(-1))
-    return Affine(c, G, _up_sum(e, a.G.shape[-1] + 2))
+    return Affine(c, G, up_sum(e, a.G.shape[-1] + 2))
 
 
 def mul(a: Affine, b: Affine) -> Affine:
@@ -127,7 +127,7 @@ def mul(a: Affine, b: Affine) -> Affine:
     quad = (a.G.abs().sum(-1) + a.e) * (b.G.abs().sum(-1) + b.e)
     e = a.c.abs() * b.e + b.c.abs() * a.e + quad
     e = e + 2.0 * UNIT * (c.abs() + Ga.abs().sum(-1) + Gb.abs().sum(-1))
-    return Affine(c, G, _up_sum(e, 2 * k + 8))
+    return Affine(c, G, up_sum(e, 2 * k + 8))
 
 
 PIECES = 4  # sub-intervals of the pre-activation range in `apply_univariate`
@@ -191,4 +191,4 @@ def apply_univariate(a: Affine, P: Interval, phi, dphi, pieces: int = PIECES) ->
     e = half + lam.abs() * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) \
         + UNIT * G.abs().sum(-1)
     e = torch.where(finite & torch.isfinite(e), e, torch.full_like(e, math.inf))
-    return Affine(centre, G, _up_sum(e, a.G.shape[-1] + 6))
+    return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6))

@@ -22,6 +22,8 @@ from . import interval as iv
 from .interval import UNIT, Interval
 from .nets import Controller, NeuralMetric
 
+Tensor = torch.Tensor
+
 DTYPE = torch.float64
 
 
@@ -207,18 +209,59 @@ def _rohn_lambda_max(C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
 ROHN_MAX_N = 8
 
 
-def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, train: bool = False) -> torch.Tensor:
+def _deviation(a: Interval, c: Tensor) -> Tensor:
+    """A bound of |v - c| over v in a (rounded up)."""
+    return iv._up(torch.maximum(a.hi - c, c - a.lo))
+
+
+def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, df_aff: af.Affine | None,
+                   du_aff: af.Affine, df_r: Tensor, ok: Tensor) -> Tensor:
+    """The radius of V^T (Q(x) - Q_c) V over the box from the affine forms (inf where
+    they are not usable): with df/dx = c + sum_k G_k eps_k + d and du/dx likewise,
+
+        Q(x) - Q_c = sum_k eps_k Q_k + Sym[M d_df] + Sym[M g d_du],  Q_k = Sym[M (G_df,k + g G_du,k)],
+
+    so |V^T (Q(x) - Q_c) V| <= sum_k |V^T Q_k V| + the interval terms of the errors, plus
+    the round-off of forming and rotating the Q_k. Without an affine form of df/dx (a
+    non-smooth f) its interval radius stands in as the error and G_df = 0."""
+    Gdu = g @ du_aff.G.movedim(-1, 1)  # (B, k, n, n): g G_du,k
+    A_k = Gdu if df_aff is None else df_aff.G.movedim(-1, 1) + Gdu
+    MA = Mc.unsqueeze(1) @ A_k
+    Q_k = MA + MA.transpose(-1, -2)
+    Vt = V.transpose(-1, -2)
+    R = (Vt.unsqueeze(1) @ Q_k @ V.unsqueeze(1)).abs().sum(1)
+    e_df = df_r if df_aff is None else df_aff.e
+    R = R + _sym_abs_terms(VtM, Vt, e_df) + _sym_abs_terms(VtMg, Vt, du_aff.e)
+    n = Mc.shape[-1]
+    size = A_k.abs().sum(1) if df_aff is None else df_aff.G.abs().sum(-1) + g.abs() @ du_aff.G.abs().sum(-1)
+    mags = 2.0 * Mc.abs() @ size + Q_k.abs().sum(1)
+    absV = V.abs()
+    R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ mags @ absV)
+    R = af.up_sum(R, n * n + A_k.shape[1] + 8)
+    usable = ok[:, None, None] & torch.isfinite(R)
+    return torch.where(usable, R, torch.full_like(R, float("inf")))
+
+
+def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, train: bool = False,
+                  affine: bool = True) -> torch.Tensor:
     """Upper bound of lambda_max(Q(x)) over each box (B, n) -> (B,). Sound (docs/theory.md).
 
     `train=True` keeps the bound differentiable for the learner: the rotation V is
-    detached (the bound holds for any invertible V) and Rohn's test is skipped."""
+    detached (the bound holds for any invertible V) and Rohn's test is skipped.
+    `affine=True` adds the affine forms of df/dx and du/dx: the radius of V^T Q V about its
+    centre is then the element-wise smaller of the interval radius and the affine one."""
     dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
     B, n = box.lo.shape
     rho = loop.rho
     g = dyn.g
     if df is None:
         df = dyn.jacobian_interval(box)  # (B, n, n)
-    du = controller_jacobian_box(ctrl, box)  # (B, m, n)
+    du, pres = _jacobian_natural(ctrl, box)  # (B, m, n)
+    du_aff = df_aff = None
+    if affine:
+        du_aff = controller_jacobian_affine(ctrl, box, pres)
+        du = intersect(du, du_aff.interval())
+        df_aff = dyn.jacobian_affine(box)
     centre = box.mid
 
     # The metric at the centre; for a neural metric, the enclosed remainder
@@ -235,8 +278,17 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
         dMA = iv.matmul(dM, A_box)
         rem = iv.add(iv.add(iv.sym(dMA), mdot_box), iv.scale(2.0 * rho, dM))
 
+    # The centre of df/dx and du/dx: the affine forms' centres (their values at the box
+    # centre) where these are finite, else the intervals' midpoints.
     df_c, du_c = df.mid, du.mid
-    df_r, du_r = df.rad, du.rad
+    aff_ok = torch.zeros(B, dtype=torch.bool)
+    if du_aff is not None:
+        aff_ok = torch.isfinite(du_aff.c).flatten(1).all(1)
+        if df_aff is not None:
+            aff_ok &= torch.isfinite(df_aff.c).flatten(1).all(1)
+            df_c = torch.where(aff_ok[:, None, None], df_aff.c, df_c)
+        du_c = torch.where(aff_ok[:, None, None], du_aff.c, du_c)
+    df_r, du_r = _deviation(df, df_c), _deviation(du, du_c)
     A_c = df_c + g @ du_c
     MA = Mc @ A_c
     Q_c = MA + MA.transpose(-1, -2) + 2.0 * rho * Mc
@@ -255,10 +307,13 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     Vt = V.transpose(-1, -2)
     C = Vt @ Q_c @ V
     VtM = Vt @ Mc  # columns a_i = V^T M e_i
+    VtMg = VtM @ g
     R = _sym_abs_terms(VtM, Vt, df_r)  # df entries (i, j): Sym[M e_i e_j^T]
-    R = R + _sym_abs_terms(VtM @ g, Vt, du_r)  # du entries (a, j): Sym[M g e_a e_j^T]
-    # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
+    R = R + _sym_abs_terms(VtMg, Vt, du_r)  # du entries (a, j): Sym[M g e_a e_j^T]
     absV = V.abs()
+    if du_aff is not None:
+        R = torch.minimum(R, _affine_radius(Mc, g, V, VtM, VtMg, df_aff, du_aff, df_r, aff_ok))
+    # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
     # G bounds the magnitudes summed while forming Q_c (A_c = df_c + g du_c included).
     G = (Mc.abs() @ (df_c.abs() + g.abs() @ du_c.abs())) * 2.0 + 2.0 * rho * Mc.abs()
     if rem is not None:

@@ -103,6 +103,11 @@ class CompiledExpr:
                     f"supported: {', '.join(sorted(r.name for r in OPS.values()))}"
                 )
 
+    @property
+    def op_names(self) -> frozenset[str]:
+        """The names of the operations the expression uses."""
+        return frozenset(ins[2].name for ins in self._program if ins[0] == "op")
+
     def _run(self, inputs: list, make_const, apply, batch_shape, like) -> list:
         work: dict[int, object] = {}
         outs: list = [None] * (self.rows * self.cols)

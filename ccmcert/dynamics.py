@@ -1,5 +1,6 @@
 """The open-loop dynamics of a `SystemSpec`, compiled: f, df/dx and d2f/dx2 as
-batched float64 torch functions and as interval enclosures over boxes."""
+batched float64 torch functions and as interval enclosures over boxes, and df/dx over a
+box as an affine form (mean value theorem with the enclosed second derivatives)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,14 @@ from functools import cached_property
 import casadi as ca
 import torch
 
+from . import affine as af
 from .compile import CompiledExpr
-from .interval import Interval
+from .interval import UNIT, Interval
+
+# Operations whose derivative CasADi takes as zero across a jump (d|x|/dx = sign(x),
+# d sign(x)/dx = 0): where df/dx uses one, its second derivatives say nothing about how
+# df/dx varies, and no statement may rest on them (mean value forms, Lipschitz constants).
+NON_SMOOTH = frozenset({"fabs", "sign"})
 
 DTYPE = torch.float64
 
@@ -33,6 +40,12 @@ class Dynamics:
         H = ca.jacobian(ca.vec(J), self.spec.x)
         return CompiledExpr(H, self.spec.x, f"{self.spec.name}.d2f/dx2")
 
+    @cached_property
+    def smooth(self) -> bool:
+        """df/dx is continuously differentiable wherever it is defined, so d2f/dx2 bounds
+        its variation: no |.| or sign in f or df/dx."""
+        return not (NON_SMOOTH & (self._f.op_names | self._jac.op_names))
+
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """(B, n) -> (B, n)"""
         return self._f(x)[..., 0]
@@ -50,6 +63,23 @@ class Dynamics:
 
     def jacobian_interval(self, box: Interval) -> Interval:
         return self._jac.interval(box)
+
+    def jacobian_affine(self, box: Interval) -> af.Affine | None:
+        """df/dx over each box as an affine form in the box's coordinates (B, n, n; n symbols):
+
+            df/dx(x) = df/dx(c) + sum_k d(df/dx)/dx_k(xi) (x_k - c_k),  xi in B,
+
+        with df/dx(c) enclosed at the centre and the second derivatives over the box, their
+        midpoints the linear part and their radii the error. None unless `smooth`."""
+        if not self.smooth:
+            return None
+        c, r = box.mid, box.rad
+        J0 = self._jac.interval(Interval(c, c))
+        H = self.hessian_interval(box)  # [b, i, j, k]
+        G = H.mid * r[:, None, None, :]
+        e = J0.rad + (H.rad * r[:, None, None, :]).sum(-1) + UNIT * G.abs().sum(-1)
+        e = torch.where(torch.isfinite(e) & torch.isfinite(J0.mid), e, torch.full_like(e, float("inf")))
+        return af.Affine(J0.mid, G, af.up_sum(e, 2 * self.n + 2))
 
     def hessian_interval(self, box: Interval) -> Interval:
         """Enclosure of d(df/dx)_ij / dx_k as (B, n, n, n) indexed [b, i, j, k]."""

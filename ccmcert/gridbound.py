@@ -49,7 +49,10 @@ class GridBoundReport:
 
 
 def _active_dims(dyn, domain: torch.Tensor, metric) -> list[bool]:
-    """Coordinates on which df/dx (or the metric) can vary over the domain."""
+    """Coordinates on which df/dx (or the metric) can vary over the domain. Where df/dx
+    is not smooth (|.| or sign: d2f/dx2 misses its jumps) every coordinate counts."""
+    if not dyn.smooth:
+        return [True] * dyn.n
     H = dyn.hessian_interval(Interval(domain[None, :, 0], domain[None, :, 1]))
     mag = H.mag[0]  # [i, j, k]
     active = [(bool((mag[:, :, k] > 0).any())) for k in range(dyn.n)]
@@ -135,7 +138,9 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     lips = [0.0] * n
     axes = _axes(domain, active, resolution, cells=False, max_points=max_points)
     spacing = [float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes]
-    if metric.constant and bool(torch.isfinite(domain).all()):
+    # Lipschitz constants from d2f/dx2 need a smooth df/dx: a jump (|.|, sign) has zero
+    # second derivative in CasADi's graph, so without smoothness only the cells count.
+    if metric.constant and dyn.smooth and bool(torch.isfinite(domain).all()):
         whole = Interval(domain[None, :, 0], domain[None, :, 1])
         H = dyn.hessian_interval(whole).mag[0]  # [i, j, k]
         lips = [2.0 * S_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]

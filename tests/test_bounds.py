@@ -21,7 +21,8 @@ from ccmcert.spec import load_system
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = {name: load_system(ROOT / "systems" / f"{name}.yaml")
-         for name in ("pendulum", "manchester3d", "inverted_pendulum", "coupled_oscillators")}
+         for name in ("pendulum", "manchester3d", "inverted_pendulum", "coupled_oscillators", "pvtol", "quadrotor10")}
+SPECS["kink"] = load_system(ROOT / "tests/systems/kink.yaml")  # df/dx jumps: no mean value form
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -218,7 +219,8 @@ def test_neural_metric_box_encloses_M_and_Mdot(name, rel):
 
 
 CASES = [(name, kind) for name in ("pendulum", "manchester3d") for kind in ("constant", "neural")]
-CASES += [("inverted_pendulum", "neural"), ("pendulum", "identity")]
+CASES += [("inverted_pendulum", "neural"), ("pendulum", "identity"), ("kink", "constant"), ("pvtol", "constant"),
+          ("quadrotor10", "constant")]
 
 
 @pytest.mark.parametrize("name,kind", CASES)
@@ -288,6 +290,44 @@ def test_q_upper_bound_gap_shrinks_with_the_box(name, kind):
         point = q_upper_bound(loop, Interval(c, c))
         exact = loop.lambda_max(c)
     assert bool(((point - exact).abs() <= 1e-8 * (1 + exact.abs())).all())
+
+
+@pytest.mark.parametrize("name", ["pendulum", "manchester3d", "pvtol", "quadrotor10"])
+@pytest.mark.parametrize("rel", [0.3, 0.01, 0.0])
+def test_jacobian_affine_contract(name, rel):
+    # df/dx(x) = c + G eps + d with |d| <= e at every sampled x, eps = (x - mid) / rad
+    spec = SPECS[name]
+    dyn = spec.dynamics
+    box = random_boxes(spec, 10, rel, seed=5)
+    with torch.no_grad():
+        form = dyn.jacobian_affine(box)
+        P = points_in(box, 30, seed=6)
+        J = dyn.jacobian(P.reshape(-1, spec.n)).reshape(10, -1, spec.n, spec.n)
+    c, r = box.mid, box.rad
+    eps = torch.where(r[:, None] > 0, (P - c[:, None]) / torch.where(r > 0, r, 1.0)[:, None], 0.0)
+    lin = form.c[:, None] + (form.G[:, None] * eps[:, :, None, None, :]).sum(-1)
+    gap = (J - lin).abs()
+    assert bool((gap <= form.e[:, None] + 1e-15 * (1 + lin.abs())).all()), float((gap - form.e[:, None]).max())
+
+
+def test_no_mean_value_form_where_df_dx_jumps():
+    spec = SPECS["kink"]
+    assert spec.dynamics.jacobian_affine(random_boxes(spec, 4, 0.1, seed=1)) is None
+
+
+@pytest.mark.parametrize("name,kind", [("pendulum", "constant"), ("manchester3d", "constant"),
+                                       ("quadrotor10", "constant"), ("pendulum", "neural")])
+def test_affine_forms_tighten_the_bound_on_small_boxes(name, kind):
+    spec = SPECS[name]
+    loop = ClosedLoop(spec.dynamics, random_controller(spec, 6), random_metric(spec, kind, 6), 0.2)
+    box = random_boxes(spec, 24, 0.02, seed=7)
+    with torch.no_grad():
+        with_aff = q_upper_bound(loop, box)
+        without = q_upper_bound(loop, box, affine=False)
+    worst = worst_lambda(loop, box, per_box=16, steps=5)
+    assert bool((with_aff >= worst - 1e-9 * (1 + worst.abs())).all())
+    gap_aff, gap_int = (with_aff - worst).median(), (without - worst).median()
+    assert float(gap_aff) < 0.7 * float(gap_int), (float(gap_aff), float(gap_int))
 
 
 def test_q_matrix_is_the_definition():

@@ -44,3 +44,15 @@ def test_c2_bounds_dense_samples(name):
         assert rep.c2_grid is None or float(lam.max()) <= rep.c2_grid
         assert rep.c1 >= 2 * 0.3 * float(lamM)
         assert rep.c2 == min(v for v in (rep.c2_grid, rep.c2_interval) if v is not None)
+
+
+def test_non_smooth_dynamics_get_no_lipschitz_grid():
+    # df/dx = [[0, 1], [3 sign(x1 - 0.3), -1]]: CasADi's d2f/dx2 is zero, so a grid with
+    # "Lipschitz constant 0" would report the value at one point. Only cells may count.
+    spec = load_system(ROOT / "tests/systems/kink.yaml")
+    assert not spec.dynamics.smooth
+    assert load_system(ROOT / "systems/pendulum.yaml").dynamics.smooth
+    rep = grid_bound(spec.dynamics, IdentityMetric(2), 0.1, resolution=41)
+    assert rep.c2_grid is None
+    S = torch.tensor([[0.0, 4.0], [4.0, -2.0]], dtype=torch.float64)  # Sym(df/dx) for x1 > 0.3
+    assert rep.c2 >= float(torch.linalg.eigvalsh(S)[-1])
