@@ -6,8 +6,9 @@ ingredients of Q(x), the exact Q(x) at points, and the structured definiteness t
 `q_upper_bound` returns, for each box B, a number that is >= lambda_max(Q(x)) for
 every x in B (docs/theory.md, section 5): Q is affine in the entries of df/dx and du/dx,
 which range over their enclosures; the matrix is rotated into the eigenbasis of Q
-at the box centre and tested with Gershgorin on the rotated centre-radius form and,
-where that fails and n is small, Rohn's exact vertex test.
+at the box centre and tested with lambda_max of the rotated centre-radius form's
+majorant diag(C) + |offdiag C| + R and, where that fails and n is small, Rohn's exact
+vertex test.
 """
 
 from __future__ import annotations
@@ -323,18 +324,18 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     R = R * (1.0 + 4 * (n * n + 8) * UNIT) + 1e-300  # round-off of the non-negative sums in R
     R = 0.5 * (R + R.transpose(-1, -2))
 
-    # Gershgorin on the rotated centre-radius form: C is (nearly) diagonal.
-    off = (C.abs() + R).sum(-1) - C.diagonal(dim1=-2, dim2=-1).abs() - R.diagonal(dim1=-2, dim2=-1)
-    diagC, diagR = C.diagonal(dim1=-2, dim2=-1), R.diagonal(dim1=-2, dim2=-1)
-    gersh = diagC + diagR + off
-    gersh = gersh + 4 * (n + 2) * UNIT * (diagC.abs() + diagR + off)  # round-off of these sums
-    ub = gersh.max(-1).values
-    # Weyl + Perron-Frobenius: every symmetric E with |E| <= R has |E|_2 <= lambda_max(R), so
-    # lambda_max <= lambda_max(C) + lambda_max(R); often far tighter than row sums for large n.
-    lamC = torch.linalg.eigvalsh(C)[..., -1]
-    lamR = torch.linalg.eigvalsh(R)[..., -1]
-    slack = 16 * n * UNIT * (C.flatten(-2).norm(dim=-1) + R.flatten(-2).norm(dim=-1)) + 1e-300
-    ub = torch.minimum(ub, lamC + lamR + slack)
+    # For every unit v and symmetric E with |E| <= R: v^T (C + E) v <= |v|^T X |v| with
+    # X = diag(C) + |offdiag(C)| + R, so lambda_max <= lambda_max(X) (X has non-negative
+    # off-diagonals: the Collatz-Wielandt bound). It is no larger than Gershgorin's row sums
+    # of X nor than lambda_max(C) + lambda_max(R), and where the eigenvalues of C are apart
+    # the off-diagonal radii enter only to second order. X is formed with non-negative sums
+    # (inflated by their round-off: lambda_max(X) grows with its off-diagonals) and the
+    # eigenvalue solver's error is covered by `slack`.
+    diagC = C.diagonal(dim1=-2, dim2=-1)
+    P = ((C - torch.diag_embed(diagC)).abs() + R) * (1.0 + 4 * UNIT)
+    X = torch.diag_embed(diagC) + P
+    slack = 16 * n * UNIT * X.flatten(-2).norm(dim=-1) + 1e-300
+    ub = torch.linalg.eigvalsh(X)[..., -1] + slack
     if n <= ROHN_MAX_N and not train:
         todo = (ub > -loop.delta) & ~bad
         if bool(todo.any()):
