@@ -8,7 +8,9 @@ network part matters) and for random slope-restricted networks (sweeps over the 
     (width of the enclosure of an entry of du/dx) / (its range estimated by sampling)
 
 per entry, for
-  - ccmcert's per-box `controller_jacobian_box`,
+  - ccmcert's per-box `controller_jacobian_box` (the default: interval propagation
+    intersected with the affine form of bounds.controller_jacobian_affine),
+  - the same with `affine=False`: interval propagation alone ("ccmcert interval"),
   - the paper's global `algorithm1` (one enclosure for all of R^n),
   - immrax (if installed) on exactly the same float64 weights and boxes:
       natif(J)       natural inclusion (immrax.natif) of the explicit Jacobian function
@@ -60,7 +62,7 @@ BOXES = 8          # boxes per setting and half-width
 POINTS = 2000      # samples per box
 ALPHA = 0.3        # slope bound of the random networks (the systems' own alpha otherwise)
 
-CC, ALG1 = "ccmcert box", "algorithm1"
+CC, CCI, ALG1 = "ccmcert box", "ccmcert interval", "algorithm1"
 IMMRAX = ("immrax natif(J)", "immrax natif(jacfwd)", "immrax jacM", "immrax jacif(J)", "immrax linbp(J)")
 LINBP_NA = "n.a. (depth>1, see doc)"
 BOTH = "jacif(J) & natif(J)"  # the intersection of the two immrax enclosures (what a centred form adds)
@@ -244,6 +246,9 @@ def evaluate(st: dict, have_immrax: bool, gen: torch.Generator) -> list[dict]:
         t = time.perf_counter()
         r = controller_jacobian_box(ctrl, Interval(lo, hi))
         encl[CC] = (r.lo.numpy(), r.hi.numpy(), time.perf_counter() - t)
+        t = time.perf_counter()
+        r = controller_jacobian_box(ctrl, Interval(lo, hi), affine=False)
+        encl[CCI] = (r.lo.numpy(), r.hi.numpy(), time.perf_counter() - t)
         a1 = algorithm1(ctrl)
         encl[ALG1] = (a1.lo.expand(B, m, n).numpy(), a1.hi.expand(B, m, n).numpy(), 0.0)
     notes = {}
@@ -268,7 +273,7 @@ def evaluate(st: dict, have_immrax: bool, gen: torch.Generator) -> list[dict]:
                "half_width": hwv, "methods": {}}
         tw = true_w[sel]
         ok_true = tw > 1e-13 * scale
-        for name in (CC, ALG1) + IMMRAX + (BOTH,):
+        for name in (CC, CCI, ALG1) + IMMRAX + (BOTH,):
             if name not in encl:
                 row["methods"][name] = {"status": notes.get(name, "not installed")}
                 continue
@@ -312,7 +317,7 @@ def summary(rows: list[dict]) -> list[dict]:
     for hwv in HALF_WIDTHS:
         sub = [r for r in rows if r["half_width"] == hwv]
         row = {"half-width": hwv}
-        for name in (CC, ALG1) + IMMRAX + (BOTH,):
+        for name in (CC, CCI, ALG1) + IMMRAX + (BOTH,):
             meds = [r["methods"][name]["median"] for r in sub if r["methods"][name].get("status") == "ok"
                     and r["methods"][name]["median"] is not None]
             if not meds:
@@ -342,13 +347,13 @@ def main() -> None:
         t = time.perf_counter()
         rows.extend(evaluate(st, have, gen))
         print(f"  {st['setting']}: {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
-    cols = ["setting", "hw"] + [CC, ALG1] + list(IMMRAX) + [BOTH]
+    cols = ["setting", "hw"] + [CC, CCI, ALG1] + list(IMMRAX) + [BOTH]
     trows = [{"setting": r["setting"], "hw": r["half_width"], **{k: fmt(v) for k, v in r["methods"].items()}} for r in rows]
     print("Ratio (enclosure width) / (sampled range width) per entry of du/dx: median / 90th percentile")
     print(table(trows, cols))
     print()
     print("Summary: median over settings of the per-setting median ratio [median width relative to ccmcert box]")
-    print(table(summary(rows), ["half-width", CC, ALG1] + list(IMMRAX) + [BOTH]))
+    print(table(summary(rows), ["half-width", CC, CCI, ALG1] + list(IMMRAX) + [BOTH]))
     misses = [(r["setting"], r["half_width"], k, v["misses_strict"], v["misses_beyond_1e-12"])
               for r in rows for k, v in r["methods"].items() if v.get("status") == "ok" and v["misses_strict"]]
     print()
