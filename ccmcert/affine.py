@@ -19,8 +19,8 @@ makes the concretised interval the whole line (fail closed).
 
 Smooth univariate functions (the activation sigma and its slope sigma') are split as
 phi(p) = lam p + psi(p), lam the chord slope over the range P of p; the linear part is
-carried exactly and the range of psi over P, enclosed with the interval rules of phi and
-phi' piece by piece (`apply_univariate`), becomes the error term.
+carried exactly and the range of psi over P, enclosed piece by piece from phi's values and
+an enclosure of phi' (`linearise`), becomes the error term.
 """
 
 from __future__ import annotations
@@ -45,6 +45,12 @@ def up_sum(v: Tensor, terms: int) -> Tensor:
     return v * (1.0 + 2.0 * _gamma(terms)) + TINY
 
 
+def l1(G: Tensor) -> Tensor:
+    """sum |G| over the last axis (a matrix-vector product: much faster than .sum(-1) for
+    the short noise axes here; the sum's round-off is covered wherever it enters e)."""
+    return G.abs() @ torch.ones(G.shape[-1], dtype=G.dtype)
+
+
 class Affine(NamedTuple):
     c: Tensor  # S
     G: Tensor  # S + (k,)
@@ -53,7 +59,7 @@ class Affine(NamedTuple):
     @property
     def spread(self) -> Tensor:
         """max |value - c| over the set: sum |G| + e (rounded up)."""
-        return up_sum(self.G.abs().sum(-1) + self.e, self.G.shape[-1] + 1)
+        return up_sum(l1(self.G) + self.e, self.G.shape[-1] + 1)
 
     def interval(self) -> Interval:
         """The concretisation: an interval enclosing every value."""
@@ -87,7 +93,7 @@ def linear(W: Tensor, a: Affine, b: Tensor | None = None) -> Affine:
         c = c + b.reshape(shape)
         mag_c = mag_c + b.abs().reshape(shape)
     G = torch.einsum("hj,bj...->bh...", W, a.G)
-    mag_G = torch.einsum("hj,bj...->bh...", absW, a.G.abs().sum(-1))
+    mag_G = torch.einsum("hj,bj...->bh...", absW, l1(a.G))
     e = torch.einsum("hj,bj...->bh...", absW, a.e)
     e = e + _gamma(j + 1) * (mag_c + mag_G)
     return Affine(c, G, up_sum(e, j + 3))
@@ -97,14 +103,14 @@ def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
     """s a + shift for a scalar s and a point tensor shift broadcasting against a.c."""
     c = s * a.c + shift
     G = s * a.G
-    e = abs(s) * a.e + 2.0 * UNIT * (abs(s) * a.c.abs() + shift.abs() + G.abs().sum(-1))
+    e = abs(s) * a.e + 2.0 * UNIT * (abs(s) * a.c.abs() + shift.abs() + l1(G))
     return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
 
 
 def add(a: Affine, b: Affine) -> Affine:
     c = a.c + b.c
     G = a.G + b.G
-    e = a.e + b.e + UNIT * (c.abs() + G.abs().sum(-1))
+    e = a.e + b.e + UNIT * (c.abs() + l1(G))
     return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
 
 
@@ -112,7 +118,7 @@ def mul_point(a: Affine, w: Tensor) -> Affine:
     """a * w element-wise for a point tensor w broadcasting against a.c."""
     c = a.c * w
     G = a.G * w.unsqueeze(-1)
-    e = a.e * w.abs() + UNIT * (c.abs() + G.abs().sum(-1))
+    e = a.e * w.abs() + UNIT * (c.abs() + l1(G))
     return Affine(c, G, up_sum(e, a.G.shape[-1] + 2))
 
 
@@ -124,71 +130,75 @@ def mul(a: Affine, b: Affine) -> Affine:
     Gb = b.G * a.c.unsqueeze(-1)
     G = Ga + Gb
     k = a.G.shape[-1]
-    quad = (a.G.abs().sum(-1) + a.e) * (b.G.abs().sum(-1) + b.e)
+    quad = (l1(a.G) + a.e) * (l1(b.G) + b.e)
     e = a.c.abs() * b.e + b.c.abs() * a.e + quad
-    e = e + 2.0 * UNIT * (c.abs() + Ga.abs().sum(-1) + Gb.abs().sum(-1))
+    e = e + 2.0 * UNIT * (c.abs() + l1(Ga) + l1(Gb))
     return Affine(c, G, up_sum(e, 2 * k + 8))
 
 
 PIECES = 4  # sub-intervals of the pre-activation range in `apply_univariate`
 
 
-def apply_univariate(a: Affine, P: Interval, phi, dphi, pieces: int = PIECES) -> Affine:
-    """phi(a) for a smooth phi over an interval P that contains every value of a.
-
-    `phi(t)` evaluates phi at points, to within |phi(t)| * REL + TINY (the accuracy every
-    interval rule of interval.py assumes of torch's kernels); `dphi(t)`, for a grid t
-    (..., K + 1), returns enclosures (lo, hi) of phi' over the K pieces [t_i, t_{i+1}].
-
-    phi(p) = lam p + psi(p) with lam the chord slope of phi over P; the range of psi over P
-    is enclosed piece by piece over `pieces` sub-intervals: where [phi'] lies on one side
-    of lam, psi is monotone and its range is that of its end values; elsewhere the mean
-    value theorem from either end. The linear part lam (p - c) is kept exactly, so the
-    error is the width of psi's range: second order in P's width, and for the paper's
-    activation close to the best linear fit.
-
-    Round-off: the piece bounds are computed in plain float64 (at most five rounded
-    operations on numbers no larger than mag = |phi(t)| + |lam t| + (|phi'| + |lam|) w), and
-    widened at the end by 8 * UNIT * mag + TINY, besides phi's own REL margin."""
+def grid(P: Interval, pieces: int = PIECES) -> tuple[Tensor, Tensor]:
+    """A non-decreasing grid t (..., pieces + 1) over each interval of P, its ends exactly
+    P's (non-finite intervals get a dummy grid and `finite` False)."""
     lo, hi = P.lo, P.hi
     finite = torch.isfinite(lo) & torch.isfinite(hi)
     lo = torch.where(finite, lo, torch.zeros_like(lo))
     hi = torch.where(finite, hi, torch.zeros_like(hi))
     steps = torch.arange(pieces + 1, dtype=lo.dtype) / pieces
-    t = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * steps  # (..., K + 1), non-decreasing
-    t[..., 0], t[..., -1] = lo, hi
-    v = phi(t)
-    v_err = v.abs() * REL + TINY
+    t = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * steps  # t_0 = lo exactly
+    t[..., -1] = hi
+    return t, finite
+
+
+def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_hi: Tensor) -> Affine:
+    """phi(a) for a smooth phi, given a grid t (..., K + 1) over an interval that contains
+    every value of a, phi's values v at the grid points (each to within |v| REL + TINY, the
+    accuracy every interval rule of interval.py assumes of torch's kernels), and enclosures
+    [s_lo, s_hi] of phi' over the K pieces [t_i, t_(i+1)].
+
+    phi(p) = lam p + psi(p) with lam the chord slope of phi over the grid; the range of psi
+    is enclosed piece by piece by the mean value theorem from either end of the piece,
+    psi(p) in psi(t_i) + [-down, up] w and psi(p) in psi(t_(i+1)) + [-up, down] w with
+    up = max(s_hi - lam, 0), down = max(lam - s_lo, 0): where phi' stays on one side of
+    lam (psi monotone) the two meet at the piece's end values. The linear part lam (p - c)
+    is kept exactly, so the error is the width of psi's range: second order in the width
+    of the grid, and for the paper's activation close to the best linear fit.
+
+    Round-off: the piece bounds take at most five rounded operations on numbers no larger
+    than mag = max |v| + |lam| max |t| + (max |phi'| + |lam|) width, so they are widened by
+    8 u mag + TINY besides the values' own REL margin."""
+    lo, hi = t[..., 0], t[..., -1]
     width = hi - lo
     lam = (v[..., -1] - v[..., 0]) / torch.where(width > 0, width, torch.ones_like(width))
     lam = torch.where(torch.isfinite(lam), lam, torch.zeros_like(lam))
     lam_t = lam.unsqueeze(-1)
-    psi = v - lam_t * t  # psi at the grid points, to within v_err + round-off
-    t0, t1 = t[..., :-1], t[..., 1:]
-    s_lo, s_hi = dphi(t)  # phi' on each piece
-    w = t1 - t0
-    up_dev = (s_hi - lam_t).clamp(min=0.0)  # how fast psi can rise
-    down_dev = (lam_t - s_lo).clamp(min=0.0)  # how fast psi can fall
+    psi = v - lam_t * t  # psi at the grid points
+    w = t[..., 1:] - t[..., :-1]
+    up = (s_hi - lam_t).clamp(min=0.0) * w  # how far psi can rise over a piece
+    down = (lam_t - s_lo).clamp(min=0.0) * w  # how far it can fall
     left, right = psi[..., :-1], psi[..., 1:]
-    # from the left end: psi(p) in psi(t_i) + [-down_dev, up_dev] w; from the right end:
-    # psi(p) in psi(t_{i+1}) + [-up_dev, down_dev] w; intersect the two.
-    piece_hi = torch.minimum(left + up_dev * w, right + down_dev * w)
-    piece_lo = torch.maximum(left - down_dev * w, right - up_dev * w)
-    inc, dec = s_lo >= lam_t, s_hi <= lam_t
-    piece_hi = torch.where(inc, right, torch.where(dec, left, piece_hi))
-    piece_lo = torch.where(inc, left, torch.where(dec, right, piece_lo))
-    err = torch.maximum(v_err[..., :-1], v_err[..., 1:])
-    mag = torch.maximum(v[..., :-1].abs(), v[..., 1:].abs()) + lam_t.abs() * torch.maximum(t0.abs(), t1.abs()) \
-        + (torch.maximum(s_lo.abs(), s_hi.abs()) + lam_t.abs()) * w
-    err = err + 8.0 * UNIT * mag + TINY
-    psi_lo = (piece_lo - err).min(-1).values
-    psi_hi = (piece_hi + err).max(-1).values
+    psi_hi = torch.minimum(left + up, right + down).max(-1).values
+    psi_lo = torch.maximum(left - down, right - up).min(-1).values
+    vmax = v.abs().max(-1).values
+    mag = vmax + lam.abs() * torch.maximum(lo.abs(), hi.abs()) + \
+        (torch.maximum(s_lo.abs(), s_hi.abs()).max(-1).values + lam.abs()) * width
+    err = vmax * REL + 8.0 * UNIT * mag + 2 * TINY
+    psi_lo, psi_hi = psi_lo - err, psi_hi + err
     # phi(p) = lam (p - c) + (lam c + psi(p)), p - c = G eps + d
     lc = lam * a.c
     centre = lc + 0.5 * (psi_lo + psi_hi)
     half = 0.5 * (psi_hi - psi_lo)
     G = a.G * lam.unsqueeze(-1)
     e = half + lam.abs() * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) \
-        + UNIT * G.abs().sum(-1)
+        + UNIT * l1(G)
     e = torch.where(finite & torch.isfinite(e), e, torch.full_like(e, math.inf))
     return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6))
+
+
+def apply_univariate(a: Affine, P: Interval, phi, dphi, pieces: int = PIECES) -> Affine:
+    """phi(a) over an interval P that contains every value of a, with `phi(t)` phi at points
+    and `dphi(t)` the enclosures (lo, hi) of phi' over the pieces of a grid t (`linearise`)."""
+    t, finite = grid(P, pieces)
+    return linearise(a, t, finite, phi(t), *dphi(t))

@@ -86,20 +86,19 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
     second order in the box's width, so on small boxes the enclosure approaches the true
     range of each entry (docs/theory.md, section 5)."""
     alpha = ctrl.alpha
-    sigma = lambda t: iv.leaky_softplus(t, alpha)  # noqa: E731
-    dsigma = lambda t: iv.leaky_softplus_slope(t, alpha)  # noqa: E731
-    slope = lambda t: iv.activation_slope_pieces(t, alpha)  # noqa: E731
-    curvature = lambda t: iv.activation_curvature_pieces(t, alpha)  # noqa: E731
     layers = ctrl.layers()
     z = af.from_box(box)
     T: af.Affine | None = None
     for l, (W, b) in enumerate(layers):
         p = af.linear(W, z, b)  # (B, h)
         P = p.interval() if pres is None else intersect(p.interval(), pres[l])
-        d = af.apply_univariate(p, P, dsigma, curvature)
+        t, finite = af.grid(P)  # one grid and one logistic evaluation serve sigma and sigma'
+        s = torch.sigmoid(t)
+        slo, shi = iv.sigmoid_pieces(s)
+        d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_from_sigmoid(slo, shi, alpha))
         T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
         if l + 1 < len(layers):
-            z = af.apply_univariate(p, P, sigma, slope)
+            z = af.linearise(p, t, finite, iv.leaky_softplus(t, alpha), *iv.slope_from_sigmoid(slo, shi, alpha))
     if T is None:
         B, n = box.lo.shape
         T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),
@@ -234,7 +233,7 @@ def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, 
     e_df = df_r if df_aff is None else df_aff.e
     R = R + _sym_abs_terms(VtM, Vt, e_df) + _sym_abs_terms(VtMg, Vt, du_aff.e)
     n = Mc.shape[-1]
-    size = A_k.abs().sum(1) if df_aff is None else df_aff.G.abs().sum(-1) + g.abs() @ du_aff.G.abs().sum(-1)
+    size = A_k.abs().sum(1) if df_aff is None else af.l1(df_aff.G) + g.abs() @ af.l1(du_aff.G)
     mags = 2.0 * Mc.abs() @ size + Q_k.abs().sum(1)
     absV = V.abs()
     R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ mags @ absV)

@@ -11,6 +11,7 @@ import torch
 
 from . import affine as af
 from .compile import CompiledExpr
+from .errors import UnsupportedOpError
 from .interval import UNIT, Interval
 
 # Operations whose derivative CasADi takes as zero across a jump (d|x|/dx = sign(x),
@@ -43,8 +44,15 @@ class Dynamics:
     @cached_property
     def smooth(self) -> bool:
         """df/dx is continuously differentiable wherever it is defined, so d2f/dx2 bounds
-        its variation: no |.| or sign in f or df/dx."""
-        return not (NON_SMOOTH & (self._f.op_names | self._jac.op_names))
+        its variation: no |.| or sign in f or df/dx, and d2f/dx2 has an interval rule for
+        every operation it uses."""
+        if NON_SMOOTH & (self._f.op_names | self._jac.op_names):
+            return False
+        try:
+            self._hess
+        except UnsupportedOpError:
+            return False
+        return True
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """(B, n) -> (B, n)"""
@@ -77,7 +85,7 @@ class Dynamics:
         J0 = self._jac.interval(Interval(c, c))
         H = self.hessian_interval(box)  # [b, i, j, k]
         G = H.mid * r[:, None, None, :]
-        e = J0.rad + (H.rad * r[:, None, None, :]).sum(-1) + UNIT * G.abs().sum(-1)
+        e = J0.rad + (H.rad * r[:, None, None, :]).sum(-1) + UNIT * af.l1(G)
         e = torch.where(torch.isfinite(e) & torch.isfinite(J0.mid), e, torch.full_like(e, float("inf")))
         return af.Affine(J0.mid, G, af.up_sum(e, 2 * self.n + 2))
 

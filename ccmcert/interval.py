@@ -298,21 +298,26 @@ def activation_slope(a: Interval, alpha: float) -> Interval:
     return Interval(torch.clamp(r.lo, min=alpha), torch.clamp(r.hi, max=1.0))
 
 
-def _sigmoid_pieces(t: Tensor) -> tuple[Tensor, Tensor]:
-    """Enclosures of sigmoid over the pieces [t_i, t_{i+1}] of a non-decreasing grid t."""
-    s = torch.sigmoid(t)
+def sigmoid_pieces(s: Tensor) -> tuple[Tensor, Tensor]:
+    """Enclosures of the logistic function over the pieces [t_i, t_(i+1)] of a non-decreasing
+    grid t, from its values s = sigmoid(t) at the grid points (it is increasing)."""
     m = s * REL + TINY
     return (s[..., :-1] - m[..., :-1]).clamp(0.0, 1.0), (s[..., 1:] + m[..., 1:]).clamp(0.0, 1.0)
 
 
-def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma' = alpha + (1 - alpha) sigmoid over the pieces of the grid t: increasing."""
-    slo, shi = _sigmoid_pieces(t)
+def slope_from_sigmoid(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma' = alpha + (1 - alpha) s over pieces where the logistic s lies in [slo, shi]."""
     lo, hi = alpha + (1.0 - alpha) * slo, alpha + (1.0 - alpha) * shi
     return (lo - (lo.abs() * REL + TINY)).clamp(min=alpha), (hi + (hi.abs() * REL + TINY)).clamp(max=1.0)
 
 
-def _curvature(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma' over the pieces of the grid t."""
+    return slope_from_sigmoid(*sigmoid_pieces(torch.sigmoid(t)), alpha)
+
+
+def curvature_from_sigmoid(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma'' = (1 - alpha) s (1 - s) over pieces where the logistic s lies in [slo, shi]."""
     # q(s) = s (1 - s) is concave with its peak 1/4 at s = 1/2: over [slo, shi] its minimum
     # is at an end, its maximum at the end nearer 1/2 or at 1/2 itself.
     qlo, qhi = slo * (1.0 - slo), shi * (1.0 - shi)
@@ -326,12 +331,12 @@ def _curvature(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
 def activation_curvature(a: Interval, alpha: float) -> Interval:
     """Enclosure of sigma'' = (1 - alpha) s (1 - s), s = sigmoid, over a (s is increasing)."""
     s = _monotone_inc(torch.sigmoid, a)
-    return Interval(*_curvature(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0), alpha))
+    return Interval(*curvature_from_sigmoid(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0), alpha))
 
 
 def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
     """sigma'' over the pieces of the grid t."""
-    return _curvature(*_sigmoid_pieces(t), alpha)
+    return curvature_from_sigmoid(*sigmoid_pieces(torch.sigmoid(t)), alpha)
 
 
 # ----------------------------------------------------------------- matrix products
