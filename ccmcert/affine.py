@@ -82,9 +82,12 @@ def from_interval(a: Interval, k: int) -> Affine:
     return Affine(c, torch.zeros(*c.shape, k, dtype=c.dtype), a.rad)
 
 
-def linear(W: Tensor, a: Affine, b: Tensor | None = None) -> Affine:
-    """W a + b for a point matrix W (h, j) acting on axis 1 of a (batch first): (B, j, ...) -> (B, h, ...)."""
-    j = W.shape[-1]
+def linear(W: Tensor, a: Affine, b: Tensor | None = None, extra_terms: int = 0) -> Affine:
+    """W a + b for a point matrix W (h, j) acting on axis 1 of a (batch first): (B, j, ...) -> (B, h, ...).
+
+    `extra_terms` widens the round-off allowance to gamma_(j + 1 + extra), for a W whose
+    entries are themselves rounded products of the true ones."""
+    j = W.shape[-1] + extra_terms
     absW = W.abs()
     c = torch.einsum("hj,bj...->bh...", W, a.c)
     mag_c = torch.einsum("hj,bj...->bh...", absW, a.c.abs())

@@ -47,15 +47,41 @@ def algorithm1(ctrl: Controller) -> Interval:
     return iv.add(J, iv.point(-ctrl.K))
 
 
+def _one_layer_terms(ctrl: Controller) -> Tensor:
+    """For one hidden layer, du/dx = -K + s sum_i C[:, i] sigma'(pre_i) with the point
+    matrix C[(j, k), i] = W_o[j, i] W_1[i, k], shape (m n, h). Each entry of C is one
+    rounded product: callers allow gamma_(h+1) instead of gamma_h for the sums with it."""
+    (W, _), = ctrl.layers()
+    return (ctrl.W_o.unsqueeze(-1) * W.unsqueeze(0)).permute(0, 2, 1).reshape(ctrl.m * ctrl.n, -1)
+
+
+def _pre_activation(W: Tensor, b: Tensor, z: Interval) -> Interval:
+    pre = iv.add(iv.matmul_point(W, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))), iv.point(b.unsqueeze(-1)))
+    return Interval(pre.lo[..., 0], pre.hi[..., 0])  # (B, h)
+
+
 def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[Interval]]:
     """Interval bound propagation of du/dx, and the pre-activation intervals per layer."""
     B = box.lo.shape[0]
+    if len(ctrl.hidden) == 1:
+        # sum_i C[:, i] [sigma'](pre_i): the same enclosure as the factor-by-factor products
+        # below (each term takes its extreme alone either way), as two (m n, h) matrix products.
+        W, b = ctrl.layers()[0]
+        pre = _pre_activation(W, b, box)
+        slope = iv.activation_slope(pre, ctrl.alpha)  # (B, h), > 0
+        C = _one_layer_terms(ctrl)
+        Cp, Cm = C.clamp(min=0.0), C.clamp(max=0.0)
+        lo = slope.lo @ Cp.T + slope.hi @ Cm.T
+        hi = slope.hi @ Cp.T + slope.lo @ Cm.T
+        err = iv._gamma(C.shape[-1] + 1) * (slope.hi @ C.abs().T)
+        J = iv.outward(lo - err, hi + err)
+        J = Interval(J.lo.reshape(B, ctrl.m, ctrl.n), J.hi.reshape(B, ctrl.m, ctrl.n))
+        return iv.add(iv.scale(ctrl.scale, J), iv.point(-ctrl.K)), [pre]
     z = box
     J: Interval | None = None
     pres: list[Interval] = []
     for W, b in ctrl.layers():
-        pre = iv.add(iv.matmul_point(W, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))), iv.point(b.unsqueeze(-1)))
-        pre = Interval(pre.lo[..., 0], pre.hi[..., 0])  # (B, h)
+        pre = _pre_activation(W, b, z)
         pres.append(pre)
         slope = iv.activation_slope(pre, ctrl.alpha)
         if J is None:
@@ -96,6 +122,11 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         s = torch.sigmoid(t)
         slo, shi = iv.sigmoid_pieces(s)
         d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_from_sigmoid(slo, shi, alpha))
+        if len(layers) == 1:  # du/dx = -K + s C d: one product with the (m n, h) term matrix
+            B, n = box.lo.shape
+            J = af.linear(_one_layer_terms(ctrl), d, extra_terms=1)
+            J = af.Affine(J.c.reshape(B, ctrl.m, n), J.G.reshape(B, ctrl.m, n, -1), J.e.reshape(B, ctrl.m, n))
+            return af.scale_add(ctrl.scale, J, -ctrl.K)
         T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
         if l + 1 < len(layers):
             z = af.linearise(p, t, finite, iv.leaky_softplus(t, alpha), *iv.slope_from_sigmoid(slo, shi, alpha))
