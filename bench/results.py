@@ -60,6 +60,14 @@ def families() -> dict:
     pend = (ROOT / "systems/pendulum.yaml").read_text()
     inv = (ROOT / "systems/inverted_pendulum.yaml").read_text()
     m3 = (ROOT / "systems/manchester3d.yaml").read_text()
+    quad = (ROOT / "systems/quadrotor10.yaml").read_text()
+
+    def quad_box(k: float) -> str:
+        # the hover box scaled by k: positions and velocities +- 0.2 k, thrust grav +- 0.2 k, angles +- 0.05 k
+        d = {s: f"[-{0.2 * k:g}, {0.2 * k:g}]" for s in ("px", "py", "pz", "vx", "vy", "vz")}
+        d["f"] = f"[grav - {0.2 * k:g}, grav + {0.2 * k:g}]"
+        d.update({s: f"[-{0.05 * k:g}, {0.05 * k:g}]" for s in ("phi", "theta", "psi")})
+        return _with_domain(quad, d)
     fam = {
         "pendulum": [("pendulum (default domain)", pend, None)] + [
             (f"pendulum [x* +- pi] x [-{w}, {w}]", _with_domain(pend, {"theta": "[pi/4 - pi, pi/4 + pi]", "omega": f"[-{w}, {w}]"}), None)
@@ -69,6 +77,8 @@ def families() -> dict:
             for w in (8, 16)],
         "manchester3d": [(f"manchester3d [-{h}, {h}]^3", _with_domain(m3, {s: f"[-{h}, {h}]" for s in ("x1", "x2", "x3")}),
                           [10.0, 10.0, 10.0]) for h in (2, 3, 4, 5)],
+        "quadrotor10": [("quadrotor10 (default hover box)", quad, None)] + [
+            (f"quadrotor10 hover box x {k}", quad_box(k), None) for k in (2, 4, 8)],
         "others": [(p.stem, p.read_text(), None) for p in sorted((ROOT / "systems").glob("*.yaml"))
                    if p.stem in ("vanderpol", "pvtol", "coupled_oscillators")],
     }

@@ -155,11 +155,13 @@ def grid(P: Interval, pieces: int = PIECES) -> tuple[Tensor, Tensor]:
     return t, finite
 
 
-def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_hi: Tensor) -> Affine:
+def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_hi: Tensor,
+              s_margin: float | Tensor, s_mag: float | Tensor) -> Affine:
     """phi(a) for a smooth phi, given a grid t (..., K + 1) over an interval that contains
     every value of a, phi's values v at the grid points (each to within |v| REL + TINY, the
-    accuracy every interval rule of interval.py assumes of torch's kernels), and enclosures
-    [s_lo, s_hi] of phi' over the K pieces [t_i, t_(i+1)].
+    accuracy every interval rule of interval.py assumes of torch's kernels), and, over the
+    K pieces [t_i, t_(i+1)], numbers s_lo <= s_hi such that [s_lo - s_margin, s_hi + s_margin]
+    encloses phi' on the piece; s_mag >= |phi'| everywhere on the grid.
 
     phi(p) = lam p + psi(p) with lam the chord slope of phi over the grid; the range of psi
     is enclosed piece by piece by the mean value theorem from either end of the piece,
@@ -169,9 +171,10 @@ def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_h
     is kept exactly, so the error is the width of psi's range: second order in the width
     of the grid, and for the paper's activation close to the best linear fit.
 
-    Round-off: the piece bounds take at most five rounded operations on numbers no larger
-    than mag = max |v| + |lam| max |t| + (max |phi'| + |lam|) width, so they are widened by
-    8 u mag + TINY besides the values' own REL margin."""
+    Round-off and margins: s_margin moves each piece bound by at most s_margin * width; the
+    piece bounds take at most five rounded operations on numbers no larger than
+    mag = max |v| + |lam| max |t| + (s_mag + |lam|) width. Both go into one allowance,
+    with the values' REL margin, added to psi's range."""
     lo, hi = t[..., 0], t[..., -1]
     width = hi - lo
     lam = (v[..., -1] - v[..., 0]) / torch.where(width > 0, width, torch.ones_like(width))
@@ -179,29 +182,29 @@ def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_h
     lam_t = lam.unsqueeze(-1)
     psi = v - lam_t * t  # psi at the grid points
     w = t[..., 1:] - t[..., :-1]
-    up = (s_hi - lam_t).clamp(min=0.0) * w  # how far psi can rise over a piece
-    down = (lam_t - s_lo).clamp(min=0.0) * w  # how far it can fall
+    up = (s_hi - lam_t).clamp_(min=0.0).mul_(w)  # how far psi can rise over a piece
+    down = (lam_t - s_lo).clamp_(min=0.0).mul_(w)  # how far it can fall
     left, right = psi[..., :-1], psi[..., 1:]
-    psi_hi = torch.minimum(left + up, right + down).max(-1).values
-    psi_lo = torch.maximum(left - down, right - up).min(-1).values
-    vmax = v.abs().max(-1).values
-    mag = vmax + lam.abs() * torch.maximum(lo.abs(), hi.abs()) + \
-        (torch.maximum(s_lo.abs(), s_hi.abs()).max(-1).values + lam.abs()) * width
-    err = vmax * REL + 8.0 * UNIT * mag + 2 * TINY
+    psi_hi = torch.minimum(left + up, right + down).amax(-1)
+    psi_lo = torch.maximum(left - down, right - up).amin(-1)
+    vmax = v.abs().amax(-1)
+    lam_abs = lam.abs()
+    mag = vmax + lam_abs * torch.maximum(lo.abs(), hi.abs()) + (s_mag + lam_abs) * width
+    err = vmax * REL + 8.0 * UNIT * mag + s_margin * width * (1.0 + 4 * UNIT) + 2 * TINY
     psi_lo, psi_hi = psi_lo - err, psi_hi + err
     # phi(p) = lam (p - c) + (lam c + psi(p)), p - c = G eps + d
     lc = lam * a.c
     centre = lc + 0.5 * (psi_lo + psi_hi)
     half = 0.5 * (psi_hi - psi_lo)
     G = a.G * lam.unsqueeze(-1)
-    e = half + lam.abs() * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) \
+    e = half + lam_abs * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) \
         + UNIT * l1(G)
     e = torch.where(finite & torch.isfinite(e), e, torch.full_like(e, math.inf))
     return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6))
 
 
-def apply_univariate(a: Affine, P: Interval, phi, dphi, pieces: int = PIECES) -> Affine:
+def apply_univariate(a: Affine, P: Interval, phi, dphi, s_mag: float, pieces: int = PIECES) -> Affine:
     """phi(a) over an interval P that contains every value of a, with `phi(t)` phi at points
-    and `dphi(t)` the enclosures (lo, hi) of phi' over the pieces of a grid t (`linearise`)."""
+    and `dphi(t)` enclosures (lo, hi) of phi' over the pieces of a grid t, |phi'| <= s_mag."""
     t, finite = grid(P, pieces)
-    return linearise(a, t, finite, phi(t), *dphi(t))
+    return linearise(a, t, finite, phi(t), *dphi(t), 0.0, s_mag)

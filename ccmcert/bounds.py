@@ -20,7 +20,7 @@ import torch
 
 from . import affine as af
 from . import interval as iv
-from .interval import UNIT, Interval
+from .interval import REL, UNIT, Interval
 from .nets import Controller, NeuralMetric
 
 Tensor = torch.Tensor
@@ -120,8 +120,9 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         P = p.interval() if pres is None else intersect(p.interval(), pres[l])
         t, finite = af.grid(P)  # one grid and one logistic evaluation serve sigma and sigma'
         s = torch.sigmoid(t)
-        slo, shi = iv.sigmoid_pieces(s)
-        d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_from_sigmoid(slo, shi, alpha))
+        # sigma' on the grid; sigma'' = (1 - alpha) s (1 - s) over its pieces, |sigma''| <= (1 - alpha) / 4
+        d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_pieces_raw(s, alpha),
+                         (1.0 - alpha) * iv.CURVATURE_MARGIN, 0.25 * (1.0 - alpha))
         if len(layers) == 1:  # du/dx = -K + s C d: one product with the (m n, h) term matrix
             B, n = box.lo.shape
             J = af.linear(_one_layer_terms(ctrl), d, extra_terms=1)
@@ -129,7 +130,10 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
             return af.scale_add(ctrl.scale, J, -ctrl.K)
         T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
         if l + 1 < len(layers):
-            z = af.linearise(p, t, finite, iv.leaky_softplus(t, alpha), *iv.slope_from_sigmoid(slo, shi, alpha))
+            # sigma on the grid; sigma' = alpha + (1 - alpha) s is increasing, within (alpha, 1)
+            sl = alpha + (1.0 - alpha) * s
+            z = af.linearise(p, t, finite, iv.leaky_softplus(t, alpha), sl[..., :-1], sl[..., 1:],
+                             (1.0 - alpha) * REL + 4 * UNIT, 1.0)
     if T is None:
         B, n = box.lo.shape
         T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),

@@ -25,7 +25,7 @@ from .interval import UNIT, Interval
 DTYPE = torch.float64
 CERTIFIED, FALSIFIED, UNKNOWN = "CERTIFIED", "FALSIFIED", "UNKNOWN"
 DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
-MAX_BATCH = 8192
+MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (measured 1.3-1.9x slower per box at 8192)
 
 
 def plan_batch(loop: ClosedLoop, max_boxes: int, max_memory: int | None = None) -> int:

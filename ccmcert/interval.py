@@ -305,38 +305,47 @@ def sigmoid_pieces(s: Tensor) -> tuple[Tensor, Tensor]:
     return (s[..., :-1] - m[..., :-1]).clamp(0.0, 1.0), (s[..., 1:] + m[..., 1:]).clamp(0.0, 1.0)
 
 
-def slope_from_sigmoid(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma' = alpha + (1 - alpha) s over pieces where the logistic s lies in [slo, shi]."""
+def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma' = alpha + (1 - alpha) sigmoid over the pieces of the grid t: increasing."""
+    slo, shi = sigmoid_pieces(torch.sigmoid(t))
     lo, hi = alpha + (1.0 - alpha) * slo, alpha + (1.0 - alpha) * shi
     return (lo - (lo.abs() * REL + TINY)).clamp(min=alpha), (hi + (hi.abs() * REL + TINY)).clamp(max=1.0)
 
 
-def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma' over the pieces of the grid t."""
-    return slope_from_sigmoid(*sigmoid_pieces(torch.sigmoid(t)), alpha)
-
-
-def curvature_from_sigmoid(slo: Tensor, shi: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma'' = (1 - alpha) s (1 - s) over pieces where the logistic s lies in [slo, shi]."""
-    # q(s) = s (1 - s) is concave with its peak 1/4 at s = 1/2: over [slo, shi] its minimum
-    # is at an end, its maximum at the end nearer 1/2 or at 1/2 itself.
-    qlo, qhi = slo * (1.0 - slo), shi * (1.0 - shi)
-    low = torch.minimum(qlo, qhi)
-    high = torch.where(shi <= 0.5, qhi, torch.where(slo >= 0.5, qlo, torch.full_like(qlo, 0.25)))
-    low, high = (1.0 - alpha) * low, (1.0 - alpha) * high
-    return (low - (low.abs() * REL + TINY)).clamp(min=0.0), \
-        (high + (high.abs() * REL + TINY)).clamp(max=0.25 * (1.0 - alpha) * (1 + REL))
-
-
 def activation_curvature(a: Interval, alpha: float) -> Interval:
-    """Enclosure of sigma'' = (1 - alpha) s (1 - s), s = sigmoid, over a (s is increasing)."""
+    """Enclosure of sigma'' = (1 - alpha) s (1 - s), s = sigmoid, over a."""
     s = _monotone_inc(torch.sigmoid, a)
-    return Interval(*curvature_from_sigmoid(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0), alpha))
+    q_lo, q_hi = _q_range(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0))
+    r = outward((1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi)
+    return Interval(r.lo.clamp(min=0.0), r.hi)
 
 
 def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
     """sigma'' over the pieces of the grid t."""
-    return curvature_from_sigmoid(*sigmoid_pieces(torch.sigmoid(t)), alpha)
+    lo, hi = curvature_pieces_raw(torch.sigmoid(t), alpha)
+    m = CURVATURE_MARGIN * (1.0 - alpha)
+    return (lo - m).clamp(min=0.0), hi + m
+
+
+def _q_range(slo: Tensor, shi: Tensor) -> tuple[Tensor, Tensor]:
+    # q(s) = s (1 - s) is concave with its peak 1/4 at s = 1/2: over [slo, shi] its minimum
+    # is at an end, its maximum at the end nearer 1/2 or at 1/2 itself.
+    qlo, qhi = slo * (1.0 - slo), shi * (1.0 - shi)
+    inside = (slo <= 0.5) & (shi >= 0.5)
+    return torch.minimum(qlo, qhi), torch.where(inside, 0.25, torch.maximum(qlo, qhi))
+
+
+# |sigmoid(t) - torch.sigmoid(t)| <= REL s and q is 1-Lipschitz on [0, 1], plus the two
+# roundings of s (1 - s): the raw piece bounds below are within this of an enclosure.
+CURVATURE_MARGIN = 2 * REL + 4 * UNIT
+
+
+def curvature_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """Bounds of sigma'' = (1 - alpha) q(s), q(s) = s (1 - s), over the pieces between
+    grid points where the logistic function takes the computed values s; each within
+    (1 - alpha) CURVATURE_MARGIN of an enclosure (the callers add that margin)."""
+    q_lo, q_hi = _q_range(s[..., :-1], s[..., 1:])
+    return (1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi
 
 
 # ----------------------------------------------------------------- matrix products
