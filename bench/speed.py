@@ -1,13 +1,14 @@
 """Benchmark of issue 6 item 1: boxes per second on the CPU.
 
-On the shipped systems pendulum, manchester3d and pvtol (the untrained closed loops of
+On the shipped systems pendulum, manchester3d, pvtol and quadrotor10 (the untrained closed loops of
 `build_loop`, LQR-prestabilized, as the verifier sees them before training), for batches
 of 1024 and 8192 boxes (centres uniform in the domain, half-width 0.5% of its extent):
 
   (i)   ccmcert `q_upper_bound`, the whole per-box test (df/dx and du/dx enclosures,
-        rotation, radius, Gershgorin, Rohn's vertex test where Gershgorin misses),
-  (ii)  ccmcert `controller_jacobian_box` alone,
-        both with 1 torch thread and with torch's default (one per core),
+        rotation, radius, the majorant test, Rohn's vertex test where that misses), by
+        default with the affine forms and, "interval", without (`affine=False`),
+  (ii)  ccmcert `controller_jacobian_box` alone, likewise with and without the affine form,
+        with 1 torch thread (as the CLI),
   (iii) immrax's du/dx inclusions (if installed) on the same weights and boxes, jit-compiled
         and vmapped over the batch (jax.jit(jax.vmap(...)), block_until_ready): natif(J),
         natif(jacfwd), jacM, jacif(J) and, for one hidden layer, linbp(J), as defined in
@@ -46,12 +47,12 @@ from ccmcert.train import build_loop
 from tightness import IMMRAX, LINBP_NA, immrax_methods, immrax_status
 
 DTYPE = torch.float64
-SYSTEMS = ("pendulum", "manchester3d", "pvtol")
+SYSTEMS = ("pendulum", "manchester3d", "pvtol", "quadrotor10")
 BATCHES = (1024, 8192)
 REPS = 5
-# torch threads for ccmcert: 1, and torch's default (the core count; 2 here). On a shared 2-core
-# machine the default stalls at every parallel op while another process holds a core.
-THREADS = (1, torch.get_num_threads())
+# torch threads for ccmcert: 1, as the CLI uses (on a shared 2-core machine torch's default of
+# one thread per core stalled at every parallel op while another process held a core: 4-41x slower).
+THREADS = (1,)
 JACIF_MAX_BATCH = 1024
 
 
@@ -92,12 +93,12 @@ def boxes_for(spec, B: int, gen: torch.Generator) -> Interval:
 
 
 def rohn_share(loop, box: Interval) -> float:
-    """Share of boxes on which q_upper_bound runs Rohn's vertex test (Gershgorin misses)."""
+    """Share of boxes on which q_upper_bound runs Rohn's vertex test (the majorant test misses)."""
     if loop.dynamics.n > bounds_mod.ROHN_MAX_N:
         return 0.0
     saved = bounds_mod.ROHN_MAX_N
     try:
-        bounds_mod.ROHN_MAX_N = -1  # Gershgorin only, for counting
+        bounds_mod.ROHN_MAX_N = -1  # the majorant only, for counting
         ub = q_upper_bound(loop, box)
     finally:
         bounds_mod.ROHN_MAX_N = saved
@@ -124,7 +125,11 @@ def main() -> None:
             cands, notes, compile_s = {}, {}, {}
             for th in THREADS:
                 cands[f"ccmcert q_upper_bound [{th} thr]"] = threaded(th, lambda: q_upper_bound(loop, box))
+                cands[f"ccmcert q_upper_bound interval [{th} thr]"] = threaded(
+                    th, lambda: q_upper_bound(loop, box, affine=False))
                 cands[f"ccmcert controller_jacobian_box [{th} thr]"] = threaded(th, lambda: controller_jacobian_box(ctrl, box))
+                cands[f"ccmcert controller_jacobian_box interval [{th} thr]"] = threaded(
+                    th, lambda: controller_jacobian_box(ctrl, box, affine=False))
                 notes[f"ccmcert q_upper_bound [{th} thr]"] = f"Rohn on {100 * share:.0f}% of boxes"
             for label in IMMRAX:
                 if label not in fns:
@@ -171,7 +176,8 @@ def main() -> None:
             c = torch.randn(1024, n, generator=gen, dtype=DTYPE)
             box = Interval(c - 0.1, c + 0.1)
             lo, hi = box.lo.numpy(), box.hi.numpy()
-            cands = {"ccmcert controller_jacobian_box [1 thr]": threaded(1, lambda: controller_jacobian_box(ctrl, box))}
+            cands = {"ccmcert controller_jacobian_box [1 thr]": threaded(1, lambda: controller_jacobian_box(ctrl, box)),
+                     "ccmcert interval only [1 thr]": threaded(1, lambda: controller_jacobian_box(ctrl, box, affine=False))}
             if have:
                 fns = immrax_methods(ctrl)
                 for label in ("immrax natif(J)", "immrax jacM"):

@@ -383,10 +383,13 @@ def bytes_per_box(loop: ClosedLoop) -> int:
     """An upper estimate of the working memory of `q_upper_bound` per box (bytes), from the
     largest temporaries: the rotated radius terms (n^4 and m n^3), the interval Jacobian
     through the network (n per neuron), Rohn's vertex matrices, the neural metric's
-    interval products. Measured peaks were 50-70% of this on the shipped systems."""
+    interval products, the affine forms. Measured peaks were 40-50% of this on the shipped
+    systems (bench: resident-set growth of one call on 4096 boxes)."""
     n, m = loop.dynamics.n, loop.dynamics.m
     neurons = sum(loop.controller.hidden)
     words = 3 * n**4 + 3 * m * n**3 + 12 * n * neurons + 64 * n * n
+    # the affine forms: the activation's grids, the (h, n, n) tangent forms, d2f/dx2 and the Q_j
+    words += 12 * (af.PIECES + 1) * neurons + 4 * n * n * neurons + 16 * n**3
     if n <= ROHN_MAX_N:
         words += 3 * 2 ** (n - 1) * n * n
     if not loop.metric.constant:

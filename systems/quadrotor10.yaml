@@ -2,8 +2,9 @@ name: quadrotor10
 description: >
   10-state quadrotor (as in C3M, Sun, Jha and Fan 2021): position, velocity, mass-normalised thrust f
   and roll, pitch, yaw, with the thrust rate and the three angle rates as inputs, so that g is
-  constant; z points down. Stabilized at hover. With the defaults this box ends UNKNOWN so far
-  (docs/results.md says why): a benchmark of the verifier's limits, not a solved example.
+  constant; z points down. Stabilized at hover on a small box; all certificate, controller and
+  train defaults (box, rho = 0.1, constant metric). CERTIFIED with the defaults in about 10 s
+  (docs/results.md: also on the box scaled by 2 and by 4).
 states: [px, py, pz, vx, vy, vz, f, phi, theta, psi]
 inputs: [df, dphi, dtheta, dpsi]
 parameters: {grav: 9.81}
