@@ -313,17 +313,46 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
         dMA = iv.matmul(dM, A_box)
         rem = iv.add(iv.add(iv.sym(dMA), mdot_box), iv.scale(2.0 * rho, dM))
 
-    # The centre of df/dx and du/dx: the affine forms' centres (their values at the box
-    # centre) where these are finite, else the intervals' midpoints.
-    df_c, du_c = df.mid, du.mid
-    aff_ok = torch.zeros(B, dtype=torch.bool)
+    # Two centres for the rotated test, each box keeping the smaller bound: the intervals'
+    # midpoints (best on wide boxes, where the value at the box centre may sit far from the
+    # middle of an interval), and the affine forms' centres, the values at the box centre
+    # (best on small boxes, where the affine radius is second order).
+    ub, C, R, bad = _rotated_bound(loop, Mc, df.mid, du.mid, df.rad, du.rad, rem, None, train)
+    others = []  # the centre not taken, for a second try of Rohn's test
     if du_aff is not None:
-        aff_ok = torch.isfinite(du_aff.c).flatten(1).all(1)
+        ok = torch.isfinite(du_aff.c).flatten(1).all(1)
+        df_c = df.mid
         if df_aff is not None:
-            aff_ok &= torch.isfinite(df_aff.c).flatten(1).all(1)
-            df_c = torch.where(aff_ok[:, None, None], df_aff.c, df_c)
-        du_c = torch.where(aff_ok[:, None, None], du_aff.c, du_c)
-    df_r, du_r = _deviation(df, df_c), _deviation(du, du_c)
+            ok &= torch.isfinite(df_aff.c).flatten(1).all(1)
+            df_c = torch.where(ok[:, None, None], df_aff.c, df_c)
+        du_c = torch.where(ok[:, None, None], du_aff.c, du.mid)
+        ub2, C2, R2, bad2 = _rotated_bound(loop, Mc, df_c, du_c, _deviation(df, df_c), _deviation(du, du_c), rem,
+                                           (df_aff, du_aff, ok), train)
+        take = (ub2 < ub) & ~bad2
+        t3 = take[:, None, None]
+        others.append((torch.where(t3, C, C2), torch.where(t3, R, R2), torch.where(take, bad, bad2)))
+        ub = torch.where(take, ub2, ub)
+        C, R = torch.where(t3, C2, C), torch.where(t3, R2, R)
+        bad = torch.where(take, bad2, bad)
+    if n <= ROHN_MAX_N and not train:
+        for Ck, Rk, bad_k in [(C, R, bad)] + others:
+            todo = (ub > -loop.delta) & ~bad_k
+            if bool(todo.any()):
+                ub = ub.clone()
+                ub[todo] = torch.minimum(ub[todo], _rohn_lambda_max(Ck[todo], Rk[todo]))
+        bad = bad & (others[0][2] if others else bad)
+    ub = torch.where(bad, torch.full_like(ub, float("inf")), ub)
+    return torch.where(torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
+
+
+def _rotated_bound(loop: ClosedLoop, Mc: Tensor, df_c: Tensor, du_c: Tensor, df_r: Tensor, du_r: Tensor,
+                   rem: Interval | None, aff: tuple | None, train: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The rotated centre-radius test about the centres df_c, du_c of df/dx and du/dx, whose
+    deviations over the box are at most df_r, du_r (and, with `aff` = (df form or None,
+    du form, usable), also as the affine forms say): the bound lambda_max(X) per box, the
+    rotated centre C and radius R (for Rohn's test) and the boxes with non-finite data."""
+    g, rho = loop.dynamics.g, loop.rho
+    B, n = df_c.shape[0], df_c.shape[-1]
     A_c = df_c + g @ du_c
     MA = Mc @ A_c
     Q_c = MA + MA.transpose(-1, -2) + 2.0 * rho * Mc
@@ -346,14 +375,16 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     R = _sym_abs_terms(VtM, Vt, df_r)  # df entries (i, j): Sym[M e_i e_j^T]
     R = R + _sym_abs_terms(VtMg, Vt, du_r)  # du entries (a, j): Sym[M g e_a e_j^T]
     absV = V.abs()
-    if du_aff is not None:
-        R = torch.minimum(R, _affine_radius(Mc, g, V, VtM, VtMg, df_aff, du_aff, df_r, aff_ok))
+    if aff is not None:
+        df_aff, du_aff, ok = aff
+        R = torch.minimum(R, _affine_radius(Mc, g, V, VtM, VtMg, df_aff, du_aff, df_r, ok))
     # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
     # G bounds the magnitudes summed while forming Q_c (A_c = df_c + g du_c included).
     G = (Mc.abs() @ (df_c.abs() + g.abs() @ du_c.abs())) * 2.0 + 2.0 * rho * Mc.abs()
     if rem is not None:
         R = R + absV.transpose(-1, -2) @ rem.rad @ absV
         G = G + rem.mid.abs()
+    G = torch.where(bad[:, None, None], torch.zeros_like(G), G)
     R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ (G + Q_c.abs()) @ absV)
     R = R * (1.0 + 4 * (n * n + 8) * UNIT) + 1e-300  # round-off of the non-negative sums in R
     R = 0.5 * (R + R.transpose(-1, -2))
@@ -370,13 +401,8 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     X = torch.diag_embed(diagC) + P
     slack = 16 * n * UNIT * X.flatten(-2).norm(dim=-1) + 1e-300
     ub = torch.linalg.eigvalsh(X)[..., -1] + slack
-    if n <= ROHN_MAX_N and not train:
-        todo = (ub > -loop.delta) & ~bad
-        if bool(todo.any()):
-            ub = ub.clone()
-            ub[todo] = torch.minimum(ub[todo], _rohn_lambda_max(C[todo], R[todo]))
-    ub = torch.where(bad, torch.full_like(ub, float("inf")), ub)
-    return torch.where(torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
+    ub = torch.where(bad | torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
+    return ub, C, R, bad
 
 
 def bytes_per_box(loop: ClosedLoop) -> int:

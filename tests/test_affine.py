@@ -116,9 +116,9 @@ def test_univariate_activation_and_slope(bx, alpha, pieces, gain):
     for form, vals in ((a, x), (a2, x * x)):
         P = form.interval()
         s = af.apply_univariate(form, P, lambda t: iv.leaky_softplus(t, alpha),
-                                lambda t: iv.activation_slope_pieces(t, alpha), pieces)
+                                lambda t: iv.activation_slope_pieces(t, alpha), 1.0, pieces)
         d = af.apply_univariate(form, P, lambda t: iv.leaky_softplus_slope(t, alpha),
-                                lambda t: iv.activation_curvature_pieces(t, alpha), pieces)
+                                lambda t: iv.activation_curvature_pieces(t, alpha), 0.25, pieces)
         eps = noise_of(box, x)
         assert_inside(s, iv.leaky_softplus(vals, alpha), eps)
         assert_inside(d, iv.leaky_softplus_slope(vals, alpha), eps)
@@ -135,9 +135,9 @@ def test_univariate_dense_sweep(pieces, alpha):
     box = Interval(c - r, c + r)
     x = c[:, None] + r[:, None] * torch.linspace(-1, 1, 4001, dtype=F64)[None, :, None]
     a = af.from_box(box)
-    for phi, dphi in ((iv.leaky_softplus, iv.activation_slope_pieces),
-                      (iv.leaky_softplus_slope, iv.activation_curvature_pieces)):
-        out = af.apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), pieces)
+    for phi, dphi, mag in ((iv.leaky_softplus, iv.activation_slope_pieces, 1.0),
+                           (iv.leaky_softplus_slope, iv.activation_curvature_pieces, 0.25)):
+        out = af.apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), mag, pieces)
         vals = phi(x, alpha)
         assert_inside(out, vals, noise_of(box, x))
         # and tight on the narrower boxes (error second order): with the default 4 pieces at
@@ -157,7 +157,7 @@ def test_univariate_error_is_second_order():
     for r in (0.1, 0.01, 0.001):
         a = af.from_box(Interval(c - r, c + r))
         s = af.apply_univariate(a, a.interval(), lambda t: iv.leaky_softplus(t, 0.3),
-                                lambda t: iv.activation_slope_pieces(t, 0.3))
+                                lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
         errs.append(float(s.e))
     assert errs[1] < 0.02 * errs[0] and errs[2] < 0.02 * errs[1], errs
 
@@ -167,7 +167,7 @@ def test_non_finite_inputs_fail_closed():
     a = af.linear(torch.tensor([[1.0, 2.0]], dtype=F64), af.from_box(box))
     r = a.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
-    s = af.apply_univariate(a, r, lambda t: iv.leaky_softplus(t, 0.3), lambda t: iv.activation_slope_pieces(t, 0.3))
+    s = af.apply_univariate(a, r, lambda t: iv.leaky_softplus(t, 0.3), lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
     r = s.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
 

@@ -330,6 +330,27 @@ def test_affine_forms_tighten_the_bound_on_small_boxes(name, kind):
     assert float(gap_aff) < 0.7 * float(gap_int), (float(gap_aff), float(gap_int))
 
 
+@pytest.mark.parametrize("name,kind", [("pendulum", "constant"), ("manchester3d", "constant"), ("pvtol", "constant"),
+                                       ("quadrotor10", "constant"), ("inverted_pendulum", "neural")])
+def test_affine_forms_never_lose_a_box(name, kind):
+    # On every box width the affine call keeps the interval centre as a candidate: without
+    # Rohn its bound is never larger, and with Rohn every box the interval bound certifies
+    # stays certified (wide boxes are where the value at the centre sits off the middle).
+    spec = SPECS[name]
+    ctrl, metric = random_controller(spec, 11), random_metric(spec, kind, 11)
+    for rel in (1.0, 0.5, 0.1, 0.01):
+        box = random_boxes(spec, 24, rel, seed=int(100 * rel))
+        with torch.no_grad():
+            for delta in (-1e30, 1e30):  # Rohn never, Rohn on every box
+                loop = ClosedLoop(spec.dynamics, ctrl, metric, 0.1, delta=delta)
+                a, i = q_upper_bound(loop, box), q_upper_bound(loop, box, affine=False)
+                if delta < 0:
+                    assert bool((a <= i).all()), (rel, (a - i).max())
+                else:
+                    assert bool((a <= -1e-6)[i <= -1e-6].all())
+                    assert bool((a <= i + 1e-9 * (1 + i.abs())).all()), (rel, (a - i).max())
+
+
 def test_q_matrix_is_the_definition():
     # Q(x) = Mdot + Sym[M A] + 2 rho M with A = df/dx + g du/dx, for the neural metric
     spec = SPECS["manchester3d"]
