@@ -20,7 +20,7 @@ from ccmcert.bounds import controller_jacobian_box, q_upper_bound
 from ccmcert.interval import Interval
 
 
-def stage_times(cert, B: int = 4096, reps: int = 5) -> dict:
+def stage_times(cert, B: int = 1024, reps: int = 5) -> dict:
     loop = cert.loop()
     dyn, n = loop.dynamics, cert.system.n
     dom = cert.domain
@@ -30,19 +30,19 @@ def stage_times(cert, B: int = 4096, reps: int = 5) -> dict:
     box = Interval(c - w, c + w)
     out = {}
     with torch.no_grad():
-        for name, fn in [("df/dx enclosure", lambda: dyn.jacobian_interval(box)),
+        for name, fn in [("df/dx enclosure", lambda: (dyn.jacobian_interval(box), dyn.jacobian_affine(box))),
                          ("du/dx enclosure", lambda: controller_jacobian_box(loop.controller, box)),
-                         ("whole test (incl. rotation, radius, Gershgorin/Rohn)", lambda: q_upper_bound(loop, box))]:
+                         ("whole test", lambda: q_upper_bound(loop, box))]:
             fn()
             t = time.perf_counter()
             for _ in range(reps):
                 fn()
             out[name] = (time.perf_counter() - t) / reps
-    total = out["whole test (incl. rotation, radius, Gershgorin/Rohn)"]
+    total = out["whole test"]
     rest = total - out["df/dx enclosure"] - out["du/dx enclosure"]
     return {"boxes_per_second": B / total, "batch": B,
             "share": {"df/dx enclosure": out["df/dx enclosure"] / total, "du/dx enclosure": out["du/dx enclosure"] / total,
-                      "rotation + radius + definiteness test": rest / total}}
+                      "two rotated tests (interval and affine centres), majorant, Rohn": rest / total}}
 
 
 def main() -> None:

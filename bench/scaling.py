@@ -1,15 +1,18 @@
 """Benchmark of issue 6 item 4: cost of the du/dx bounds against the state dimension n.
 
-Times `algorithm1` (global bounds, one call) and `controller_jacobian_box` (a batch of 1024
-boxes) for n in {2, 4, ..., 128}, networks of depth 2 and width 32, 128 and width = n, fits
+Times `algorithm1` (global bounds, one call), `controller_jacobian_box(..., affine=False)`
+(interval propagation, a batch of 1024 boxes) and the affine form `controller_jacobian_affine`
+(a batch of 128 boxes, where its (B, h, n, n) temporaries fit in about 2 GB) for n in
+{2, 4, ..., 128}, networks of depth 2 and width 32, 128 and width = n, fits
 the log-log exponent (numpy.polyfit of log t on log n, over all n and over n >= 16) and
 compares it with docs/theory.md's Remark 1, "O(N n^3) for width ~ n".
 
 For a fixed width h the operation count is not n^3: Algorithm 1 does Func1 with W_1 (h x n)
 on the n x n identity (h n^2), with W_2 (h x h) on an h x n interval matrix (h^2 n) and with
 W_o (m h n); the per-box enclosure starts from the point matrix W_1 and costs B (h^2 n + h n)
-per box batch. Only for width ~ n do both become n^3 (per box). The "model" column is the
-exponent of these operation counts fitted over the same n, for comparison.
+per box batch. Only for width ~ n do both become n^3 (per box). The affine form carries n
+noise symbols per entry, so it costs n times that: B ((L - 1) h^2 n^2 + ...). The "model"
+column is the exponent of these operation counts fitted over the same n, for comparison.
 
     python bench/scaling.py [--threads N]    # torch threads, default 1
 
@@ -29,7 +32,7 @@ import numpy as np
 import torch
 
 from _common import machine, table, write_json
-from ccmcert.bounds import algorithm1, controller_jacobian_box
+from ccmcert.bounds import algorithm1, controller_jacobian_affine, controller_jacobian_box
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
 
@@ -38,6 +41,8 @@ NS = (2, 4, 8, 16, 32, 64, 128)
 WIDTHS = (32, 128, "n")
 DEPTH = 2
 BATCH = 1024
+AFFINE_BATCH = 128
+AFFINE_MAX_WORK = 1.6e5  # h n^2 per box: (128 boxes) x (h, n, n) x about 12 temporaries ~ 2 GB
 M = 1
 BIG_NS = (64, 128, 256, 512, 1024)  # algorithm1 alone, width = n: far enough to see the n^3 regime
 
@@ -66,6 +71,8 @@ def ops_model(kind: str, n: int, h: int) -> float:
     """Multiply-adds of the matrix products (the dominant terms), per call."""
     if kind == "algorithm1":
         return h * n * n + (DEPTH - 1) * h * h * n + M * h * n
+    if kind == "affine":
+        return AFFINE_BATCH * ((DEPTH - 1) * h * h * n * n + M * h * n * n + DEPTH * h * n * n)
     return BATCH * ((DEPTH - 1) * h * h * n + M * h * n + DEPTH * h * n)
 
 
@@ -88,26 +95,36 @@ def main() -> None:
                                   seed=n, out_gain=1.0)
                 c = torch.randn(BATCH, n, generator=gen, dtype=DTYPE)
                 box = Interval(c - 0.1, c + 0.1)
+                small = Interval(box.lo[:AFFINE_BATCH], box.hi[:AFFINE_BATCH])
                 with torch.no_grad():
                     ta, ra = timed(lambda: algorithm1(ctrl))
-                    tb, rb = timed(lambda: controller_jacobian_box(ctrl, box))
-                cache[key] = (ta, ra, tb, rb)
+                    tb, rb = timed(lambda: controller_jacobian_box(ctrl, box, affine=False))
+                    tf = timed(lambda: controller_jacobian_affine(ctrl, small))[0] if h * n * n <= AFFINE_MAX_WORK else None
+                cache[key] = (ta, ra, tb, rb, tf)
                 print(f"  n={n} width={h}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-            ta, ra, tb, rb = cache[key]
+            ta, ra, tb, rb, tf = cache[key]
             rows.append({"width": str(width), "n": n, "hidden": f"{h}x{DEPTH}", "algorithm1 ms": 1e3 * ta, "runs a1": ra,
-                         f"box x{BATCH} ms": 1e3 * tb, "runs box": rb, "box us/box": 1e6 * tb / BATCH})
+                         f"box x{BATCH} ms": 1e3 * tb, "runs box": rb, "box us/box": 1e6 * tb / BATCH,
+                         f"affine x{AFFINE_BATCH} ms": None if tf is None else 1e3 * tf,
+                         "affine us/box": None if tf is None else 1e6 * tf / AFFINE_BATCH})
     fits = []
     for width in WIDTHS:
         sub = [r for r in rows if r["width"] == str(width)]
         ns = np.array([r["n"] for r in sub], dtype=float)
         big = ns >= 16
         hs = [n if width == "n" else width for n in ns.astype(int)]
-        for kind, col in (("algorithm1", "algorithm1 ms"), ("controller_jacobian_box", f"box x{BATCH} ms")):
-            ts = np.array([r[col] for r in sub])
-            model = np.array([ops_model(kind, int(n), int(h)) for n, h in zip(ns, hs)])
-            fits.append({"width": str(width), "method": kind, "exponent (all n)": round(fit(ns, ts), 2),
-                         "exponent (n >= 16)": round(fit(ns[big], ts[big]), 2),
-                         "model (all n)": round(fit(ns, model), 2), "model (n >= 16)": round(fit(ns[big], model[big]), 2),
+        for kind, col in (("algorithm1", "algorithm1 ms"), ("controller_jacobian_box", f"box x{BATCH} ms"),
+                          ("affine", f"affine x{AFFINE_BATCH} ms")):
+            have = np.array([r[col] is not None for r in sub])
+            ts = np.array([r[col] for r in sub if r[col] is not None], dtype=float)
+            nn, hh = ns[have], np.array(hs)[have]
+            bb = nn >= 16
+            model = np.array([ops_model(kind, int(n), int(h)) for n, h in zip(nn, hh)])
+            fits.append({"width": str(width), "method": kind, "n": f"{int(nn.min())}..{int(nn.max())}",
+                         "exponent (all n)": round(fit(nn, ts), 2),
+                         "exponent (n >= 16)": round(fit(nn[bb], ts[bb]), 2) if bb.sum() >= 2 else "",
+                         "model (all n)": round(fit(nn, model), 2),
+                         "model (n >= 16)": round(fit(nn[bb], model[bb]), 2) if bb.sum() >= 2 else "",
                          "Remark 1": "3 (width ~ n)" if width == "n" else "3 claimed for width ~ n; n.a. here"})
     big = []
     for n in BIG_NS:
@@ -118,7 +135,7 @@ def main() -> None:
     bn = np.array([r["n = width"] for r in big], dtype=float)
     big_fit = {"exponent": round(fit(bn, [r["algorithm1 ms"] for r in big]), 2),
                "model": round(fit(bn, [r["model multiply-adds"] for r in big]), 2), "n": list(BIG_NS)}
-    shown = [{k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in r.items()} for r in rows]
+    shown = [{k: (f"{v:.3g}" if isinstance(v, float) else ("" if v is None else v)) for k, v in r.items()} for r in rows]
     print(table(shown, list(rows[0].keys())))
     print()
     print("Fitted log-log exponents of time against n (numpy.polyfit), and of the operation-count model")

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from . import __version__
 from .artifact import Certificate, unpack_bits
 from .certify import (FALSIFIED, RECORD_GRID_POINTS, UNKNOWN, Proof, Report, falsify, recheck_leaves,
                       region_of_attraction, region_search, theorem2, theorem2_numbers)
@@ -103,6 +104,13 @@ def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int =
         else:
             report = recheck_leaves(loop, domain, Proof(bits, margins, dims), cert.delta, tolerance=tolerance,
                                     progress=progress, max_memory=max_memory)
+            ev = report.evidence or {}
+            made_by = str(rec.get("versions", {}).get("ccmcert", "?"))
+            if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
+                    and made_by != __version__:
+                report.reason += (f" (the file was written by ccmcert {made_by}, this is ccmcert {__version__}, whose "
+                                  "bounds differ; every stored leaf still passes: `ccmcert verify --search` "
+                                  "certifies afresh, or train again)")
 
     if resid > 1e-9 * scale and report.certified:
         report = Report(UNKNOWN, report.method, cert.rho,

@@ -154,3 +154,21 @@ def test_thm2_on_pendulum_explains_structural_limit(tmp_path):
     r = run("verify", out)
     assert r.exit_code == 1
     assert "under-actuated" in r.output
+
+
+def test_proof_from_another_build_is_not_certified_and_says_why(pendulum_cert, tmp_path):
+    # margins recorded by a build whose bounds differ: every leaf still passes on re-check,
+    # but the recorded numbers disagree, so the verdict is UNKNOWN and the message names both builds
+    rec = torch.load(pendulum_cert, weights_only=True)
+    rec["versions"]["ccmcert"] = "0.0.1"
+    rec["proof"]["margins"] = rec["proof"]["margins"] - 0.25
+    old = tmp_path / "old.pt"
+    torch.save(rec, old)
+    r = run("verify", old, "--json")
+    assert r.exit_code == 1
+    data = json.loads(r.output)
+    assert data["verdict"] == "UNKNOWN"
+    assert "written by ccmcert 0.0.1" in data["report"]["reason"] and "--search" in data["report"]["reason"]
+    r = run("verify", old, "--search", "--json")  # a fresh search does not rest on the stored proof
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["verdict"] == "CERTIFIED"
