@@ -14,7 +14,10 @@ function is O(r^2), where the interval rules' dependency error is O(r).
 
 Round-off (docs/theory.md, "Round-off"): c and G are computed in plain float64; every
 rule adds to e Higham's bound gamma_k * (sum of the magnitudes it added up), and the
-sums that form e are themselves rounded up by `up_sum`. A non-finite value anywhere
+sums that form e are themselves rounded up by `up_sum`. A form may carry g1, an upper bound
+of sum |G| that the rule producing it knew without a pass over G; it only enters these
+round-off allowances (where its own relative error is second order and covered by
+`up_sum`), never the spread, which always sums |G| itself. A non-finite value anywhere
 makes the concretised interval the whole line (fail closed).
 
 Smooth univariate functions (the activation sigma and its slope sigma') are split as
@@ -55,6 +58,13 @@ class Affine(NamedTuple):
     c: Tensor  # S
     G: Tensor  # S + (k,)
     e: Tensor  # S, >= 0
+    g1: Tensor | None = None  # S: an upper bound of sum |G| over k (round-off terms only), or None
+
+    @property
+    def g1_bound(self) -> Tensor:
+        """An upper bound of sum |G| over the noise axis, for round-off allowances: the
+        stored one where a rule knew it (saves a pass over G), else computed."""
+        return l1(self.G) if self.g1 is None else self.g1
 
     @property
     def spread(self) -> Tensor:
@@ -76,12 +86,6 @@ def from_box(box: Interval) -> Affine:
     return Affine(c, torch.diag_embed(r), torch.zeros_like(c))
 
 
-def from_interval(a: Interval, k: int) -> Affine:
-    """An interval as an affine form with no linear part (k noise symbols, all unused)."""
-    c = a.mid
-    return Affine(c, torch.zeros(*c.shape, k, dtype=c.dtype), a.rad)
-
-
 def linear(W: Tensor, a: Affine, b: Tensor | None = None, extra_terms: int = 0) -> Affine:
     """W a + b for a point matrix W (h, j) acting on axis 1 of a (batch first): (B, j, ...) -> (B, h, ...).
 
@@ -96,18 +100,19 @@ def linear(W: Tensor, a: Affine, b: Tensor | None = None, extra_terms: int = 0) 
         c = c + b.reshape(shape)
         mag_c = mag_c + b.abs().reshape(shape)
     G = torch.einsum("hj,bj...->bh...", W, a.G)
-    mag_G = torch.einsum("hj,bj...->bh...", absW, l1(a.G))
+    mag_G = torch.einsum("hj,bj...->bh...", absW, a.g1_bound)  # >= sum |W| |G|, and >= sum |W G|
     e = torch.einsum("hj,bj...->bh...", absW, a.e)
     e = e + _gamma(j + 1) * (mag_c + mag_G)
-    return Affine(c, G, up_sum(e, j + 3))
+    return Affine(c, G, up_sum(e, j + 3), mag_G * (1.0 + 2.0 * _gamma(j + 1)))
 
 
 def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
     """s a + shift for a scalar s and a point tensor shift broadcasting against a.c."""
     c = s * a.c + shift
     G = s * a.G
-    e = abs(s) * a.e + 2.0 * UNIT * (abs(s) * a.c.abs() + shift.abs() + l1(G))
-    return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
+    g1 = abs(s) * a.g1_bound * (1.0 + 2.0 * UNIT)
+    e = abs(s) * a.e + 2.0 * UNIT * (abs(s) * a.c.abs() + shift.abs() + g1)
+    return Affine(c, G, up_sum(e, a.G.shape[-1] + 3), g1)
 
 
 def add(a: Affine, b: Affine) -> Affine:
@@ -121,22 +126,23 @@ def mul_point(a: Affine, w: Tensor) -> Affine:
     """a * w element-wise for a point tensor w broadcasting against a.c."""
     c = a.c * w
     G = a.G * w.unsqueeze(-1)
-    e = a.e * w.abs() + UNIT * (c.abs() + l1(G))
-    return Affine(c, G, up_sum(e, a.G.shape[-1] + 2))
+    g1 = a.g1_bound * w.abs() * (1.0 + 2.0 * UNIT)
+    e = a.e * w.abs() + UNIT * (c.abs() + g1)
+    return Affine(c, G, up_sum(e, a.G.shape[-1] + 2), g1)
 
 
 def mul(a: Affine, b: Affine) -> Affine:
     """a * b element-wise (broadcasting): the linear parts are kept, the quadratic part
     (G_a eps + d_a)(G_b eps + d_b) goes into e as (|G_a| + e_a)(|G_b| + e_b)."""
     c = a.c * b.c
-    Ga = a.G * b.c.unsqueeze(-1)
-    Gb = b.G * a.c.unsqueeze(-1)
-    G = Ga + Gb
+    G = a.G * b.c.unsqueeze(-1) + b.G * a.c.unsqueeze(-1)
     k = a.G.shape[-1]
-    quad = (l1(a.G) + a.e) * (l1(b.G) + b.e)
+    la, lb = l1(a.G), l1(b.G)  # exact sums: the quadratic term's size depends on them
+    quad = (la + a.e) * (lb + b.e)
+    g1 = (b.c.abs() * la + a.c.abs() * lb) * (1.0 + 2.0 * _gamma(k + 2))  # >= sum |G_a c_b| + |G_b c_a| >= sum |G|
     e = a.c.abs() * b.e + b.c.abs() * a.e + quad
-    e = e + 2.0 * UNIT * (c.abs() + l1(Ga) + l1(Gb))
-    return Affine(c, G, up_sum(e, 2 * k + 8))
+    e = e + 2.0 * UNIT * (c.abs() + g1)
+    return Affine(c, G, up_sum(e, 2 * k + 8), g1)
 
 
 PIECES = 4  # sub-intervals of the pre-activation range in `apply_univariate`
@@ -156,10 +162,11 @@ def grid(P: Interval, pieces: int = PIECES) -> tuple[Tensor, Tensor]:
 
 
 def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_hi: Tensor,
-              s_margin: float | Tensor, s_mag: float | Tensor) -> Affine:
+              s_margin: float | Tensor, s_mag: float | Tensor, v_mag: Tensor | None = None) -> Affine:
     """phi(a) for a smooth phi, given a grid t (..., K + 1) over an interval that contains
-    every value of a, phi's values v at the grid points (each to within |v| REL + TINY, the
-    accuracy every interval rule of interval.py assumes of torch's kernels), and, over the
+    every value of a, phi's values v at the grid points (each to within v_mag REL + TINY, the
+    accuracy every interval rule of interval.py assumes of torch's kernels; v_mag = |v| unless
+    phi's evaluation cancels, as alpha s + (1 - alpha) softplus(s) does near its root), and, over the
     K pieces [t_i, t_(i+1)], numbers s_lo <= s_hi such that [s_lo - s_margin, s_hi + s_margin]
     encloses phi' on the piece; s_mag >= |phi'| everywhere on the grid.
 
@@ -188,19 +195,20 @@ def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_h
     psi_hi = torch.minimum(left + up, right + down).amax(-1)
     psi_lo = torch.maximum(left - down, right - up).amin(-1)
     vmax = v.abs().amax(-1)
+    vm = vmax if v_mag is None else torch.maximum(vmax, v_mag.amax(-1))
     lam_abs = lam.abs()
-    mag = vmax + lam_abs * torch.maximum(lo.abs(), hi.abs()) + (s_mag + lam_abs) * width
-    err = vmax * REL + 8.0 * UNIT * mag + s_margin * width * (1.0 + 4 * UNIT) + 2 * TINY
+    mag = vm + lam_abs * torch.maximum(lo.abs(), hi.abs()) + (s_mag + lam_abs) * width
+    err = vm * REL + 8.0 * UNIT * mag + s_margin * width * (1.0 + 4 * UNIT) + 2 * TINY
     psi_lo, psi_hi = psi_lo - err, psi_hi + err
     # phi(p) = lam (p - c) + (lam c + psi(p)), p - c = G eps + d
     lc = lam * a.c
     centre = lc + 0.5 * (psi_lo + psi_hi)
     half = 0.5 * (psi_hi - psi_lo)
     G = a.G * lam.unsqueeze(-1)
-    e = half + lam_abs * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) \
-        + UNIT * l1(G)
+    g1 = lam_abs * a.g1_bound * (1.0 + 2.0 * UNIT)
+    e = half + lam_abs * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) + UNIT * g1
     e = torch.where(finite & torch.isfinite(e), e, torch.full_like(e, math.inf))
-    return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6))
+    return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6), g1)
 
 
 def apply_univariate(a: Affine, P: Interval, phi, dphi, s_mag: float, pieces: int = PIECES) -> Affine:

@@ -99,7 +99,8 @@ def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[I
 
 def _rows(a: af.Affine) -> af.Affine:
     """A per-neuron form (B, h) as a column (B, h, 1), to scale the rows of a matrix."""
-    return af.Affine(a.c.unsqueeze(-1), a.G.unsqueeze(-2), a.e.unsqueeze(-1))
+    return af.Affine(a.c.unsqueeze(-1), a.G.unsqueeze(-2), a.e.unsqueeze(-1),
+                     None if a.g1 is None else a.g1.unsqueeze(-1))
 
 
 def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Interval] | None = None) -> af.Affine:
@@ -132,8 +133,9 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         if l + 1 < len(layers):
             # sigma on the grid; sigma' = alpha + (1 - alpha) s is increasing, within (alpha, 1)
             sl = alpha + (1.0 - alpha) * s
-            z = af.linearise(p, t, finite, iv.leaky_softplus(t, alpha), sl[..., :-1], sl[..., 1:],
-                             (1.0 - alpha) * REL + 4 * UNIT, 1.0)
+            sp = iv.softplus(t)  # sigma cancels near its root: its round-off scales with the terms
+            z = af.linearise(p, t, finite, alpha * t + (1.0 - alpha) * sp, sl[..., :-1], sl[..., 1:],
+                             (1.0 - alpha) * REL + 4 * UNIT, 1.0, alpha * t.abs() + (1.0 - alpha) * sp)
     if T is None:
         B, n = box.lo.shape
         T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),
@@ -163,8 +165,44 @@ def intersect(a: Interval, b: Interval) -> Interval:
 # ------------------------------------------------------- metric over boxes
 
 
-def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval) -> tuple[Interval, Interval]:
-    """Enclosures of M and Mdot over each box (interval forward mode): (B, n, n) each."""
+def controller_value_box(ctrl: Controller, box: Interval) -> Interval:
+    """Enclosure of u(x) over each box (B, n) -> (B, m), by interval propagation."""
+    def network(z: Interval) -> Interval:
+        for W, b in ctrl.layers():
+            z = iv.activation(_pre_activation(W, b, z), ctrl.alpha)
+        out = iv.add(iv.matmul_point(ctrl.W_o, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))),
+                     iv.point(ctrl.b_o.unsqueeze(-1)))
+        return Interval(out.lo[..., 0], out.hi[..., 0])
+
+    xs = iv.sub(box, iv.point(ctrl.x_star.expand_as(box.lo)))
+    lin = iv.matmul_point(-ctrl.K, Interval(xs.lo.unsqueeze(-1), xs.hi.unsqueeze(-1)))
+    lin = Interval(lin.lo[..., 0], lin.hi[..., 0])
+    N = network(box)
+    if not ctrl.anchor:
+        return iv.add(lin, iv.scale(ctrl.scale, N))
+    star = ctrl.x_star[None].expand_as(box.lo)
+    N_star = network(Interval(star, star))
+    u = iv.add(lin, iv.scale(ctrl.scale, iv.sub(N, N_star)))
+    return iv.add(u, iv.point(ctrl.u_star.expand_as(u.lo)))
+
+
+def kernel_residual(metric: NeuralMetric, g: Tensor) -> Tensor:
+    """An entry-wise upper bound of |V^T g| (r, m) for the metric's basis V of Ker(g^T):
+    exactly 0 when V is made of unit vectors on the rows where g is zero (spec.py does so
+    whenever it can); about 1e-16 |g| for a basis from the SVD."""
+    V = metric.kernel
+    res = ((V.T @ g).abs() + iv._gamma(V.shape[0]) * (V.abs().T @ g.abs())) * (1.0 + 4 * UNIT)
+    touch = ((V != 0).to(DTYPE).T @ (g != 0).to(DTYPE)) > 0  # some product V_ki g_kj is non-zero
+    return torch.where(touch, res + 1e-300, res)  # (underflow); exactly 0 where no product is
+
+
+def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval, g: Tensor,
+                      u_box: Interval | None = None) -> tuple[Interval, Interval]:
+    """Enclosures of M and Mdot over each box (interval forward mode): (B, n, n) each.
+
+    Mdot = sum_l dM/dy_l ydot_l with ydot = V^T (f(x) + g u(x)) = V^T f(x) + (V^T g) u(x):
+    the second term vanishes when V^T g = 0 exactly; otherwise it is enclosed with u_box, an
+    enclosure of u over the box, and without one Mdot is the whole line (fail closed)."""
     B, n, r = box.lo.shape[0], metric.n, metric.r
     xs = iv.sub(box, iv.point(metric.x_star.expand_as(box.lo)))
     y = iv.matmul_point(metric.kernel.T, Interval(xs.lo.unsqueeze(-1), xs.hi.unsqueeze(-1)))
@@ -177,8 +215,15 @@ def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval) -> t
     eye = metric.eps * torch.eye(n, dtype=DTYPE)
     gammaT = Interval(gamma.lo.transpose(-1, -2), gamma.hi.transpose(-1, -2))
     M = iv.add(iv.matmul(gammaT, gamma), iv.point(eye.expand(B, n, n)))
-    # ydot = V^T f(x) over the box
+    # ydot = V^T f(x) + (V^T g) u(x) over the box
     ydot = iv.matmul_point(metric.kernel.T, Interval(f_box.lo.unsqueeze(-1), f_box.hi.unsqueeze(-1)))  # (B, r, 1)
+    res = kernel_residual(metric, g)
+    if bool((res > 0).any()):
+        if u_box is None:
+            ydot = iv.whole(ydot.lo)
+        else:
+            extra = iv._up(iv._nan_matmul(res, u_box.mag.unsqueeze(-1)))  # >= |(V^T g) u|
+            ydot = iv.outward(ydot.lo - extra, ydot.hi + extra)
     mdot = iv.point(torch.zeros(B, n, n, dtype=DTYPE))
     for l in range(r):
         dpre = iv.mul(dh, iv.point(metric.W1[:, l].reshape(1, -1, 1).expand_as(dh.lo)))  # (B, H, 1)
@@ -211,8 +256,8 @@ class ClosedLoop:
         M = self.metric(x)
         MA = M @ A
         Q = MA + MA.transpose(-1, -2) + 2.0 * self.rho * M
-        if not self.metric.constant:
-            Q = Q + self.metric.mdot(x, dyn.f(x))
+        if not self.metric.constant:  # Mdot along the closed loop, xdot = f + g u
+            Q = Q + self.metric.mdot(x, dyn.f(x) + self.controller(x) @ dyn.g.T)
         return 0.5 * (Q + Q.transpose(-1, -2))
 
     def lambda_max(self, x: torch.Tensor) -> torch.Tensor:
@@ -222,11 +267,31 @@ class ClosedLoop:
 # ------------------------------------------------- the structured region test
 
 
+SIGNIFICANT = 1e-9  # weights below this share of the batch's largest get the cheap bound
+
+
 def _sym_abs_terms(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """sum_{i,j} w[:, i, j] |a_i b_j^T + b_j a_i^T| with a (B, n, I), b (B, n, J), w (B, I, J)."""
-    T = torch.einsum("bpi,bqj->bijpq", a, b)
-    T = (T + T.transpose(-1, -2)).abs()
-    return torch.einsum("bij,bijpq->bpq", w, T)
+    """An entry-wise upper bound of sum_{i,j} w[:, i, j] |a_i b_j^T + b_j a_i^T| with
+    a (B, n, I), b (B, n, J), w (B, I, J) >= 0.
+
+    Exact (each rank-two term's absolute value) for the pairs (i, j) whose weight is
+    significant somewhere in the batch; for the others, |a_i b_j^T + b_j a_i^T| <=
+    |a_i| |b_j|^T + |b_j| |a_i|^T, which sums by matrix products. Constant entries of df/dx
+    carry only round-off-sized weights, so on sparse Jacobians most pairs take the cheap path."""
+    peak = w.amax(0)  # (I, J)
+    sig = (peak > SIGNIFICANT * peak.max()) | ~torch.isfinite(peak)
+    ii, jj = sig.nonzero(as_tuple=True)
+    R = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=a.dtype)
+    if ii.numel():
+        T = torch.einsum("bpk,bqk->bkpq", a[:, :, ii], b[:, :, jj])
+        T = (T + T.transpose(-1, -2)).abs()
+        R = torch.einsum("bk,bkpq->bpq", w[:, ii, jj], T)
+    if ii.numel() < sig.numel():
+        rest = torch.where(sig, torch.zeros_like(w), w)
+        A, Bm = a.abs(), b.abs()
+        cheap = A @ rest @ Bm.transpose(-1, -2)
+        R = R + cheap + cheap.transpose(-1, -2)
+    return R
 
 
 def _rohn_lambda_max(C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -238,7 +303,9 @@ def _rohn_lambda_max(C: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     mats = C.unsqueeze(1) + zz.unsqueeze(0) * R.unsqueeze(1)  # (B, S, n, n)
     lam = torch.linalg.eigvalsh(mats)[..., -1]
     norm = mats.flatten(-2).norm(dim=-1)
-    return (lam + 16 * n * UNIT * norm + 1e-300).max(dim=1).values
+    lam = torch.where(torch.isfinite(mats).flatten(-2).all(-1), lam + 16 * n * UNIT * norm + 1e-300,
+                      torch.full_like(lam, float("inf")))  # eigvalsh may hide a NaN
+    return lam.max(dim=1).values
 
 
 ROHN_MAX_N = 8
@@ -268,8 +335,12 @@ def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, 
     e_df = df_r if df_aff is None else df_aff.e
     R = R + _sym_abs_terms(VtM, Vt, e_df) + _sym_abs_terms(VtMg, Vt, du_aff.e)
     n = Mc.shape[-1]
+    # The round-off of forming Q_k = Sym[M A_k] and of the rotations (V^T M, V^T M g included),
+    # for the linear parts and for the error terms: |M| times their sizes, made symmetric as
+    # the error Delta + Delta^T of a symmetrised product is.
     size = A_k.abs().sum(1) if df_aff is None else af.l1(df_aff.G) + g.abs() @ af.l1(du_aff.G)
-    mags = 2.0 * Mc.abs() @ size + Q_k.abs().sum(1)
+    H = Mc.abs() @ (size + e_df + g.abs() @ du_aff.e)
+    mags = H + H.transpose(-1, -2) + Q_k.abs().sum(1)
     absV = V.abs()
     R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ mags @ absV)
     R = af.up_sum(R, n * n + A_k.shape[1] + 8)
@@ -307,7 +378,8 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     else:
         Mc = metric(centre)
         f_box = dyn.f_interval(box)
-        M_box, mdot_box = neural_metric_box(metric, box, f_box)
+        u_box = controller_value_box(ctrl, box) if bool((kernel_residual(metric, g) > 0).any()) else None
+        M_box, mdot_box = neural_metric_box(metric, box, f_box, g, u_box)
         dM = iv.sub(M_box, iv.point(Mc))
         A_box = iv.add(df, iv.matmul_point(g, du))
         dMA = iv.matmul(dM, A_box)
@@ -380,7 +452,10 @@ def _rotated_bound(loop: ClosedLoop, Mc: Tensor, df_c: Tensor, du_c: Tensor, df_
         R = torch.minimum(R, _affine_radius(Mc, g, V, VtM, VtMg, df_aff, du_aff, df_r, ok))
     # Round-off of Q_c and C: |fl - exact| <= gamma (|V|^T G |V|), G >= |terms| of Q_c.
     # G bounds the magnitudes summed while forming Q_c (A_c = df_c + g du_c included).
-    G = (Mc.abs() @ (df_c.abs() + g.abs() @ du_c.abs())) * 2.0 + 2.0 * rho * Mc.abs()
+    # Symmetric, as the error of a symmetrised product is; the radii are included for the
+    # round-off of V^T M and V^T M g that multiplies them in R.
+    H = Mc.abs() @ (df_c.abs() + df_r + g.abs() @ (du_c.abs() + du_r))
+    G = H + H.transpose(-1, -2) + 2.0 * rho * Mc.abs()
     if rem is not None:
         R = R + absV.transpose(-1, -2) @ rem.rad @ absV
         G = G + rem.mid.abs()
@@ -401,6 +476,8 @@ def _rotated_bound(loop: ClosedLoop, Mc: Tensor, df_c: Tensor, du_c: Tensor, df_
     X = torch.diag_embed(diagC) + P
     slack = 16 * n * UNIT * X.flatten(-2).norm(dim=-1) + 1e-300
     ub = torch.linalg.eigvalsh(X)[..., -1] + slack
+    # eigvalsh may return finite values for a matrix with NaN entries: fail closed explicitly
+    bad = bad | ~torch.isfinite(X).flatten(1).all(1)
     ub = torch.where(bad | torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
     return ub, C, R, bad
 

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from . import interval as iv
-from .bounds import ClosedLoop, algorithm1, bytes_per_box, neural_metric_box, q_upper_bound
+from .bounds import (ClosedLoop, algorithm1, bytes_per_box, controller_value_box, kernel_residual, neural_metric_box,
+                     q_upper_bound)
 from .errors import ConfigError
 from .gridbound import grid_bound
 from .interval import UNIT, Interval
@@ -407,7 +408,8 @@ def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 2
             M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0]
             Y = iv.matmul_point(M, gdu)
         else:
-            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole))
+            u_box = controller_value_box(ctrl, whole) if bool((kernel_residual(metric, dyn.g) > 0).any()) else None
+            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole), dyn.g, u_box)
             theta = iv.matmul(Interval(Mb.lo[0], Mb.hi[0]), gdu)
             Y = iv.add(theta, iv.scale(0.5, Interval(mdot.lo[0], mdot.hi[0])))
         gb = grid_bound(dyn, metric, loop.rho, domain, resolution, max_points=max_points)
@@ -460,7 +462,7 @@ def region_of_attraction(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.T
             m_lo, m_hi = float(ev[0]) * (1 - 1e-12), float(ev[-1]) * (1 + 1e-12)
         else:
             whole = Interval(domain[None, :, 0], domain[None, :, 1])
-            Mb, _ = neural_metric_box(loop.metric, whole, loop.dynamics.f_interval(whole))
+            Mb, _ = neural_metric_box(loop.metric, whole, loop.dynamics.f_interval(whole), loop.dynamics.g)
             Mb = Interval(Mb.lo[0], Mb.hi[0])
             rad_off = Mb.mag.sum(-1) - Mb.mag.diagonal()
             m_hi = float((Mb.hi.diagonal() + rad_off).max())

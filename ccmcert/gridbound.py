@@ -90,7 +90,7 @@ def _metric_bounds(metric, domain: torch.Tensor, dyn) -> tuple[Interval, float]:
         return Interval(M, M), lam
     box = Interval(domain[None, :, 0], domain[None, :, 1])
     with torch.no_grad():
-        M, _ = neural_metric_box(metric, box, dyn.f_interval(box))
+        M, _ = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g)  # M only
     M = M[0]
     lam = float((M.hi.diagonal() + (M.mag.sum(-1) - M.mag.diagonal())).max())
     return M, lam
@@ -129,7 +129,7 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
             if metric.constant:
                 MD = iv.matmul_point(M_box.lo, df)
             else:
-                Mb, _ = neural_metric_box(metric, box, dyn.f_interval(box))
+                Mb, _ = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g)  # M only
                 MD = iv.matmul(Mb, df)
             c2_int = max(c2_int, float(_sym_lambda_upper(iv.sym(MD)).max()))
 

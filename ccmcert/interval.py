@@ -289,7 +289,13 @@ def leaky_softplus_slope(s: Tensor, alpha: float) -> Tensor:
 
 
 def activation(a: Interval, alpha: float) -> Interval:
-    return _monotone_inc(lambda s: leaky_softplus(s, alpha), a)
+    """[sigma(lo), sigma(hi)] (sigma is increasing). sigma = alpha s + (1 - alpha) softplus(s)
+    cancels near its root, so its round-off is relative to alpha |s| + (1 - alpha) softplus(s),
+    not to |sigma(s)|: the margin uses that magnitude."""
+    def widened(s: Tensor, sign: float) -> Tensor:
+        sp = softplus(s)
+        return alpha * s + (1.0 - alpha) * sp + sign * ((alpha * s.abs() + (1.0 - alpha) * sp) * REL + TINY)
+    return outward(widened(a.lo, -1.0), widened(a.hi, 1.0))
 
 
 def activation_slope(a: Interval, alpha: float) -> Interval:

@@ -174,8 +174,10 @@ class NeuralMetric(nn.Module):
         g = gamma.unsqueeze(1)
         return dgamma.transpose(-1, -2) @ g + g.transpose(-1, -2) @ dgamma
 
-    def mdot(self, x: torch.Tensor, f_x: torch.Tensor) -> torch.Tensor:
-        ydot = f_x @ self.kernel  # V^T f(x); V^T g = 0, so u drops out
+    def mdot(self, x: torch.Tensor, xdot: torch.Tensor) -> torch.Tensor:
+        """Mdot = sum_l dM/dy_l ydot_l, ydot = V^T xdot, along the closed loop's xdot = f + g u
+        (where V^T g = 0 exactly, the u part drops out; a float basis may leave ~1e-16)."""
+        ydot = xdot @ self.kernel
         return torch.einsum("blij,bl->bij", self.dmetric(x), ydot)
 
 

@@ -480,9 +480,17 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
 
 
 def _left_kernel(g: np.ndarray) -> np.ndarray:
-    """Orthonormal basis V of Ker(g^T) (V^T g = 0), shape (n, n - m)."""
+    """Orthonormal basis V of Ker(g^T) (V^T g = 0), shape (n, n - m).
+
+    When g has exactly n - m zero rows (and so full rank m on the others), Ker(g^T) is
+    spanned by the unit vectors of those rows: V is then exact, V^T g = 0 with no
+    round-off, and Mdot needs no allowance for u (bounds.kernel_residual). Otherwise the
+    SVD's basis, whose V^T g of order 1e-16 |g| the bounds account for."""
     n, m = g.shape
-    u, _, _ = np.linalg.svd(g, full_matrices=True)
+    u, sv, _ = np.linalg.svd(g, full_matrices=True)
+    zero_rows = np.flatnonzero(~g.any(axis=1))
+    if zero_rows.size == n - m and m > 0 and sv.size == m and sv[-1] > 1e-12 * sv[0]:
+        return np.eye(n)[:, zero_rows].copy()
     return u[:, m:].copy()
 
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from ccmcert.bounds import ClosedLoop, algorithm1, controller_jacobian_box, neural_metric_box, q_upper_bound
+from ccmcert.bounds import (ClosedLoop, algorithm1, controller_jacobian_box, controller_value_box, kernel_residual,
+                            neural_metric_box, q_upper_bound)
 from ccmcert.interval import Interval
 from ccmcert.nets import ConstantMetric, Controller, IdentityMetric, NeuralMetric
 from ccmcert.spec import load_system
@@ -201,12 +202,13 @@ def test_neural_metric_box_encloses_M_and_Mdot(name, rel):
     metric = random_metric(spec, "neural", 5)
     box = random_boxes(spec, 16, rel, seed=21)
     with torch.no_grad():
-        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box))
+        ctrl = random_controller(spec, 5)
+        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g, controller_value_box(ctrl, box))
         assert M_box.lo.shape == mdot_box.lo.shape == (16, spec.n, spec.n)
         P = points_in(box, 30, seed=22)
         X = P.reshape(-1, spec.n)
         M = metric(X).reshape(16, -1, spec.n, spec.n)
-        Md = metric.mdot(X, dyn.f(X)).reshape(16, -1, spec.n, spec.n)
+        Md = metric.mdot(X, dyn.f(X) + ctrl(X) @ dyn.g.T).reshape(16, -1, spec.n, spec.n)
     for name_, r, v in (("M", M_box, M), ("Mdot", mdot_box, Md)):
         assert not bool(torch.isnan(r.lo).any() or torch.isnan(r.hi).any())
         ok = (r.lo[:, None] <= v) & (v <= r.hi[:, None])
@@ -349,6 +351,45 @@ def test_affine_forms_never_lose_a_box(name, kind):
                 else:
                     assert bool((a <= -1e-6)[i <= -1e-6].all())
                     assert bool((a <= i + 1e-9 * (1 + i.abs())).all()), (rel, (a - i).max())
+
+
+def test_controller_value_box_encloses_u():
+    for name in ("pendulum", "pvtol"):
+        spec = SPECS[name]
+        for anchor in (True, False):
+            ctrl = random_controller(spec, 3, anchor=anchor)
+            box = random_boxes(spec, 20, 0.2, seed=4)
+            with torch.no_grad():
+                r = controller_value_box(ctrl, box)
+                P = points_in(box, 30, seed=5)
+                u = ctrl(P.reshape(-1, spec.n)).reshape(20, -1, spec.m)
+            assert bool(((r.lo[:, None] <= u) & (u <= r.hi[:, None])).all())
+
+
+def test_kernel_is_exact_where_g_has_zero_rows_and_mdot_accounts_otherwise():
+    # pendulum, pvtol, quadrotor10: g has n - m zero rows, so V is made of unit vectors and
+    # V^T g = 0 with no round-off; a g without zero rows gets the SVD basis, whose tiny
+    # residual makes Mdot's enclosure use an enclosure of u (and the whole line without one)
+    for name in ("pendulum", "pvtol", "quadrotor10", "manchester3d"):
+        spec = SPECS[name]
+        metric = random_metric(spec, "neural", 1)
+        assert float(kernel_residual(metric, spec.dynamics.g).max()) == 0.0, name
+    from ccmcert.spec import loads_system
+    spec = loads_system("name: tilted\nstates: [x1, x2]\ninputs: [u]\nf:\n  - x2 + sin(x1)\n  - -x1 - x2\n"
+                        "g:\n  - [1]\n  - [3]\nequilibrium:\n  x: [0, 0]\n"
+                        "domain:\n  x1: [-1, 1]\n  x2: [-1, 1]\ncertificate: {metric: neural}\n")
+    metric = random_metric(spec, "neural", 2)
+    res = kernel_residual(metric, spec.dynamics.g)
+    assert float(res.max()) > 0.0
+    box = random_boxes(spec, 8, 0.1, seed=1)
+    with torch.no_grad():
+        _, blind = neural_metric_box(metric, box, spec.dynamics.f_interval(box), spec.dynamics.g)
+    assert bool(torch.isinf(blind.lo).all() and torch.isinf(blind.hi).all())
+    loop = ClosedLoop(spec.dynamics, random_controller(spec, 2), metric, 0.1)
+    with torch.no_grad():
+        ub = q_upper_bound(loop, box)
+    assert bool(torch.isfinite(ub).all())
+    assert bool((ub >= worst_lambda(loop, box) - 1e-9).all())
 
 
 def test_q_matrix_is_the_definition():

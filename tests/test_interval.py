@@ -602,6 +602,31 @@ def test_activation_slope(pairs, ts, alpha):
     assert bool((r.lo >= alpha).all()) and bool((r.hi <= 1.0).all())
 
 
+@pytest.mark.parametrize("alpha", [0.3, 0.5, 0.9])
+def test_activation_encloses_sigma_at_its_root(alpha):
+    # sigma(s) = alpha s + (1 - alpha) log(1 + e^s) cancels near its negative root: the
+    # round-off is relative to the terms, not to |sigma|, so a |sigma| REL margin would miss
+    import numpy as np
+    L = np.longdouble
+
+    def sig(x):
+        x = L(x)
+        return L(alpha) * x + (L(1) - L(alpha)) * np.log1p(np.exp(x))
+
+    lo, hi = -50.0, -1e-9
+    for _ in range(200):  # bisection for the root in float64
+        mid = 0.5 * (lo + hi)
+        if sig(mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    pts = [lo, hi] + [float(np.nextafter(lo, -np.inf)), float(np.nextafter(hi, np.inf))]
+    r = iv.activation(Interval(T(pts), T(pts)), alpha)
+    for i, p in enumerate(pts):
+        v = sig(p)
+        assert L(float(r.lo[i])) <= v <= L(float(r.hi[i])), (p, float(v), float(r.lo[i]), float(r.hi[i]))
+
+
 def exact_curvature(s: float, alpha: float) -> float:
     q = 1.0 / (1.0 + math.exp(-s))
     return (1.0 - alpha) * q * (1.0 - q)
