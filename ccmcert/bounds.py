@@ -56,8 +56,18 @@ def _one_layer_terms(ctrl: Controller) -> Tensor:
 
 
 def _pre_activation(W: Tensor, b: Tensor, z: Interval) -> Interval:
-    pre = iv.add(iv.matmul_point(W, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))), iv.point(b.unsqueeze(-1)))
-    return Interval(pre.lo[..., 0], pre.hi[..., 0])  # (B, h)
+    """W z + b over z (B, k) -> (B, h), in midpoint-radius form: with z in [c - r, c + r] the
+    exact range is W c + b +- |W| r (the same as Func1's endpoint form), in three matrix
+    products. Round-off: gamma_(k+1) of the magnitudes of W c + b, gamma_k of |W| r, and the
+    two roundings of c +- r; NaN (from 0 * inf) becomes the whole line."""
+    c, r = z.mid, z.rad
+    absW = W.abs()
+    k = W.shape[-1]
+    pm = c @ W.T + b
+    pr = r @ absW.T
+    err = iv._gamma(k + 1) * (c.abs() @ absW.T + b.abs()) + iv._gamma(k) * pr
+    err = err + 2.0 * UNIT * (pm.abs() + pr + err)
+    return iv.outward(pm - pr - err, pm + pr + err)
 
 
 def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[Interval]]:
@@ -69,14 +79,17 @@ def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[I
         W, b = ctrl.layers()[0]
         pre = _pre_activation(W, b, box)
         slope = iv.activation_slope(pre, ctrl.alpha)  # (B, h), > 0
-        C = _one_layer_terms(ctrl)
+        # s C and -K folded in: each entry of s C is two rounded products (gamma_(h+2)), and
+        # the addition of -K one more rounding on the magnitudes.
+        C = ctrl.scale * _one_layer_terms(ctrl)
         Cp, Cm = C.clamp(min=0.0), C.clamp(max=0.0)
-        lo = slope.lo @ Cp.T + slope.hi @ Cm.T
-        hi = slope.hi @ Cp.T + slope.lo @ Cm.T
-        err = iv._gamma(C.shape[-1] + 1) * (slope.hi @ C.abs().T)
+        K = ctrl.K.reshape(1, -1)
+        lo = slope.lo @ Cp.T + slope.hi @ Cm.T - K
+        hi = slope.hi @ Cp.T + slope.lo @ Cm.T - K
+        err = iv._gamma(C.shape[-1] + 2) * (slope.hi @ C.abs().T)
+        err = err + 2.0 * UNIT * (torch.maximum(lo.abs(), hi.abs()) + K.abs() + err)
         J = iv.outward(lo - err, hi + err)
-        J = Interval(J.lo.reshape(B, ctrl.m, ctrl.n), J.hi.reshape(B, ctrl.m, ctrl.n))
-        return iv.add(iv.scale(ctrl.scale, J), iv.point(-ctrl.K)), [pre]
+        return Interval(J.lo.reshape(B, ctrl.m, ctrl.n), J.hi.reshape(B, ctrl.m, ctrl.n)), [pre]
     z = box
     J: Interval | None = None
     pres: list[Interval] = []

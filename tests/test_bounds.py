@@ -141,6 +141,28 @@ def test_algorithm1_is_exact_for_one_hidden_layer():
 # ------------------------------------------------ per-box controller Jacobian
 
 
+def test_one_layer_interval_enclosure_is_the_exact_sum_of_per_neuron_extremes():
+    # du/dx = -K + s sum_i C_i sigma'(pre_i) with pre_i = w_i . x + b_i: over a box, pre_i
+    # ranges exactly over [l_i, h_i] and sigma' is increasing, so the interval enclosure is
+    # sum_i min/max(C_i sigma'(l_i), C_i sigma'(h_i)) - K, up to round-off
+    spec = SPECS["manchester3d"]
+    ctrl = random_controller(spec, seed=4, hidden=(9,), alpha=0.2, scale=1.7)
+    box = random_boxes(spec, 10, 0.3, seed=3)
+    W, b = (t.detach() for t in ctrl.layers()[0])
+    c, r = box.mid, box.rad
+    lo_p, hi_p = c @ W.T + b - r @ W.abs().T, c @ W.T + b + r @ W.abs().T
+    sl = lambda v: 0.2 + 0.8 * torch.sigmoid(v)  # noqa: E731
+    C = 1.7 * ctrl.W_o.detach()[:, :, None] * W[None]  # (m, h, n)
+    t1, t2 = C[None] * sl(lo_p)[:, None, :, None], C[None] * sl(hi_p)[:, None, :, None]
+    want_lo = torch.minimum(t1, t2).sum(2) - ctrl.K.detach()
+    want_hi = torch.maximum(t1, t2).sum(2) - ctrl.K.detach()
+    with torch.no_grad():
+        got = controller_jacobian_box(ctrl, box, affine=False)
+    torch.testing.assert_close(got.lo, want_lo, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got.hi, want_hi, rtol=1e-12, atol=1e-12)
+    assert bool((got.lo <= want_lo).all() and (got.hi >= want_hi).all())  # and outward
+
+
 @pytest.mark.parametrize("rel", [1.0, 0.1, 1e-3, 0.0])
 @pytest.mark.parametrize("name", ["pendulum", "manchester3d"])
 def test_controller_jacobian_box_encloses_and_beats_algorithm1(name, rel):
