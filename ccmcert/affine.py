@@ -115,13 +115,6 @@ def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
     return Affine(c, G, up_sum(e, a.G.shape[-1] + 3), g1)
 
 
-def add(a: Affine, b: Affine) -> Affine:
-    c = a.c + b.c
-    G = a.G + b.G
-    e = a.e + b.e + UNIT * (c.abs() + l1(G))
-    return Affine(c, G, up_sum(e, a.G.shape[-1] + 3))
-
-
 def mul_point(a: Affine, w: Tensor) -> Affine:
     """a * w element-wise for a point tensor w broadcasting against a.c."""
     c = a.c * w
@@ -145,7 +138,7 @@ def mul(a: Affine, b: Affine) -> Affine:
     return Affine(c, G, up_sum(e, 2 * k + 8), g1)
 
 
-PIECES = 4  # sub-intervals of the pre-activation range in `apply_univariate`
+PIECES = 4  # sub-intervals of the pre-activation range (`grid`, `linearise`)
 
 
 def grid(P: Interval, pieces: int = PIECES) -> tuple[Tensor, Tensor]:
@@ -209,10 +202,3 @@ def linearise(a: Affine, t: Tensor, finite: Tensor, v: Tensor, s_lo: Tensor, s_h
     e = half + lam_abs * a.e + 2.0 * UNIT * (lc.abs() + centre.abs() + psi_lo.abs() + psi_hi.abs()) + UNIT * g1
     e = torch.where(finite & torch.isfinite(e), e, torch.full_like(e, math.inf))
     return Affine(centre, G, up_sum(e, a.G.shape[-1] + 6), g1)
-
-
-def apply_univariate(a: Affine, P: Interval, phi, dphi, s_mag: float, pieces: int = PIECES) -> Affine:
-    """phi(a) over an interval P that contains every value of a, with `phi(t)` phi at points
-    and `dphi(t)` enclosures (lo, hi) of phi' over the pieces of a grid t, |phi'| <= s_mag."""
-    t, finite = grid(P, pieces)
-    return linearise(a, t, finite, phi(t), *dphi(t), 0.0, s_mag)

@@ -20,7 +20,7 @@ import torch
 
 from . import affine as af
 from . import interval as iv
-from .interval import REL, UNIT, Interval
+from .interval import UNIT, Interval
 from .nets import Controller, NeuralMetric
 
 Tensor = torch.Tensor
@@ -136,7 +136,7 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         s = torch.sigmoid(t)
         # sigma' on the grid; sigma'' = (1 - alpha) s (1 - s) over its pieces, |sigma''| <= (1 - alpha) / 4
         d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_pieces_raw(s, alpha),
-                         (1.0 - alpha) * iv.CURVATURE_MARGIN, 0.25 * (1.0 - alpha))
+                         iv.curvature_margin(alpha), 0.25 * (1.0 - alpha))
         if len(layers) == 1:  # du/dx = -K + s C d: one product with the (m n, h) term matrix
             B, n = box.lo.shape
             J = af.linear(_one_layer_terms(ctrl), d, extra_terms=1)
@@ -145,10 +145,9 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
         if l + 1 < len(layers):
             # sigma on the grid; sigma' = alpha + (1 - alpha) s is increasing, within (alpha, 1)
-            sl = alpha + (1.0 - alpha) * s
             sp = iv.softplus(t)  # sigma cancels near its root: its round-off scales with the terms
-            z = af.linearise(p, t, finite, alpha * t + (1.0 - alpha) * sp, sl[..., :-1], sl[..., 1:],
-                             (1.0 - alpha) * REL + 4 * UNIT, 1.0, alpha * t.abs() + (1.0 - alpha) * sp)
+            z = af.linearise(p, t, finite, alpha * t + (1.0 - alpha) * sp, *iv.slope_pieces_raw(s, alpha),
+                             iv.slope_margin(alpha), 1.0, alpha * t.abs() + (1.0 - alpha) * sp)
     if T is None:
         B, n = box.lo.shape
         T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),
@@ -403,6 +402,7 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     # middle of an interval), and the affine forms' centres, the values at the box centre
     # (best on small boxes, where the affine radius is second order).
     ub, C, R, bad = _rotated_bound(loop, Mc, df.mid, du.mid, df.rad, du.rad, rem, None, train)
+    bad_all = bad  # boxes with no usable centre
     others = []  # the centre not taken, for a second try of Rohn's test
     if du_aff is not None:
         ok = torch.isfinite(du_aff.c).flatten(1).all(1)
@@ -418,15 +418,14 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
         others.append((torch.where(t3, C, C2), torch.where(t3, R, R2), torch.where(take, bad, bad2)))
         ub = torch.where(take, ub2, ub)
         C, R = torch.where(t3, C2, C), torch.where(t3, R2, R)
-        bad = torch.where(take, bad2, bad)
+        bad, bad_all = torch.where(take, bad2, bad), bad & bad2
     if n <= ROHN_MAX_N and not train:
         for Ck, Rk, bad_k in [(C, R, bad)] + others:
             todo = (ub > -loop.delta) & ~bad_k
             if bool(todo.any()):
                 ub = ub.clone()
                 ub[todo] = torch.minimum(ub[todo], _rohn_lambda_max(Ck[todo], Rk[todo]))
-        bad = bad & (others[0][2] if others else bad)
-    ub = torch.where(bad, torch.full_like(ub, float("inf")), ub)
+    ub = torch.where(bad_all, torch.full_like(ub, float("inf")), ub)
     return torch.where(torch.isnan(ub), torch.full_like(ub, float("inf")), ub)
 
 

@@ -304,33 +304,27 @@ def activation_slope(a: Interval, alpha: float) -> Interval:
     return Interval(torch.clamp(r.lo, min=alpha), torch.clamp(r.hi, max=1.0))
 
 
-def sigmoid_pieces(s: Tensor) -> tuple[Tensor, Tensor]:
-    """Enclosures of the logistic function over the pieces [t_i, t_(i+1)] of a non-decreasing
-    grid t, from its values s = sigmoid(t) at the grid points (it is increasing)."""
-    m = s * REL + TINY
-    return (s[..., :-1] - m[..., :-1]).clamp(0.0, 1.0), (s[..., 1:] + m[..., 1:]).clamp(0.0, 1.0)
+# The activation's derivatives over the pieces [t_i, t_(i+1)] of a non-decreasing grid t, as
+# the affine linearisation (affine.linearise) takes them: raw bounds from the logistic
+# function's values s = sigmoid(t) at the grid points, each within a stated margin of an
+# enclosure. sigmoid is increasing and torch's is within s REL of the true value.
 
 
-def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma' = alpha + (1 - alpha) sigmoid over the pieces of the grid t: increasing."""
-    slo, shi = sigmoid_pieces(torch.sigmoid(t))
-    lo, hi = alpha + (1.0 - alpha) * slo, alpha + (1.0 - alpha) * shi
-    return (lo - (lo.abs() * REL + TINY)).clamp(min=alpha), (hi + (hi.abs() * REL + TINY)).clamp(max=1.0)
+def slope_margin(alpha: float) -> float:
+    """|(alpha + (1 - alpha) s) - sigma'(t)| for the computed s: (1 - alpha) s REL plus two roundings."""
+    return (1.0 - alpha) * REL + 4 * UNIT
 
 
-def activation_curvature(a: Interval, alpha: float) -> Interval:
-    """Enclosure of sigma'' = (1 - alpha) s (1 - s), s = sigmoid, over a."""
-    s = _monotone_inc(torch.sigmoid, a)
-    q_lo, q_hi = _q_range(s.lo.clamp(0.0, 1.0), s.hi.clamp(0.0, 1.0))
-    r = outward((1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi)
-    return Interval(r.lo.clamp(min=0.0), r.hi)
+def slope_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """sigma' = alpha + (1 - alpha) s is increasing: its values at the ends of each piece."""
+    sl = alpha + (1.0 - alpha) * s
+    return sl[..., :-1], sl[..., 1:]
 
 
-def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma'' over the pieces of the grid t."""
-    lo, hi = curvature_pieces_raw(torch.sigmoid(t), alpha)
-    m = CURVATURE_MARGIN * (1.0 - alpha)
-    return (lo - m).clamp(min=0.0), hi + m
+def curvature_margin(alpha: float) -> float:
+    """|s - sigmoid(t)| <= REL s and q(s) = s (1 - s) is 1-Lipschitz on [0, 1]; plus the
+    roundings of s (1 - s) and of the factor 1 - alpha."""
+    return (1.0 - alpha) * (2 * REL + 4 * UNIT)
 
 
 def _q_range(slo: Tensor, shi: Tensor) -> tuple[Tensor, Tensor]:
@@ -341,17 +335,24 @@ def _q_range(slo: Tensor, shi: Tensor) -> tuple[Tensor, Tensor]:
     return torch.minimum(qlo, qhi), torch.where(inside, 0.25, torch.maximum(qlo, qhi))
 
 
-# |sigmoid(t) - torch.sigmoid(t)| <= REL s and q is 1-Lipschitz on [0, 1], plus the two
-# roundings of s (1 - s): the raw piece bounds below are within this of an enclosure.
-CURVATURE_MARGIN = 2 * REL + 4 * UNIT
-
-
 def curvature_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Bounds of sigma'' = (1 - alpha) q(s), q(s) = s (1 - s), over the pieces between
-    grid points where the logistic function takes the computed values s; each within
-    (1 - alpha) CURVATURE_MARGIN of an enclosure (the callers add that margin)."""
+    """Bounds of sigma'' = (1 - alpha) q(s), q(s) = s (1 - s), over each piece."""
     q_lo, q_hi = _q_range(s[..., :-1], s[..., 1:])
     return (1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi
+
+
+def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """Enclosures of sigma' over the pieces of the grid t (the raw bounds widened by their margin)."""
+    lo, hi = slope_pieces_raw(torch.sigmoid(t), alpha)
+    m = slope_margin(alpha)
+    return lo - m, hi + m
+
+
+def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """Enclosures of sigma'' over the pieces of the grid t."""
+    lo, hi = curvature_pieces_raw(torch.sigmoid(t), alpha)
+    m = curvature_margin(alpha)
+    return (lo - m).clamp(min=0.0), hi + m
 
 
 # ----------------------------------------------------------------- matrix products

@@ -29,6 +29,13 @@ SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[Healt
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
+def apply_univariate(a: af.Affine, P: Interval, phi, dphi, s_mag: float, pieces: int = af.PIECES) -> af.Affine:
+    """phi(a) over an interval P that contains every value of a, from phi at points and
+    enclosures (lo, hi) of phi' over the pieces of a grid (the rules of bounds.py, generalised)."""
+    t, finite = af.grid(P, pieces)
+    return af.linearise(a, t, finite, phi(t), *dphi(t), 0.0, s_mag)
+
+
 def box_and_points(c: torch.Tensor, r: torch.Tensor, per_box: int, seed: int):
     """A box [c - r, c + r] (B, n) and points in it (B, P, n): corners, centre, random."""
     g = torch.Generator().manual_seed(seed)
@@ -101,7 +108,6 @@ def test_linear_and_products(bx, h, gain):
     assert_inside(p, P, eps)
     assert_inside(af.mul(p, q), P * Q, eps)
     assert_inside(af.mul(p, p), P * P, eps)
-    assert_inside(af.add(p, q), P + Q, eps)
     assert_inside(af.mul_point(p, w), P * w, eps)
     assert_inside(af.scale_add(-2.5, p, w), -2.5 * P + w, eps)
 
@@ -115,9 +121,9 @@ def test_univariate_activation_and_slope(bx, alpha, pieces, gain):
     a2 = af.mul(a, a)  # a non-trivial form: x^2 (its range is known exactly)
     for form, vals in ((a, x), (a2, x * x)):
         P = form.interval()
-        s = af.apply_univariate(form, P, lambda t: iv.leaky_softplus(t, alpha),
+        s = apply_univariate(form, P, lambda t: iv.leaky_softplus(t, alpha),
                                 lambda t: iv.activation_slope_pieces(t, alpha), 1.0, pieces)
-        d = af.apply_univariate(form, P, lambda t: iv.leaky_softplus_slope(t, alpha),
+        d = apply_univariate(form, P, lambda t: iv.leaky_softplus_slope(t, alpha),
                                 lambda t: iv.activation_curvature_pieces(t, alpha), 0.25, pieces)
         eps = noise_of(box, x)
         assert_inside(s, iv.leaky_softplus(vals, alpha), eps)
@@ -137,7 +143,7 @@ def test_univariate_dense_sweep(pieces, alpha):
     a = af.from_box(box)
     for phi, dphi, mag in ((iv.leaky_softplus, iv.activation_slope_pieces, 1.0),
                            (iv.leaky_softplus_slope, iv.activation_curvature_pieces, 0.25)):
-        out = af.apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), mag, pieces)
+        out = apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), mag, pieces)
         vals = phi(x, alpha)
         assert_inside(out, vals, noise_of(box, x))
         # and tight on the narrower boxes (error second order): with the default 4 pieces at
@@ -156,7 +162,7 @@ def test_univariate_error_is_second_order():
     errs = []
     for r in (0.1, 0.01, 0.001):
         a = af.from_box(Interval(c - r, c + r))
-        s = af.apply_univariate(a, a.interval(), lambda t: iv.leaky_softplus(t, 0.3),
+        s = apply_univariate(a, a.interval(), lambda t: iv.leaky_softplus(t, 0.3),
                                 lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
         errs.append(float(s.e))
     assert errs[1] < 0.02 * errs[0] and errs[2] < 0.02 * errs[1], errs
@@ -167,7 +173,7 @@ def test_non_finite_inputs_fail_closed():
     a = af.linear(torch.tensor([[1.0, 2.0]], dtype=F64), af.from_box(box))
     r = a.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
-    s = af.apply_univariate(a, r, lambda t: iv.leaky_softplus(t, 0.3), lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
+    s = apply_univariate(a, r, lambda t: iv.leaky_softplus(t, 0.3), lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
     r = s.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
 

@@ -633,14 +633,6 @@ def exact_curvature(s: float, alpha: float) -> float:
 
 
 @SETTINGS
-@given(scalar_intervals(-60.0, 60.0, specials=(0.0, 1e-3, -1e-3, 2.0)), fractions01(), fin(0.0, 0.95))
-def test_activation_curvature(pairs, ts, alpha):
-    r = check_unary(lambda a: iv.activation_curvature(a, alpha), pairs, ts,
-                    lambda s: exact_curvature(s, alpha), "sigma''")
-    assert bool((r.lo >= 0.0).all())
-
-
-@SETTINGS
 @given(st.lists(fin(-40.0, 40.0), min_size=2, max_size=9), fractions01(), fin(0.0, 0.95))
 def test_activation_pieces_enclose_each_piece(grid, ts, alpha):
     t = T(sorted(grid))
