@@ -209,12 +209,13 @@ def kernel_residual(metric: NeuralMetric, g: Tensor) -> Tensor:
 
 
 def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval, g: Tensor,
-                      u_box: Interval | None = None) -> tuple[Interval, Interval]:
+                      ctrl: Controller | None = None) -> tuple[Interval, Interval]:
     """Enclosures of M and Mdot over each box (interval forward mode): (B, n, n) each.
 
     Mdot = sum_l dM/dy_l ydot_l with ydot = V^T (f(x) + g u(x)) = V^T f(x) + (V^T g) u(x):
-    the second term vanishes when V^T g = 0 exactly; otherwise it is enclosed with u_box, an
-    enclosure of u over the box, and without one Mdot is the whole line (fail closed)."""
+    the second term vanishes when V^T g = 0 exactly; otherwise it is enclosed with an
+    enclosure of u over the box from `ctrl`, and without a controller Mdot is the whole line
+    (fail closed; callers that want M alone pass none)."""
     B, n, r = box.lo.shape[0], metric.n, metric.r
     xs = iv.sub(box, iv.point(metric.x_star.expand_as(box.lo)))
     y = iv.matmul_point(metric.kernel.T, Interval(xs.lo.unsqueeze(-1), xs.hi.unsqueeze(-1)))
@@ -231,9 +232,10 @@ def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval, g: T
     ydot = iv.matmul_point(metric.kernel.T, Interval(f_box.lo.unsqueeze(-1), f_box.hi.unsqueeze(-1)))  # (B, r, 1)
     res = kernel_residual(metric, g)
     if bool((res > 0).any()):
-        if u_box is None:
+        if ctrl is None:
             ydot = iv.whole(ydot.lo)
         else:
+            u_box = controller_value_box(ctrl, box)
             extra = iv._up(iv._nan_matmul(res, u_box.mag.unsqueeze(-1)))  # >= |(V^T g) u|
             ydot = iv.outward(ydot.lo - extra, ydot.hi + extra)
     mdot = iv.point(torch.zeros(B, n, n, dtype=DTYPE))
@@ -390,8 +392,7 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     else:
         Mc = metric(centre)
         f_box = dyn.f_interval(box)
-        u_box = controller_value_box(ctrl, box) if bool((kernel_residual(metric, g) > 0).any()) else None
-        M_box, mdot_box = neural_metric_box(metric, box, f_box, g, u_box)
+        M_box, mdot_box = neural_metric_box(metric, box, f_box, g, ctrl)
         dM = iv.sub(M_box, iv.point(Mc))
         A_box = iv.add(df, iv.matmul_point(g, du))
         dMA = iv.matmul(dM, A_box)

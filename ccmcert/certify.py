@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from . import interval as iv
-from .bounds import (ClosedLoop, algorithm1, bytes_per_box, controller_value_box, kernel_residual, neural_metric_box,
-                     q_upper_bound)
+from .bounds import ClosedLoop, algorithm1, bytes_per_box, neural_metric_box, q_upper_bound
 from .errors import ConfigError
 from .gridbound import grid_bound
 from .interval import UNIT, Interval
@@ -408,8 +407,7 @@ def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 2
             M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0]
             Y = iv.matmul_point(M, gdu)
         else:
-            u_box = controller_value_box(ctrl, whole) if bool((kernel_residual(metric, dyn.g) > 0).any()) else None
-            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole), dyn.g, u_box)
+            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole), dyn.g, ctrl)
             theta = iv.matmul(Interval(Mb.lo[0], Mb.hi[0]), gdu)
             Y = iv.add(theta, iv.scale(0.5, Interval(mdot.lo[0], mdot.hi[0])))
         gb = grid_bound(dyn, metric, loop.rho, domain, resolution, max_points=max_points)

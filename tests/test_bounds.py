@@ -225,7 +225,7 @@ def test_neural_metric_box_encloses_M_and_Mdot(name, rel):
     box = random_boxes(spec, 16, rel, seed=21)
     with torch.no_grad():
         ctrl = random_controller(spec, 5)
-        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g, controller_value_box(ctrl, box))
+        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g, ctrl)
         assert M_box.lo.shape == mdot_box.lo.shape == (16, spec.n, spec.n)
         P = points_in(box, 30, seed=22)
         X = P.reshape(-1, spec.n)
