@@ -34,18 +34,10 @@ from typing import NamedTuple
 import torch
 
 from . import interval as iv
-from .interval import REL, TINY, UNIT, Interval
+from ._rounding import REL, TINY, UNIT, gamma, up_sum
+from .interval import Interval
 
 Tensor = torch.Tensor
-
-
-def _gamma(k: int) -> float:
-    return (k + 2) * UNIT / (1.0 - (k + 2) * UNIT)
-
-
-def up_sum(v: Tensor, terms: int) -> Tensor:
-    """A float sum of `terms` non-negative numbers, rounded up to cover its own round-off."""
-    return v * (1.0 + 2.0 * _gamma(terms)) + TINY
 
 
 def l1(G: Tensor) -> Tensor:
@@ -102,8 +94,8 @@ def linear(W: Tensor, a: Affine, b: Tensor | None = None, extra_terms: int = 0) 
     G = torch.einsum("hj,bj...->bh...", W, a.G)
     mag_G = torch.einsum("hj,bj...->bh...", absW, a.g1_bound)  # >= sum |W| |G|, and >= sum |W G|
     e = torch.einsum("hj,bj...->bh...", absW, a.e)
-    e = e + _gamma(j + 1) * (mag_c + mag_G)
-    return Affine(c, G, up_sum(e, j + 3), mag_G * (1.0 + 2.0 * _gamma(j + 1)))
+    e = e + gamma(j + 1) * (mag_c + mag_G)
+    return Affine(c, G, up_sum(e, j + 3), mag_G * (1.0 + 2.0 * gamma(j + 1)))
 
 
 def scale_add(s: float, a: Affine, shift: Tensor) -> Affine:
@@ -132,7 +124,7 @@ def mul(a: Affine, b: Affine) -> Affine:
     k = a.G.shape[-1]
     la, lb = l1(a.G), l1(b.G)  # exact sums: the quadratic term's size depends on them
     quad = (la + a.e) * (lb + b.e)
-    g1 = (b.c.abs() * la + a.c.abs() * lb) * (1.0 + 2.0 * _gamma(k + 2))  # >= sum |G_a c_b| + |G_b c_a| >= sum |G|
+    g1 = (b.c.abs() * la + a.c.abs() * lb) * (1.0 + 2.0 * gamma(k + 2))  # >= sum |G_a c_b| + |G_b c_a| >= sum |G|
     e = a.c.abs() * b.e + b.c.abs() * a.e + quad
     e = e + 2.0 * UNIT * (c.abs() + g1)
     return Affine(c, G, up_sum(e, 2 * k + 8), g1)

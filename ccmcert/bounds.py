@@ -20,7 +20,8 @@ import torch
 
 from . import affine as af
 from . import interval as iv
-from .interval import UNIT, Interval
+from ._rounding import UNIT, gamma, nan_matmul, up, up_sum
+from .interval import Interval
 from .nets import Controller, NeuralMetric
 
 Tensor = torch.Tensor
@@ -65,7 +66,7 @@ def _pre_activation(W: Tensor, b: Tensor, z: Interval) -> Interval:
     k = W.shape[-1]
     pm = c @ W.T + b
     pr = r @ absW.T
-    err = iv._gamma(k + 1) * (c.abs() @ absW.T + b.abs()) + iv._gamma(k) * pr
+    err = gamma(k + 1) * (c.abs() @ absW.T + b.abs()) + gamma(k) * pr
     err = err + 2.0 * UNIT * (pm.abs() + pr + err)
     return iv.outward(pm - pr - err, pm + pr + err)
 
@@ -86,7 +87,7 @@ def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[I
         K = ctrl.K.reshape(1, -1)
         lo = slope.lo @ Cp.T + slope.hi @ Cm.T - K
         hi = slope.hi @ Cp.T + slope.lo @ Cm.T - K
-        err = iv._gamma(C.shape[-1] + 2) * (slope.hi @ C.abs().T)
+        err = gamma(C.shape[-1] + 2) * (slope.hi @ C.abs().T)
         err = err + 2.0 * UNIT * (torch.maximum(lo.abs(), hi.abs()) + K.abs() + err)
         J = iv.outward(lo - err, hi + err)
         return Interval(J.lo.reshape(B, ctrl.m, ctrl.n), J.hi.reshape(B, ctrl.m, ctrl.n)), [pre]
@@ -203,7 +204,7 @@ def kernel_residual(metric: NeuralMetric, g: Tensor) -> Tensor:
     exactly 0 when V is made of unit vectors on the rows where g is zero (spec.py does so
     whenever it can); about 1e-16 |g| for a basis from the SVD."""
     V = metric.kernel
-    res = ((V.T @ g).abs() + iv._gamma(V.shape[0]) * (V.abs().T @ g.abs())) * (1.0 + 4 * UNIT)
+    res = ((V.T @ g).abs() + gamma(V.shape[0]) * (V.abs().T @ g.abs())) * (1.0 + 4 * UNIT)
     touch = ((V != 0).to(DTYPE).T @ (g != 0).to(DTYPE)) > 0  # some product V_ki g_kj is non-zero
     return torch.where(touch, res + 1e-300, res)  # (underflow); exactly 0 where no product is
 
@@ -236,7 +237,7 @@ def neural_metric_box(metric: NeuralMetric, box: Interval, f_box: Interval, g: T
             ydot = iv.whole(ydot.lo)
         else:
             u_box = controller_value_box(ctrl, box)
-            extra = iv._up(iv._nan_matmul(res, u_box.mag.unsqueeze(-1)))  # >= |(V^T g) u|
+            extra = up(nan_matmul(res, u_box.mag.unsqueeze(-1)))  # >= |(V^T g) u|
             ydot = iv.outward(ydot.lo - extra, ydot.hi + extra)
     mdot = iv.point(torch.zeros(B, n, n, dtype=DTYPE))
     for l in range(r):
@@ -327,7 +328,7 @@ ROHN_MAX_N = 8
 
 def _deviation(a: Interval, c: Tensor) -> Tensor:
     """A bound of |v - c| over v in a (rounded up)."""
-    return iv._up(torch.maximum(a.hi - c, c - a.lo))
+    return up(torch.maximum(a.hi - c, c - a.lo))
 
 
 def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, df_aff: af.Affine | None,
@@ -357,7 +358,7 @@ def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, 
     mags = H + H.transpose(-1, -2) + Q_k.abs().sum(1)
     absV = V.abs()
     R = R + (6 * n + 12) * UNIT * (absV.transpose(-1, -2) @ mags @ absV)
-    R = af.up_sum(R, n * n + A_k.shape[1] + 8)
+    R = up_sum(R, n * n + A_k.shape[1] + 8)
     usable = ok[:, None, None] & torch.isfinite(R)
     return torch.where(usable, R, torch.full_like(R, float("inf")))
 

@@ -12,7 +12,8 @@ import torch
 from . import affine as af
 from .compile import CompiledExpr
 from .errors import UnsupportedOpError
-from .interval import UNIT, Interval
+from ._rounding import UNIT, up_sum
+from .interval import Interval
 
 # Operations whose derivative CasADi takes as zero across a jump (d|x|/dx = sign(x),
 # d sign(x)/dx = 0): where df/dx uses one, its second derivatives say nothing about how
@@ -87,7 +88,7 @@ class Dynamics:
         G = H.mid * r[:, None, None, :]
         e = J0.rad + (H.rad * r[:, None, None, :]).sum(-1) + UNIT * af.l1(G)
         e = torch.where(torch.isfinite(e) & torch.isfinite(J0.mid), e, torch.full_like(e, float("inf")))
-        return af.Affine(J0.mid, G, af.up_sum(e, 2 * self.n + 2))
+        return af.Affine(J0.mid, G, up_sum(e, 2 * self.n + 2))
 
     def hessian_interval(self, box: Interval) -> Interval:
         """Enclosure of d(df/dx)_ij / dx_k as (B, n, n, n) indexed [b, i, j, k]."""

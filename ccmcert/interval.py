@@ -23,9 +23,10 @@ import torch
 
 Tensor = torch.Tensor
 
-REL = 2.0**-49
-TINY = 1e-300
-UNIT = 2.0**-53
+from ._rounding import REL, TINY, UNIT, gamma
+from ._rounding import down as _down
+from ._rounding import nan_matmul as _nan_matmul
+from ._rounding import up as _up
 
 
 class Interval(NamedTuple):
@@ -60,18 +61,6 @@ class Interval(NamedTuple):
 
 def point(x: Tensor) -> Interval:
     return Interval(x, x)
-
-
-def _down(v: Tensor) -> Tensor:
-    """v minus the round-off margin; an overflowed +inf bound becomes -inf (sound: the true
-    value is only known to be large), NaN stays NaN for `outward` to replace."""
-    w = v - (v.abs() * REL + TINY)
-    return torch.where(torch.isnan(w), torch.full_like(w, -math.inf), w)
-
-
-def _up(v: Tensor) -> Tensor:
-    w = v + (v.abs() * REL + TINY)
-    return torch.where(torch.isnan(w), torch.full_like(w, math.inf), w)
 
 
 def outward(lo: Tensor, hi: Tensor) -> Interval:
@@ -358,10 +347,6 @@ def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor
 # ----------------------------------------------------------------- matrix products
 
 
-def _gamma(k: int) -> float:
-    return (k + 2) * UNIT / (1.0 - (k + 2) * UNIT)
-
-
 def matmul_point(W: Tensor, Q: Interval) -> Interval:
     """Func1: bounds of W Q for a point matrix W and an interval matrix Q.
 
@@ -371,7 +356,7 @@ def matmul_point(W: Tensor, Q: Interval) -> Interval:
     Wp, Wm = W.clamp(min=0.0), W.clamp(max=0.0)
     lo = _nan_matmul(Wp, Q.lo) + _nan_matmul(Wm, Q.hi)
     hi = _nan_matmul(Wp, Q.hi) + _nan_matmul(Wm, Q.lo)
-    err = _gamma(W.shape[-1]) * _nan_matmul(W.abs(), Q.mag)
+    err = gamma(W.shape[-1]) * _nan_matmul(W.abs(), Q.mag)
     return outward(lo - err, hi + err)
 
 
@@ -379,15 +364,6 @@ def matmul_point_right(Q: Interval, W: Tensor) -> Interval:
     """Q W for an interval matrix Q and a point matrix W (Func1 transposed)."""
     r = matmul_point(W.transpose(-1, -2), Interval(Q.lo.transpose(-1, -2), Q.hi.transpose(-1, -2)))
     return Interval(r.lo.transpose(-1, -2), r.hi.transpose(-1, -2))
-
-
-def _nan_matmul(A: Tensor, B: Tensor) -> Tensor:
-    # Zero weights times infinite bounds must contribute 0, not NaN.
-    if torch.isinf(B).any():
-        A_exp, B_exp = A.unsqueeze(-1), B.unsqueeze(-3)
-        prod = torch.nan_to_num(A_exp * B_exp, nan=0.0, posinf=math.inf, neginf=-math.inf)
-        return prod.sum(-2)
-    return A @ B
 
 
 def slope_diag(a: Tensor | float, b: Tensor | float, P: Interval) -> Interval:
@@ -412,7 +388,7 @@ def matmul(A: Interval, B: Interval) -> Interval:
     b = Interval(B.lo.unsqueeze(-3), B.hi.unsqueeze(-3))  # (..., 1, k, p)
     lo, hi = _products(a, b)
     k = A.lo.shape[-1]
-    err = _gamma(k) * (a.mag * b.mag).sum(-2)
+    err = gamma(k) * (a.mag * b.mag).sum(-2)
     return outward(lo.sum(-2) - err, hi.sum(-2) + err)
 
 
