@@ -146,10 +146,13 @@ def powi(a: Interval, k: int) -> Interval:
         return inv(powi(a, -k))
     if k == 1:
         return a
+    if k > 2**53:  # float(k) would differ from k (and its parity): no sound rule, fail closed
+        return whole(a.lo)
+    # Float exponents (exact up to 2^53): torch's power of a huge Python int overflows.
     if k % 2 == 1:
-        return outward(a.lo**k, a.hi**k)
+        return outward(a.lo ** float(k), a.hi ** float(k))
     m = sq(a)  # even power: (a^2)^(k/2), monotone on [0, inf)
-    return Interval(torch.clamp(_down(m.lo ** (k // 2)), min=0.0), _up(m.hi ** (k // 2)))
+    return Interval(torch.clamp(_down(m.lo ** float(k // 2)), min=0.0), _up(m.hi ** float(k // 2)))
 
 
 def powc(a: Interval, c: float) -> Interval:

@@ -19,9 +19,13 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+import torch
 import yaml
 
+from . import equilibrium
+from .compile import CompiledExpr
 from .errors import SpecError, shown
+from .interval import Interval
 
 # ------------------------------------------------------------------ expressions
 
@@ -31,6 +35,7 @@ FUNCTIONS = {
 }
 CONSTANTS = {"pi": math.pi, "e": math.e}
 MAX_EXPR_CHARS = 20_000
+MAX_EXPONENT = 64  # |c| of a constant power x**c of a state-dependent base
 MAX_LAYERS, MAX_WIDTH = 16, 4096
 _BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
            ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
@@ -66,6 +71,19 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
     except (RecursionError, MemoryError, ValueError) as exc:
         raise SpecError(path, key, f"cannot parse expression {shown(src)}: {type(exc).__name__}") from None
 
+    def finite(v: ca.SX, node: ast.AST) -> ca.SX:
+        # CasADi folds constant sub-expressions: 10**400 or exp(1000) become inf here.
+        if v.is_constant() and not math.isfinite(float(ca.evalf(v))):
+            raise SpecError(path, key, f"{shown(ast.unparse(node))} in {shown(src)} evaluates to "
+                            f"{float(ca.evalf(v))}, out of the range of float64")
+        return v
+
+    def power(base: ca.SX, exponent: ca.SX, node: ast.AST) -> ca.SX:
+        if exponent.is_constant() and not base.is_constant() and abs(float(ca.evalf(exponent))) > MAX_EXPONENT:
+            raise SpecError(path, key, f"exponent {float(ca.evalf(exponent)):g} in {shown(ast.unparse(node))} "
+                            f"is out of range: constant powers of the states are limited to |c| <= {MAX_EXPONENT}")
+        return base**exponent
+
     def build(node: ast.AST) -> ca.SX:
         if isinstance(node, ast.Expression):
             return build(node.body)
@@ -91,7 +109,9 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
             if op is None:
                 hint = " (use ** for powers)" if isinstance(node.op, ast.BitXor) else ""
                 raise SpecError(path, key, f"operator {type(node.op).__name__} is not allowed in {shown(src)}{hint}")
-            return op(build(node.left), build(node.right))
+            left, right = build(node.left), build(node.right)
+            value = power(left, right, node) if isinstance(node.op, ast.Pow) else op(left, right)
+            return finite(value, node)
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
             v = build(node.operand)
             return -v if isinstance(node.op, ast.USub) else v
@@ -103,7 +123,7 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
                                 f"allowed: {', '.join(FUNCTIONS)}")
             if node.keywords or len(node.args) != 1:
                 raise SpecError(path, key, f"{fname}() takes exactly one argument in {shown(src)}")
-            return FUNCTIONS[fname](build(node.args[0]))
+            return finite(FUNCTIONS[fname](build(node.args[0])), node)
         if isinstance(node, ast.Attribute):
             raise SpecError(path, key, f"attribute access {shown(ast.unparse(node))} is not allowed in {shown(src)}")
         raise SpecError(path, key, f"{type(node).__name__} is not allowed in {shown(src)}")
@@ -322,7 +342,33 @@ def _names(raw: Any, path: str, key: str) -> tuple[str, ...]:
 
 
 def loads_system(text: str, path: str = "<string>") -> SystemSpec:
-    """Parse and validate a system file's text."""
+    """Parse and validate a system file's text: the YAML, its keys, the names, the parameters,
+    f and g, the domain, the equilibrium (a sound residual bound), and the settings."""
+    data = _read_yaml(text, path)
+    name, description = _name_and_description(data, path)
+    states = _names(data["states"], path, "states")
+    inputs = _names(data["inputs"], path, "inputs")
+    clash = set(states) & set(inputs)
+    if clash:
+        raise SpecError(path, "inputs", f"names also used as states: {sorted(clash)}")
+    n, m = len(states), len(inputs)
+    params = _parameters(data.get("parameters") or {}, states, inputs, path)
+    x = ca.SX.sym("x", n)
+    consts = {p: ca.SX(v) for p, v in params.items()}
+    names = {**consts, **{s: x[i] for i, s in enumerate(states)}}
+    f = _vector_field(data["f"], names, n, path)
+    g = _input_matrix(data["g"], names, x, n, m, path)
+    domain = _domain(data["domain"], states, consts, path)
+    x_star, u_star = _equilibrium(data["equilibrium"], f, g, x, domain, consts, path)
+    kernel = _left_kernel(g)
+    certificate, controller, train = _settings(data, n, m, domain, kernel, path)
+    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
+                      x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
+                      certificate=certificate, controller=controller, train=train, source=text, path=str(path))
+
+
+def _read_yaml(text: str, path: str) -> dict:
+    """The YAML mapping, with only known top-level keys and every required one."""
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -338,26 +384,25 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     for k in _REQUIRED:
         if k not in data:
             raise SpecError(path, k, "missing required key")
+    return data
 
+
+def _name_and_description(data: dict, path: str) -> tuple[str, str]:
     name = data["name"]
     if not isinstance(name, str) or not name.strip():
         raise SpecError(path, "name", f"expected a non-empty string, got {shown(name)}")
     description = data.get("description") or ""
     if not isinstance(description, str):
         raise SpecError(path, "description", f"expected a string, got {shown(description)}")
-    states = _names(data["states"], path, "states")
-    inputs = _names(data["inputs"], path, "inputs")
-    n, m = len(states), len(inputs)
-    clash = set(states) & set(inputs)
-    if clash:
-        raise SpecError(path, "inputs", f"names also used as states: {sorted(clash)}")
+    return name, description
 
-    # Parameters: numbers or expressions of earlier parameters, pi and e.
-    params_raw = data.get("parameters") or {}
-    if not isinstance(params_raw, dict):
-        raise SpecError(path, "parameters", f"expected a mapping name: value, got {shown(params_raw)}")
+
+def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> dict[str, float]:
+    """Numbers or expressions of earlier parameters, pi and e."""
+    if not isinstance(raw, dict):
+        raise SpecError(path, "parameters", f"expected a mapping name: value, got {shown(raw)}")
     params: dict[str, float] = {}
-    for k, v in params_raw.items():
+    for k, v in raw.items():
         key = f"parameters.{k}"
         if (not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs
                 or k.startswith("_") or keyword.iskeyword(k)):
@@ -368,24 +413,23 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
         if not math.isfinite(val):
             raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
         params[k] = val
+    return params
 
-    x = ca.SX.sym("x", n)
-    sym_states = {s: x[i] for i, s in enumerate(states)}
-    sym_params = {p: ca.SX(v) for p, v in params.items()}
-    names = {**sym_params, **sym_states}
 
-    f_raw = data["f"]
-    if not isinstance(f_raw, list):
-        raise SpecError(path, "f", f"expected a list of {n} expressions, got {shown(f_raw)}")
-    if len(f_raw) != n:
-        raise SpecError(path, "f", f"has {len(f_raw)} entries but there are {n} states")
-    f = ca.vertcat(*[parse_expr(e, names, path, f"f[{i}]") for i, e in enumerate(f_raw)])
+def _vector_field(raw: Any, names: dict, n: int, path: str) -> ca.SX:
+    if not isinstance(raw, list):
+        raise SpecError(path, "f", f"expected a list of {n} expressions, got {shown(raw)}")
+    if len(raw) != n:
+        raise SpecError(path, "f", f"has {len(raw)} entries but there are {n} states")
+    return ca.vertcat(*[parse_expr(e, names, path, f"f[{i}]") for i, e in enumerate(raw)])
 
-    g_raw = data["g"]
-    if not isinstance(g_raw, list) or len(g_raw) != n:
-        raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {shown(g_raw)}")
+
+def _input_matrix(raw: Any, names: dict, x: ca.SX, n: int, m: int, path: str) -> np.ndarray:
+    """g: n rows of m constant entries, of full column rank."""
+    if not isinstance(raw, list) or len(raw) != n:
+        raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {shown(raw)}")
     g = np.zeros((n, m))
-    for i, row in enumerate(g_raw):
+    for i, row in enumerate(raw):
         if not isinstance(row, list):
             row = [row] if m == 1 else row
         if not isinstance(row, list) or len(row) != m:
@@ -397,25 +441,24 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
                 raise SpecError(path, key, f"{shown(e)} depends on the state; g must be constant "
                                 f"(state-dependent input matrices are out of scope)")
             g[i, j] = _constant(ex, path, key)
-            if not math.isfinite(g[i, j]):
-                raise SpecError(path, key, f"{shown(e)} is not finite")
     if np.linalg.matrix_rank(g) < m:
         raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g)} < {m} inputs; g must have full column rank")
+    return g
 
-    const_names = sym_params
-    # Domain: one [lo, hi] per state; .inf / -.inf allowed.
-    dom_raw = data["domain"]
-    if not isinstance(dom_raw, dict):
-        raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {shown(dom_raw)}")
-    for k in dom_raw:
+
+def _domain(raw: Any, states: tuple, consts: dict, path: str) -> np.ndarray:
+    """One [lo, hi] per state; .inf / -.inf allowed."""
+    if not isinstance(raw, dict):
+        raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {shown(raw)}")
+    for k in raw:
         if k not in states:
             raise SpecError(path, f"domain.{k}", f"unknown state; states: {', '.join(states)}")
-    domain = np.zeros((n, 2))
+    domain = np.zeros((len(states), 2))
     for i, s in enumerate(states):
         key = f"domain.{s}"
-        if s not in dom_raw:
+        if s not in raw:
             raise SpecError(path, key, "missing: give [lo, hi] for every state")
-        pair = dom_raw[s]
+        pair = raw[s]
         if not isinstance(pair, list) or len(pair) != 2:
             raise SpecError(path, key, f"expected [lo, hi], got {shown(pair)}")
         for j, e in enumerate(pair):
@@ -424,41 +467,52 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
             elif isinstance(e, float) and math.isnan(e):
                 raise SpecError(path, key, f"bound {shown(e)} is NaN")
             else:
-                domain[i, j] = _constant(parse_expr(e, const_names, path, key), path, key)
+                domain[i, j] = _constant(parse_expr(e, consts, path, key), path, key)
         if not domain[i, 0] < domain[i, 1]:
             raise SpecError(path, key, f"empty or inverted interval [{domain[i, 0]}, {domain[i, 1]}]")
+    return domain
 
-    # Equilibrium: x* and, if absent, u* by least squares.
-    eq = data["equilibrium"]
-    if not isinstance(eq, dict) or "x" not in eq:
-        raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {shown(eq)}")
-    for k in eq:
+
+def _constants(raw: Any, size: int, consts: dict, path: str, key: str) -> np.ndarray:
+    if not isinstance(raw, list) or len(raw) != size:
+        raise SpecError(path, key, f"expected {size} values, got {shown(raw)}")
+    return np.array([_constant(parse_expr(e, consts, path, f"{key}[{i}]"), path, f"{key}[{i}]")
+                     for i, e in enumerate(raw)])
+
+
+def _equilibrium(raw: Any, f: ca.SX, g: np.ndarray, x: ca.SX, domain: np.ndarray, consts: dict,
+                 path: str) -> tuple[np.ndarray, np.ndarray]:
+    """x* inside the domain and u* (given, or by least squares), with a sound bound of
+    |f(x*) + g u*| that must be negligible (ccmcert.equilibrium, docs/theory.md section 6)."""
+    if not isinstance(raw, dict) or "x" not in raw:
+        raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {shown(raw)}")
+    for k in raw:
         if k not in ("x", "u"):
             raise SpecError(path, f"equilibrium.{k}", "unknown key; allowed: x, u")
-    xs_raw = eq["x"]
-    if not isinstance(xs_raw, list) or len(xs_raw) != n:
-        raise SpecError(path, "equilibrium.x", f"expected {n} values, got {shown(xs_raw)}")
-    x_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.x[{i}]"), path, f"equilibrium.x[{i}]")
-                       for i, e in enumerate(xs_raw)])
+    n, m = g.shape
+    x_star = _constants(raw["x"], n, consts, path, "equilibrium.x")
     if not np.all((domain[:, 0] <= x_star) & (x_star <= domain[:, 1])):
         raise SpecError(path, "equilibrium.x", f"{x_star.tolist()} lies outside the domain {domain.tolist()}")
     f_star = np.array(ca.evalf(ca.substitute(f, x, ca.DM(x_star)))).reshape(n)
     if not np.all(np.isfinite(f_star)):
         raise SpecError(path, "equilibrium.x", f"f is not finite at x* = {x_star.tolist()}: {f_star.tolist()}")
-    if "u" in eq:
-        u_raw = eq["u"]
-        if not isinstance(u_raw, list) or len(u_raw) != m:
-            raise SpecError(path, "equilibrium.u", f"expected {m} values, got {shown(u_raw)}")
-        u_star = np.array([_constant(parse_expr(e, const_names, path, f"equilibrium.u[{i}]"), path, f"equilibrium.u[{i}]")
-                           for i, e in enumerate(u_raw)])
+    if "u" in raw:
+        u_star = _constants(raw["u"], m, consts, path, "equilibrium.u")
     else:
         u_star = np.linalg.lstsq(g, -f_star, rcond=None)[0]
-    residual = float(np.linalg.norm(f_star + g @ u_star))
-    if not residual <= 1e-9 * (1.0 + float(np.linalg.norm(f_star))):
-        raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: the best u* = "
-                        f"{u_star.tolist()} leaves |f(x*) + g u*| = {residual:.3g}")
+    xs = torch.tensor(x_star, dtype=torch.float64)[None]
+    f_box = CompiledExpr(f, x, f"{path}: f").interval(Interval(xs, xs))
+    us = torch.tensor(u_star, dtype=torch.float64)
+    r = equilibrium.residual_bound(Interval(f_box.lo[0, :, 0], f_box.hi[0, :, 0]), torch.tensor(g), Interval(us, us))
+    if not equilibrium.negligible(r):
+        raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: with u* = "
+                        f"{u_star.tolist()}, " + equilibrium.not_an_equilibrium(r, float(np.abs(f_star).max()),
+                                                                              "|f(x*) + g u*|"))
+    return x_star, u_star
 
-    kernel = _left_kernel(g)
+
+def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray, path: str):
+    """The certificate, controller and train sections, checked against the system."""
     certificate = build_config(CertificateConfig, data.get("certificate"), path, "certificate")
     controller = build_config(ControllerConfig, data.get("controller"), path, "controller")
     train = build_config(TrainConfig, data.get("train"), path, "train")
@@ -473,10 +527,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
             if k not in ("Q", "R"):
                 raise SpecError(path, f"controller.lqr.{k}", "unknown key; allowed: Q, R")
         controller = dataclasses.replace(controller, lqr=_lqr_weights(controller.lqr, n, m, path))
-
-    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
-                      x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
-                      certificate=certificate, controller=controller, train=train, source=text, path=str(path))
+    return certificate, controller, train
 
 
 def _left_kernel(g: np.ndarray) -> np.ndarray:
