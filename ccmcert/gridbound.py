@@ -62,23 +62,48 @@ def _active_dims(dyn, domain: torch.Tensor, metric) -> list[bool]:
     return active
 
 
-def _axes(domain: torch.Tensor, active: list[bool], resolution: int, cells: bool,
-          max_points: int = MAX_POINTS) -> list[torch.Tensor]:
-    """Per coordinate the grid points (or cell edges when `cells`); the resolution is
-    lowered until the grid has at most `max_points` points."""
-    n_act = max(1, sum(1 for k, a in enumerate(active) if a and math.isfinite(float(domain[k, 1] - domain[k, 0]))))
-    N = resolution
-    while N > 2 and (N ** n_act) > max_points:
-        N -= 1
-    axes = []
-    for k in range(domain.shape[0]):
+def _axis_counts(domain: torch.Tensor, active: list[bool], resolution: int, max_points: int) -> list[int]:
+    """Grid points (or cells) per coordinate: one on the coordinates df/dx does not vary with
+    (and on unbounded sides), on the others as many as `resolution` allows with the product at
+    most `max_points`, one at least (so the budget holds for any number of states)."""
+    n = domain.shape[0]
+    act = [k for k in range(n) if active[k] and math.isfinite(float(domain[k, 1] - domain[k, 0]))]
+    counts = [1] * n
+    if not act:
+        return counts
+    base = 1
+    while base < resolution and (base + 1) ** len(act) <= max_points:
+        base += 1
+    total = base ** len(act)
+    for k in act:  # what the budget leaves: one more point on the first coordinates
+        counts[k] = base
+        if base < resolution and total // base * (base + 1) <= max_points:
+            counts[k] = base + 1
+            total = total // base * (base + 1)
+    return counts
+
+
+def _cells(domain: torch.Tensor, counts: list[int]) -> list[torch.Tensor]:
+    """Cell edges per coordinate; consecutive cells share their edges exactly and the ends are
+    the domain's (torch.linspace's ends are exact), so the cells cover the domain."""
+    return [torch.linspace(float(domain[k, 0]), float(domain[k, 1]), c + 1, dtype=DTYPE) if c > 1
+            else domain[k].clone() for k, c in enumerate(counts)]
+
+
+def _points(domain: torch.Tensor, counts: list[int]) -> tuple[list[torch.Tensor], list[float]]:
+    """Grid points per coordinate and a covering half-spacing h_k: every x of the domain lies
+    within h_k of a grid point in coordinate k (with the rounding of the grid's positions)."""
+    axes, half = [], []
+    for k, c in enumerate(counts):
         lo, hi = float(domain[k, 0]), float(domain[k, 1])
         finite = math.isfinite(lo) and math.isfinite(hi)
-        if not active[k] or not finite:
-            axes.append(torch.tensor([lo, hi] if cells else [0.5 * (lo + hi) if finite else 0.0], dtype=DTYPE))
+        if c > 1:
+            axes.append(torch.linspace(lo, hi, c, dtype=DTYPE))
+            half.append(0.5 * (hi - lo) / (c - 1) + 4 * UNIT * max(abs(lo), abs(hi)))
         else:
-            axes.append(torch.linspace(lo, hi, N + 1 if cells else N, dtype=DTYPE))
-    return axes
+            axes.append(torch.tensor([0.5 * (lo + hi) if finite else 0.0], dtype=DTYPE))
+            half.append(0.5 * (hi - lo) + 4 * UNIT * max(abs(lo), abs(hi)) if finite else math.inf)
+    return axes, half
 
 
 def _metric_bounds(metric, domain: torch.Tensor, dyn) -> tuple[Interval, float]:
@@ -107,21 +132,12 @@ def _sym_lambda_upper(S: Interval) -> torch.Tensor:
     return torch.where(torch.isnan(out), torch.full_like(out, math.inf), out)
 
 
-def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, resolution: int = 201,
-               batch: int = 65536, max_points: int = MAX_POINTS) -> GridBoundReport:
-    """c1 and c2 over the domain by both methods (docs/theory.md, section 7)."""
-    domain = dyn.domain if domain is None else domain
-    n = dyn.n
-    active = _active_dims(dyn, domain, metric)
-    M_box, lam_M = _metric_bounds(metric, domain, dyn)
-    S_M = lam_M  # ||M||_2 = lambda_max(M) for M > 0
-    c1 = 2.0 * rho * lam_M * (1 + 4 * UNIT)
-
-    # Interval enclosure over cells.
-    edges = _axes(domain, active, resolution, cells=True, max_points=max_points)
-    lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
-    highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
-    c2_int = -math.inf
+def _c2_over_boxes(dyn, metric, M_box: Interval, lows: torch.Tensor, highs: torch.Tensor,
+                   batch: int) -> tuple[float, list | None]:
+    """max over the boxes [lows, highs] of an upper bound of lambda_max(Sym[M df/dx]), by
+    interval arithmetic (outward rounded, so degenerate boxes give sound point values even where
+    the products cancel), and the box where it is attained."""
+    best, arg = -math.inf, None
     with torch.no_grad():
         for s in range(0, lows.shape[0], batch):
             box = Interval(lows[s:s + batch], highs[s:s + batch])
@@ -131,38 +147,51 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
             else:
                 Mb, _ = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g)  # M only
                 MD = iv.matmul(Mb, df)
-            c2_int = max(c2_int, float(_sym_lambda_upper(iv.sym(MD)).max()))
+            ub = _sym_lambda_upper(iv.sym(MD))
+            i = int(ub.argmax())
+            if float(ub[i]) > best:
+                best, arg = float(ub[i]), box.lo[i].tolist()
+    return best, arg
 
-    # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric.
+
+def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, resolution: int = 201,
+               batch: int | None = None, max_points: int = MAX_POINTS) -> GridBoundReport:
+    """c1 and c2 over the domain by both methods (docs/theory.md, section 7), each grid within
+    `max_points` points or cells, evaluated in batches of about 2^22 matrix entries."""
+    domain = dyn.domain if domain is None else domain
+    n = dyn.n
+    batch = batch or max(1, min(65536, 2**22 // (n * n)))
+    active = _active_dims(dyn, domain, metric)
+    counts = _axis_counts(domain, active, resolution, max_points)
+    M_box, lam_M = _metric_bounds(metric, domain, dyn)
+    c1 = 2.0 * rho * lam_M * (1 + 4 * UNIT)
+
+    edges = _cells(domain, counts)
+    lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
+    highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
+    c2_int, _ = _c2_over_boxes(dyn, metric, M_box, lows, highs, batch)
+
+    # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric, smooth
+    # df/dx (a jump of |.| or sign has zero second derivative in CasADi's graph). The grid
+    # values are enclosed like the cells, on degenerate boxes: a float evaluation of
+    # Sym[M df/dx] can cancel terms far larger than its result, and no relative allowance on
+    # the result covers that.
+    axes, half = _points(domain, counts)
     rep = dict(c2_grid=None, covering_radius=None, lipschitz_h=None, grid_max=None, grid_argmax=None, S_df=None)
     lips = [0.0] * n
-    axes = _axes(domain, active, resolution, cells=False, max_points=max_points)
-    spacing = [float(a[1] - a[0]) if len(a) > 1 else 0.0 for a in axes]
-    # Lipschitz constants from d2f/dx2 need a smooth df/dx: a jump (|.|, sign) has zero
-    # second derivative in CasADi's graph, so without smoothness only the cells count.
     if metric.constant and dyn.smooth and bool(torch.isfinite(domain).all()):
         whole = Interval(domain[None, :, 0], domain[None, :, 1])
         H = dyn.hessian_interval(whole).mag[0]  # [i, j, k]
-        lips = [2.0 * S_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]
+        lips = [2.0 * lam_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]
         S_df = float(dyn.jacobian_interval(whole).mag[0].square().sum().sqrt())
         pts = torch.cartesian_prod(*axes).reshape(-1, n)
-        M = M_box.lo
-        best, arg = -math.inf, None
-        with torch.no_grad():
-            for s in range(0, pts.shape[0], batch):
-                x = pts[s:s + batch]
-                MD = M @ dyn.jacobian(x)
-                S = MD + MD.transpose(-1, -2)
-                lam = torch.linalg.eigvalsh(S)[..., -1] + 16 * n * UNIT * S.flatten(-2).norm(dim=-1)
-                i = int(lam.argmax())
-                if float(lam[i]) > best:
-                    best, arg = float(lam[i]), x[i].tolist()
-        half = [0.5 * sp for sp in spacing]
-        slack = sum(L * h for L, h in zip(lips, half))
-        rep.update(c2_grid=(best + slack) * (1 + 8 * UNIT) + 1e-300 if best + slack > 0 else (best + slack) * (1 - 8 * UNIT),
-                   covering_radius=math.sqrt(sum(h * h for h in half)),
+        best, arg = _c2_over_boxes(dyn, metric, M_box, pts, pts, batch)
+        slack = sum(L * h for L, h in zip(lips, half) if L > 0)
+        bound = best + slack
+        rep.update(c2_grid=bound * (1 + 8 * UNIT) + 1e-300 if bound > 0 else bound * (1 - 8 * UNIT) + 1e-300,
+                   covering_radius=math.sqrt(sum(h * h for h, L in zip(half, lips) if L > 0)),
                    lipschitz_h=math.sqrt(sum(L * L for L in lips)), grid_max=best, grid_argmax=arg, S_df=S_df)
     c2 = c2_int if rep["c2_grid"] is None else min(c2_int, rep["c2_grid"])
     return GridBoundReport(c1=c1, c2=c2, c2_interval=c2_int, lambda_max_M=lam_M,
-                           grid_shape=[len(a) for a in axes], spacing=spacing, lipschitz=lips, S_M=S_M,
-                           rho=rho, **rep)
+                           grid_shape=[len(a) for a in axes], spacing=[2.0 * h for h in half], lipschitz=lips,
+                           S_M=lam_M, rho=rho, **rep)
