@@ -97,7 +97,7 @@ def save(record: dict, path: str | Path) -> None:
 
 
 def read_record(path: str | Path, max_bytes: int | None = None) -> dict:
-    """Read a file safely (weights_only) and check its format and schema version."""
+    """Read a file safely (weights_only) and check its fields (`check_record`)."""
     max_bytes = MAX_BYTES if max_bytes is None else max_bytes
     p = Path(path)
     try:
@@ -120,6 +120,11 @@ def read_record(path: str | Path, max_bytes: int | None = None) -> dict:
         detail = detail or (f"{type(exc).__name__}" if len(lines) != 1 else lines[0][:200])
         raise ArtifactError(str(p), "not a readable certificate file: truncated, corrupt, or holding objects other "
                             f"than tensors and plain data, which are refused unopened and never run ({detail})") from None
+    return check_record(rec, str(p))
+
+
+def check_record(rec, p: str) -> dict:
+    """A record's format, schema version, fields and their types (before anything is built)."""
     if not isinstance(rec, dict) or rec.get("format") != FORMAT:
         raise ArtifactError(str(p), f"not a ccmcert certificate (format field is {rec.get('format') if isinstance(rec, dict) else type(rec).__name__!r})")
     if rec.get("schema_version") != SCHEMA_VERSION:
@@ -240,8 +245,13 @@ def _int(cfg: dict, key: str, what: str, path: str) -> int:
 
 def load_certificate(path: str | Path) -> Certificate:
     """Open and validate a certificate file; build its system, controller and metric."""
-    path = str(path)
-    rec = read_record(path)
+    return certificate_from_record(read_record(path), str(path))
+
+
+def certificate_from_record(rec: dict, path: str) -> Certificate:
+    """Validate a checked record (`check_record`) against its embedded system, and build the
+    system, controller and metric from it. `train` uses it on the record it is about to write,
+    so that the verdict it writes comes from `verify`'s checks."""
     try:
         spec = loads_system(rec["system_yaml"], f"{path}[system_yaml]")
     except CcmcertError as exc:
@@ -313,6 +323,13 @@ def load_certificate(path: str | Path) -> Certificate:
     return Certificate(path, rec, spec, ctrl, metric)
 
 
+def verdict_record(report) -> dict:
+    """The `verdict` field: a report as plain data."""
+    return plain({"verdict": report.verdict, "reason": report.reason, "method": report.method,
+                  "counterexample": report.counterexample, "counterexample_lambda": report.counterexample_lambda,
+                  "evidence": {k: v for k, v in report.evidence.items() if k not in ("L", "U", "du_lower", "du_upper")}})
+
+
 def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float, c2: float, roa, falsifier,
                  seed: int, training: dict | None = None) -> dict:
     """Everything a certificate file holds, as tensors and plain data."""
@@ -320,9 +337,7 @@ def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float,
     if report.proof is not None:
         proof = {**pack_bits(report.proof.bits), "margins": torch.from_numpy(report.proof.margins.astype(np.float64)),
                  "dims": torch.from_numpy(report.proof.dims.astype(np.uint8))}
-    verdict = plain({"verdict": report.verdict, "reason": report.reason, "method": report.method,
-                     "counterexample": report.counterexample, "counterexample_lambda": report.counterexample_lambda,
-                     "evidence": {k: v for k, v in report.evidence.items() if k not in ("L", "U", "du_lower", "du_upper")}})
+    verdict = verdict_record(report)
     rec = {
         "format": FORMAT, "schema_version": SCHEMA_VERSION, "system_yaml": spec.source, "system_name": spec.name,
         "method": spec.certificate.method, "rho": float(loop.rho), "delta": float(spec.certificate.delta),

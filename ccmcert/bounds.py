@@ -14,13 +14,15 @@ vertex test.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import torch
 
 from . import affine as af
+from . import equilibrium
 from . import interval as iv
-from ._rounding import UNIT, gamma, nan_matmul, up, up_sum
+from ._rounding import TINY, UNIT, eig_slack, gamma, nan_matmul, up, up_sum
 from .interval import Interval
 from .nets import Controller, NeuralMetric
 
@@ -277,6 +279,70 @@ class ClosedLoop:
 
     def lambda_max(self, x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.eigvalsh(self.q_matrix(x))[..., -1]
+
+
+def q_enclosure_at(loop: ClosedLoop, x: Tensor) -> Interval:
+    """An enclosure of Q(x) at the points x (B, n): every term by outward-rounded interval
+    arithmetic on the degenerate boxes [x, x]. A counterexample rests on it, not on the float
+    value of Q(x), which may cancel terms far larger than itself."""
+    dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
+    box = Interval(x, x)
+    du, _ = _jacobian_natural(ctrl, box)
+    A = iv.add(dyn.jacobian_interval(box), iv.matmul_point(dyn.g, du))
+    if metric.constant:
+        M = metric(x[:1])[0]  # the float matrix the certificate is about
+        return iv.add(iv.sym(iv.matmul_point(M, A)), iv.scale(2.0 * loop.rho, iv.point(M.expand_as(A.lo))))
+    M_box, mdot = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g, ctrl)
+    return iv.add(iv.add(iv.sym(iv.matmul(M_box, A)), mdot), iv.scale(2.0 * loop.rho, M_box))
+
+
+def lambda_max_lower(Q: Interval) -> Tensor:
+    """A lower bound of lambda_max(S) for every symmetric S in Q (B, n, n): the Rayleigh quotient
+    v^T S v / v^T v at the top eigenvector v of the midpoint (any v gives a lower bound), bounded
+    below by interval arithmetic. -inf where Q is not finite."""
+    mid = 0.5 * (Q.mid + Q.mid.transpose(-1, -2))
+    finite = torch.isfinite(Q.lo).flatten(1).all(1) & torch.isfinite(Q.hi).flatten(1).all(1)
+    mid = torch.where(finite[:, None, None], mid, torch.zeros_like(mid))
+    v = torch.linalg.eigh(mid)[1][..., -1]  # (B, n)
+    w = v.unsqueeze(-1) * v.unsqueeze(-2)
+    terms = torch.where(w >= 0, w * Q.lo, w * Q.hi)
+    n = v.shape[-1]
+    mag = (w.abs() * Q.mag).flatten(1).sum(1)
+    num = terms.flatten(1).sum(1) - gamma(n * n + 2) * mag - TINY
+    vv = v.square().sum(1)
+    den = torch.where(num > 0, vv * (1.0 + gamma(n + 1)), vv * (1.0 - gamma(n + 1)))
+    low = num / den
+    low = low - low.abs() * UNIT
+    return torch.where(finite & torch.isfinite(low), low, torch.full_like(low, -math.inf))
+
+
+def metric_eig_bounds(metric, domain: Tensor, dyn) -> tuple[float, float]:
+    """m- <= lambda_min(M(x)) and lambda_max(M(x)) <= m+ for every x in the domain: for a
+    constant metric from the eigenvalues of the float matrix and the solver's error bound, for a
+    neural metric from Gershgorin's discs of its enclosure over the domain (and M >= eps I)."""
+    if metric.constant:
+        M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0].detach()
+        ev, slack = torch.linalg.eigvalsh(M), float(eig_slack(M))
+        return float(ev[0]) - slack, float(ev[-1]) + slack
+    whole = Interval(domain[None, :, 0], domain[None, :, 1])
+    with torch.no_grad():
+        Mb, _ = neural_metric_box(metric, whole, dyn.f_interval(whole), dyn.g)  # M only
+    Mb = Interval(Mb.lo[0], Mb.hi[0])
+    rad_off = Mb.mag.sum(-1) - Mb.mag.diagonal()
+    m_hi = float((Mb.hi.diagonal() + rad_off).max()) * (1.0 + gamma(metric.n)) + TINY
+    m_lo = float((Mb.lo.diagonal() - rad_off).min())
+    m_lo = m_lo - abs(m_lo) * gamma(metric.n) - TINY
+    return max(m_lo, metric.eps), m_hi
+
+
+def closed_loop_residual(loop: ClosedLoop) -> float:
+    """A sound bound of |f(x*) + g u(x*)|_2 for the certificate's controller (ccmcert.equilibrium)."""
+    dyn = loop.dynamics
+    xs = dyn.x_star[None]
+    with torch.no_grad():
+        f_star = dyn.f_interval(Interval(xs, xs))
+        u_star = controller_value_box(loop.controller, Interval(xs, xs))
+    return equilibrium.residual_bound(f_star[0], dyn.g, u_star[0])
 
 
 # ------------------------------------------------- the structured region test

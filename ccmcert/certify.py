@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from . import interval as iv
-from .bounds import ClosedLoop, algorithm1, bytes_per_box, neural_metric_box, q_upper_bound
+from .bounds import (ClosedLoop, algorithm1, bytes_per_box, lambda_max_lower, neural_metric_box, q_enclosure_at,
+                     q_upper_bound)
 from .errors import ConfigError
 from .gridbound import grid_bound
 from .interval import UNIT, Interval
@@ -159,11 +160,11 @@ def _lambda_chunked(loop: ClosedLoop, x: torch.Tensor, batch: int = 65536) -> to
     return torch.cat(out) if out else torch.zeros(0, dtype=DTYPE)
 
 
-def falsify_tolerance(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
-    """A computed lambda_max above this is a real counterexample, not round-off."""
+def confirmed_lower(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
+    """A sound lower bound of lambda_max(Q(x)) at the points x (B, n): where it is > 0, x is a
+    counterexample proven by interval arithmetic, not a float evaluation that may have cancelled."""
     with torch.no_grad():
-        Q = loop.q_matrix(x)
-    return 1e-9 * (1.0 + Q.flatten(1).norm(dim=1))
+        return lambda_max_lower(q_enclosure_at(loop, x))
 
 
 def _volume(boxes: torch.Tensor, scale: torch.Tensor) -> float:
@@ -202,16 +203,18 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
             worst_box, worst_bound = failing[i].tolist(), float(ub[fail][i])
             centres = failing.mean(dim=2)
             lam = _lambda_chunked(loop, centres)
-            tol = falsify_tolerance(loop, centres)
-            bad = lam > tol
-            if bool(bad.any()):
-                j = int(torch.where(bad, lam, torch.full_like(lam, -math.inf)).argmax())
-                return Report(FALSIFIED, "box", loop.rho,
-                              f"lambda_max(Q(x)) = {float(lam[j]):.6g} > 0 at x = {centres[j].tolist()}: "
-                              f"the closed loop does not contract at rate {loop.rho} there",
-                              evidence={"boxes": examined, "depth": depth},
-                              counterexample=centres[j].tolist(), counterexample_lambda=float(lam[j]),
-                              seconds=time.time() - t0)
+            suspect = torch.nonzero(lam > 0).flatten()
+            if suspect.numel():
+                low = confirmed_lower(loop, centres[suspect])
+                if bool((low > 0).any()):
+                    j = int(low.argmax())
+                    x = centres[suspect[j]]
+                    return Report(FALSIFIED, "box", loop.rho,
+                                  f"lambda_max(Q(x)) >= {float(low[j]):.6g} > 0 at x = {x.tolist()} (a sound lower "
+                                  f"bound): the closed loop does not contract at rate {loop.rho} there",
+                                  evidence={"boxes": examined, "depth": depth, "lambda_lower": float(low[j])},
+                                  counterexample=x.tolist(), counterexample_lambda=float(lam[suspect[j]]),
+                                  seconds=time.time() - t0)
         progress.update(certified_vol, boxes=examined, depth=depth, pending=int(failing.shape[0]))
         over_time = (time_limit is not None and time.time() - t0 > time_limit) or should_stop()
         if failing.shape[0] and (examined + 2 * failing.shape[0] > max_boxes or depth >= max_depth or over_time):
@@ -379,11 +382,13 @@ def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int
             p.requires_grad_(r)
     cand = torch.cat([x[idx], z.detach()])
     lam_c = _lambda_chunked(loop, cand)
-    j = int(lam_c.argmax())
-    worst_x, worst_l = cand[j], float(lam_c[j])
-    tol = float(falsify_tolerance(loop, worst_x[None])[0])
-    return {"samples": int(x.shape[0]), "worst_x": worst_x.tolist(), "worst_lambda": worst_l,
-            "counterexample": worst_l > tol, "tolerance": tol}
+    # the float values rank the candidates; the best few are then bounded soundly from below
+    order = torch.argsort(lam_c, descending=True)[:64]
+    low = confirmed_lower(loop, cand[order])
+    j = int(order[int(low.argmax())]) if bool((low > 0).any()) else int(order[0])
+    lower = float(low.max()) if bool((low > 0).any()) else float(low[0])
+    return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_lambda": float(lam_c[j]),
+            "lambda_lower": lower, "counterexample": lower > 0}
 
 
 # --------------------------------------------------------------- Theorem 2
@@ -392,6 +397,13 @@ def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int
 # Grid size behind the c1, c2 that a certificate file records and verify recomputes: fine for
 # Theorem 2, whose verdict rests on them; coarse for the box method, where they are only reported.
 RECORD_GRID_POINTS = {"thm2": 1_000_000, "box": 100_000}
+RECORD_GRID_WORK = {"thm2": 10**9, "box": 2_000_000}  # points x n^2: the box method's c1, c2 are only reported
+
+
+def record_grid_points(method: str, n: int) -> int:
+    """The grid budget behind the c1, c2 a certificate records (and verify recomputes)."""
+    method = method if method in RECORD_GRID_POINTS else "thm2"
+    return max(1, min(RECORD_GRID_POINTS[method], RECORD_GRID_WORK[method] // (n * n)))
 
 
 def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201,
@@ -444,50 +456,3 @@ def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numb
                    "(c1 + c2 < 0). Use certificate.method: box, which certifies a region instead.")
         evidence["structural_limit"] = True
     return Report(UNKNOWN, "thm2", loop.rho, reason, evidence=evidence, seconds=time.time() - t0)
-
-
-# ------------------------------------------------------- region of attraction
-
-
-def region_of_attraction(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor) -> dict:
-    """docs/theory.md, section 6: with m- <= lambda(M) <= m+ on X, the ball of radius
-    R = sqrt(m-/m+) dist(x*, boundary X) is a certified region; with a constant metric,
-    so is the largest M-ellipsoid (x - x*)^T M (x - x*) <= c inside X."""
-    with torch.no_grad():
-        if loop.metric.constant:
-            M = loop.metric(x_star[None])[0]
-            ev = torch.linalg.eigvalsh(M)
-            m_lo, m_hi = float(ev[0]) * (1 - 1e-12), float(ev[-1]) * (1 + 1e-12)
-        else:
-            whole = Interval(domain[None, :, 0], domain[None, :, 1])
-            Mb, _ = neural_metric_box(loop.metric, whole, loop.dynamics.f_interval(whole), loop.dynamics.g)
-            Mb = Interval(Mb.lo[0], Mb.hi[0])
-            rad_off = Mb.mag.sum(-1) - Mb.mag.diagonal()
-            m_hi = float((Mb.hi.diagonal() + rad_off).max())
-            m_lo = max(float((Mb.lo.diagonal() - rad_off).min()), loop.metric.eps * (1 - 1e-12))
-    dist = torch.minimum(x_star - domain[:, 0], domain[:, 1] - x_star)
-    d_min = float(dist.min())
-    out = {"m_lower": m_lo, "m_upper": m_hi, "overshoot": math.sqrt(m_hi / m_lo), "rate": loop.rho,
-           "ball_radius": math.sqrt(m_lo / m_hi) * d_min * (1 - 1e-12) if math.isfinite(d_min) else math.inf,
-           "x_star": x_star.tolist()}
-    if loop.metric.constant:
-        Minv = torch.linalg.inv(M)
-        if math.isfinite(d_min):
-            c = float((dist.square() / Minv.diagonal()).min()) * (1 - 1e-9)
-        else:
-            c = math.inf
-        out["ellipsoid"] = {"M": M.tolist(), "level": c,
-                            "semi_axes": (c / torch.linalg.eigvalsh(M)).sqrt().tolist() if math.isfinite(c) else None}
-    return out
-
-
-def in_region(roa: dict, x: torch.Tensor) -> torch.Tensor:
-    """Whether points (B, n) lie in the certified region (ellipsoid if any, else ball)."""
-    xs = torch.tensor(roa["x_star"], dtype=DTYPE)
-    d = x - xs
-    inside = d.norm(dim=-1) <= roa["ball_radius"]
-    ell = roa.get("ellipsoid")
-    if ell is not None:
-        M = torch.tensor(ell["M"], dtype=DTYPE)
-        inside = inside | (torch.einsum("bi,ij,bj->b", d, M, d) <= ell["level"])
-    return inside

@@ -128,6 +128,20 @@ def _roa_table(roa: dict | None) -> Table | None:
     return t
 
 
+CHECK_STYLE = {"passed": "green", "failed": "bold red", "skipped": "dim"}
+
+
+def _checks_table(res) -> Table:
+    """verify's checks in order, each with what it found; the first that failed decided."""
+    t = Table(title=f"checks (recorded verdict: {res.recorded_verdict})", title_justify="left")
+    t.add_column("check")
+    t.add_column("result")
+    t.add_column("detail", overflow="fold")
+    for c in res.checks:
+        t.add_row(c.name, f"[{CHECK_STYLE[c.status]}]{c.status}[/]", escape(c.detail))
+    return t
+
+
 def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
     from .spec import load_system
 
@@ -223,7 +237,7 @@ def train(
             console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
                           f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
             raise typer.Exit(EXIT_NOT_CERTIFIED)
-        rec = record_from_training(spec, result, seed)
+        rec, final = record_from_training(spec, result, seed)
         artifact.save(rec, output)
     except CcmcertError as exc:
         _fail(exc)
@@ -232,9 +246,10 @@ def train(
             signal.signal(s, h)
     if ckpt.exists():
         ckpt.unlink()
-    report = result.report
+    report = final.report
     if as_json:
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
+                     "checks": [dataclasses.asdict(c) for c in final.checks],
                      "c1": rec["c1"], "c2": rec["c2"], "eta": rec["eta"], "seconds": result.seconds,
                      "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history})
     else:
@@ -263,12 +278,13 @@ def verify(
     Recomputes L, U, c1, c2, eta, the verdict and the region of attraction, never
     trusting the recorded numbers, and names every recorded field that disagrees.
     Exit 0 only if CERTIFIED: suitable as a CI gate."""
-    from .verify import verify_certificate
+    from .verify import Options, verify_certificate
 
     try:
         cert = artifact.load_certificate(certificate)
-        res = verify_certificate(cert, search=search, falsify_n=falsify, seed=seed,
-                                 progress=RichProgress(err if as_json else out), max_memory=_mib(max_memory))
+        res = verify_certificate(cert, Options(search=search, falsify_n=falsify, seed=seed,
+                                               progress=RichProgress(err if as_json else out),
+                                               max_memory=_mib(max_memory)))
     except CcmcertError as exc:
         _fail(exc)
     rep = res.report
@@ -276,16 +292,7 @@ def verify(
         _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict()})
     else:
         out.print(_verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
-        t = Table(show_header=False, title="recomputed")
-        t.add_row("c1, c2, eta", f"{res.numbers['c1']:.6g}, {res.numbers['c2']:.6g}, {res.numbers['eta']:.6g}")
-        t.add_row("equilibrium residual |f(x*) + g u(x*)|", f"{res.equilibrium_residual:.3g}")
-        t.add_row("recorded verdict", res.recorded_verdict)
-        if res.falsifier:
-            t.add_row("falsifier", f"{res.falsifier['samples']} samples, worst lambda_max(Q) = "
-                      f"{res.falsifier['worst_lambda']:.4g} at {[round(v, 4) for v in res.falsifier['worst_x']]}")
-        if res.disagreements:
-            t.add_row("[red]disagreeing fields[/]", ", ".join(res.disagreements))
-        out.print(t)
+        out.print(_checks_table(res))
         rt = _roa_table(rep.roa)
         if rt is not None:
             out.print(rt)

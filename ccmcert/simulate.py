@@ -32,7 +32,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from .certify import NullProgress, in_region
+from .certify import NullProgress
+from .region import in_region
 from .errors import ConfigError
 
 DTYPE = torch.float64
@@ -334,6 +335,9 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     roa = cert.record.get("roa")
     rate = float(roa["rate"]) if roa else None
     kappa = float(roa["overshoot"]) if roa else None
+    # the certified bound about x* allows for the closed loop's equilibrium offset (docs/theory.md, section 6)
+    offset = float(roa.get("equilibrium_offset", 0.0)) if roa else 0.0
+    offset_m = (math.sqrt(float(roa["m_upper"])) * float(roa.get("equilibrium_residual", 0.0)) / rate) if roa else 0.0
     if t_final is None:
         t_final = math.log(100.0 * kappa) / rate if roa else 10.0 / cert.rho
         unit = 10.0 ** (math.floor(math.log10(t_final)) - 1)  # round up to two significant digits
@@ -406,14 +410,14 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         left_at[out] = t
         if roa:
             d = (x - x_star).norm(dim=1)
-            env = kappa * math.exp(-rate * t) * d0
+            env = kappa * math.exp(-rate * t) * d0 + offset
             e0 = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
             over = alive & (d > env * (1 + REL_TOL) + e0 + scale_tol) & torch.isnan(viol_at)
             viol_at[over] = t
             r = torch.where(env > 0, d / env.clamp(min=1e-300), torch.zeros_like(d))
             ratio.copy_(torch.where(alive, torch.maximum(ratio, r), ratio))
             if metric_M is not None:
-                envm = math.exp(-rate * t) * dm0
+                envm = math.exp(-rate * t) * dm0 + offset_m
                 slack = envm * REL_TOL + e0 * math.sqrt(float(roa["m_upper"])) + scale_tol
                 mviol.copy_(mviol | (alive & (mnorm(x - x_star) > envm + slack)))
 

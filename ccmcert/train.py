@@ -103,6 +103,11 @@ def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch
     hinge = torch.relu(lam + margin)
     loss = hinge.mean() + hinge.max()
     stats = {"sampled_max": float(lam.detach().max()), "sampled_ok": float((lam.detach() < 0).double().mean())}
+    if not loop.controller.anchor:  # the paper's l1: without the anchor, training must hold x*
+        xs = loop.dynamics.x_star[None]
+        l1 = (loop.dynamics.f(xs) + loop.controller(xs) @ loop.dynamics.g.T).norm()
+        loss = loss + l1
+        stats["equilibrium_residual"] = float(l1.detach())
     if hard_boxes is not None and hard_boxes.shape[0]:
         ub = q_upper_bound(loop, Interval(hard_boxes[:, :, 0], hard_boxes[:, :, 1]), train=True) / scale
         ub = torch.where(torch.isfinite(ub), ub, torch.zeros_like(ub))
@@ -217,7 +222,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
             # Early rounds get a small budget: their job is to find the boxes to train on.
             final = rnd >= rounds - 1 or elapsed > time_limit
             final_done = final
-            budget = cert.max_boxes if final else max(20_000, cert.max_boxes // 8)
+            budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
             report = region_search(loop, domain, cert.delta, budget, cert.max_depth,
                                    max_memory=max_memory, should_stop=should_stop,
                                    time_limit=remaining if final else min(remaining, max(10.0, 0.25 * time_limit)))
@@ -271,17 +276,30 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     return TrainResult(loop, report, fals, history, time.time() - t0, rnd + 1, False, K)
 
 
-def record_from_training(spec, result: TrainResult, seed: int) -> dict:
-    """The certificate file's content for a finished training run (ccmcert.artifact)."""
-    from .artifact import build_record
-    from .certify import RECORD_GRID_POINTS, region_of_attraction, theorem2_numbers
+def record_from_training(spec, result: TrainResult, seed: int):
+    """The certificate file's content for a finished training run, and its verdict: the record is
+    built from the training's last report, then verified by `ccmcert.verify`'s own checks, whose
+    verdict is what the file holds (and what `ccmcert verify FILE` will say). Returns
+    (record, VerifyResult)."""
+    import copy
 
-    loop = result.loop
-    nums = theorem2_numbers(loop, loop.dynamics.domain, max_points=RECORD_GRID_POINTS[spec.certificate.method])
-    roa = region_of_attraction(loop, loop.dynamics.domain, loop.dynamics.x_star) if result.report.certified else None
-    result.report.roa = roa
+    from .artifact import build_record, certificate_from_record, check_record, plain, verdict_record
+    from .bounds import closed_loop_residual
+    from .certify import record_grid_points, theorem2_numbers
+    from .region import region_of_attraction
+    from .verify import verify_certificate
+
+    loop, report = result.loop, result.report
+    dyn = loop.dynamics
+    nums = theorem2_numbers(loop, dyn.domain, max_points=record_grid_points(spec.certificate.method, spec.n))
+    roa = region_of_attraction(loop, dyn.domain, dyn.x_star, closed_loop_residual(loop)) if report.certified else None
     training = {"rounds": result.rounds, "seconds": result.seconds, "history": result.history,
-                "lqr_gain": result.lqr_gain}
-    return build_record(spec, loop, result.report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
-                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
-                        training=training)
+                "lqr_gain": result.lqr_gain,
+                "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}
+    rec = build_record(spec, loop, report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
+                       c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
+                       training=training)
+    final = verify_certificate(certificate_from_record(check_record(copy.deepcopy(rec), spec.path), spec.path))
+    rec["verdict"] = verdict_record(final.report)
+    rec["roa"] = plain(final.report.roa)
+    return rec, final

@@ -1,33 +1,69 @@
-"""`verify`: re-check a certificate file from its weights, never trusting its numbers.
+"""`verify`: re-check a certificate from its weights, never trusting its numbers.
 
-Recomputes Algorithm 1's bounds, L, U, c1, c2, eta, the verdict (leaf re-check of the
-stored proof, a fresh search, or Theorem 2) and the region of attraction; any recorded
-number that disagrees with the recomputation beyond `tolerance` is named, and the
-verdict is then not CERTIFIED.
+Verification is an ordered list of checks (in the manner of sigstore-python's verifier); the
+first that does not pass decides the verdict, and every check says what it found:
+
+1. counterexample: a counterexample the file records is re-checked (a sound lower bound of
+   lambda_max(Q(x)) > 0 at a point of X): FALSIFIED;
+2. falsifier (with `falsify_n`): sampling and gradient ascent, confirmed the same way: FALSIFIED;
+3. equilibrium: a sound bound r of |f(x*) + g u(x*)| must be negligible (ccmcert.equilibrium);
+4. recorded numbers: Algorithm 1's bounds, L, U, c1, c2, eta recomputed, the domain and rho the
+   embedded system's, within `tolerance`;
+5. proof: the stored leaves re-checked (or a fresh search, or Theorem 2);
+6. region: the region of attraction recomputed (with the equilibrium offset r gives) and compared.
+
+`train` runs the same checks on the record it is about to write, so the verdict it prints and
+writes is this module's.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
 
-from . import __version__
+from . import __version__, equilibrium
 from .artifact import Certificate, unpack_bits
-from .certify import (FALSIFIED, RECORD_GRID_POINTS, UNKNOWN, Proof, Report, falsify, recheck_leaves,
-                      region_of_attraction, region_search, theorem2, theorem2_numbers)
+from .bounds import closed_loop_residual
+from .certify import (CERTIFIED, FALSIFIED, UNKNOWN, Proof, Report, confirmed_lower, falsify,
+                      recheck_leaves, record_grid_points, region_search, theorem2, theorem2_numbers)
+from .region import region_of_attraction
 
 DTYPE = torch.float64
+PASSED, FAILED, SKIPPED = "passed", "failed", "skipped"
 
 
-@dataclass
+@dataclass(frozen=True)
+class Options:
+    """How to verify: re-check the stored proof (default) or search afresh, falsifier samples."""
+
+    search: bool = False
+    falsify_n: int = 0
+    seed: int = 0
+    tolerance: float = 1e-9
+    progress: object = None
+    max_boxes: int | None = None
+    max_memory: int | None = None
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    status: str  # passed | failed | skipped
+    detail: str
+
+
+@dataclass(frozen=True)
 class VerifyResult:
     report: Report
     recorded_verdict: str
-    disagreements: list = field(default_factory=list)
+    checks: tuple = ()
+    disagreements: tuple = ()
     numbers: dict = field(default_factory=dict)
     falsifier: dict | None = None
     equilibrium_residual: float = 0.0
@@ -35,9 +71,28 @@ class VerifyResult:
 
     def to_dict(self) -> dict:
         return {"verdict": self.report.verdict, "report": self.report.to_dict(),
-                "recorded_verdict": self.recorded_verdict, "disagreements": self.disagreements,
-                "numbers": self.numbers, "falsifier": self.falsifier,
+                "recorded_verdict": self.recorded_verdict, "checks": [dataclasses.asdict(c) for c in self.checks],
+                "disagreements": list(self.disagreements), "numbers": self.numbers, "falsifier": self.falsifier,
                 "equilibrium_residual": self.equilibrium_residual, "seconds": self.seconds}
+
+
+@dataclass
+class _State:
+    """What the checks have found so far (private to one verification)."""
+
+    cert: Certificate
+    options: Options
+    loop: object
+    residual: float = math.nan
+    numbers: dict = field(default_factory=dict)
+    disagreements: list = field(default_factory=list)
+    falsifier: dict | None = None
+    proof_report: Report | None = None
+    roa: dict | None = None
+
+
+# A check returns (status, detail, deciding report or None).
+CheckFn = Callable[[_State], tuple]
 
 
 def _close(a, b, tol: float) -> bool:
@@ -53,91 +108,167 @@ def _close(a, b, tol: float) -> bool:
     return bool(ok.all())
 
 
-def equilibrium_residual(loop) -> float:
-    dyn = loop.dynamics
-    with torch.no_grad():
-        xs = dyn.x_star[None]
-        return float((dyn.f(xs) + loop.controller(xs) @ dyn.g.T).norm())
+def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Report:
+    return Report(FALSIFIED, st.cert.method, st.cert.rho,
+                  f"{source}: lambda_max(Q(x)) >= {low:.6g} > 0 (a sound lower bound; float value {lam:.6g}) at "
+                  f"x = {x}: the closed loop does not contract at rate {st.cert.rho} there",
+                  counterexample=x, counterexample_lambda=lam, evidence={"lambda_lower": low})
 
 
-def verify_certificate(cert: Certificate, search: bool = False, falsify_n: int = 0, seed: int = 0,
-                       tolerance: float = 1e-9, progress=None, max_boxes: int | None = None,
-                       max_memory: int | None = None) -> VerifyResult:
-    t0 = time.time()
-    rec, spec = cert.record, cert.system
-    loop = cert.loop()
-    domain = cert.domain
-    disagreements: list[str] = []
+def _check_counterexample(st: _State) -> tuple:
+    v = st.cert.record["verdict"]
+    x = v.get("counterexample")
+    if x is None:
+        return SKIPPED, "the file records no counterexample", None
+    try:
+        xt = torch.tensor([x], dtype=DTYPE)
+    except (TypeError, ValueError):
+        return FAILED, "the recorded counterexample is not a point", None
+    dom = st.cert.domain
+    if xt.shape != (1, dom.shape[0]) or not bool(((xt >= dom[:, 0]) & (xt <= dom[:, 1])).all()):
+        return FAILED, f"the recorded counterexample {x} is not a point of X", None
+    low = float(confirmed_lower(st.loop, xt)[0])
+    if low > 0:
+        lam = float(st.loop.lambda_max(xt)[0])
+        return FAILED, f"confirmed: lambda_max(Q(x)) >= {low:.4g}", _falsified(st, x, lam, low, "the recorded counterexample")
+    st.disagreements.append("verdict.counterexample (not confirmed)")
+    return PASSED, f"the recorded counterexample is not confirmed (lower bound {low:.4g})", None
 
-    nums = theorem2_numbers(loop, domain, max_points=RECORD_GRID_POINTS.get(cert.method, RECORD_GRID_POINTS["thm2"]))
-    for key in ("L", "U", "du_L", "du_U", "c1", "c2"):
-        if key in rec and not _close(nums[key].tolist() if torch.is_tensor(nums[key]) else nums[key],
-                                     rec[key].tolist() if torch.is_tensor(rec[key]) else rec[key], tolerance):
-            disagreements.append(key)
-    if not _close(-(nums["c1"] + nums["c2"]), rec["eta"], tolerance):
-        disagreements.append("eta")
-    if not np.allclose(domain.numpy(), spec.domain, rtol=0, atol=0):
-        disagreements.append("domain (differs from the embedded system file's domain)")
-    if abs(cert.rho - spec.certificate.rho) > 0 and cert.method == spec.certificate.method:
-        disagreements.append("rho (differs from the embedded system file's certificate.rho)")
 
-    resid = equilibrium_residual(loop)
-    scale = 1.0 + float(loop.dynamics.f(loop.dynamics.x_star[None]).norm())
+def _check_falsifier(st: _State) -> tuple:
+    o = st.options
+    if o.falsify_n <= 0:
+        return SKIPPED, "no falsifier samples asked for (--falsify N)", None
+    fals = falsify(st.loop, st.cert.domain, st.loop.dynamics.x_star, o.falsify_n, seed=o.seed)
+    st.falsifier = fals
+    if fals["counterexample"]:
+        return (FAILED, f"{fals['samples']} samples: counterexample confirmed",
+                _falsified(st, fals["worst_x"], fals["worst_lambda"], fals["lambda_lower"], "the falsifier"))
+    return PASSED, f"{fals['samples']} samples, worst lambda_max(Q) = {fals['worst_lambda']:.4g}", None
+
+
+def _check_equilibrium(st: _State) -> tuple:
+    st.residual = r = closed_loop_residual(st.loop)
+    if equilibrium.negligible(r):
+        return PASSED, f"|f(x*) + g u(x*)| <= {r:.3g}", None
+    scale = float(st.loop.dynamics.f(st.loop.dynamics.x_star[None]).abs().max())
+    why = equilibrium.not_an_equilibrium(r, scale, "|f(x*) + g u(x*)| for the certificate's controller")
+    return FAILED, why, Report(UNKNOWN, st.cert.method, st.cert.rho,
+                               f"the controller does not hold the equilibrium: {why}; contraction gives at best "
+                               "convergence to another equilibrium near x*, not to x* (train with "
+                               "controller.anchor: true, which holds x* exactly)")
+
+
+def _check_numbers(st: _State) -> tuple:
+    cert, rec, spec = st.cert, st.cert.record, st.cert.system
+    tol = st.options.tolerance
+    nums = theorem2_numbers(st.loop, cert.domain, max_points=record_grid_points(cert.method, spec.n))
+    st.numbers = {"c1": nums["c1"], "c2": nums["c2"], "eta": -(nums["c1"] + nums["c2"]),
+                  "L": nums["L"].tolist(), "U": nums["U"].tolist(), "du_L": nums["du_L"].tolist(),
+                  "du_U": nums["du_U"].tolist(), "_theorem2": nums}
+    for key in ("L", "U", "du_L", "du_U", "c1", "c2", "eta"):
+        if key in rec:
+            got = rec[key].tolist() if torch.is_tensor(rec[key]) else rec[key]
+            if not _close(st.numbers[key], got, tol):
+                st.disagreements.append(key)
+    if not np.array_equal(cert.domain.numpy(), spec.domain):
+        st.disagreements.append("domain (differs from the embedded system file's domain)")
+    if cert.rho != spec.certificate.rho and cert.method == spec.certificate.method:
+        st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
+    if st.disagreements:
+        return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
+    return PASSED, f"c1 = {nums['c1']:.4g}, c2 = {nums['c2']:.4g} and the bounds agree", None
+
+
+def _altered(st: _State) -> Report:
+    return Report(UNKNOWN, st.cert.method, st.cert.rho,
+                  f"recorded fields disagree with the recomputation: {', '.join(st.disagreements)}; the file was "
+                  "altered or made by another build, so it is not certified as it stands")
+
+
+def _stored_proof(st: _State) -> Report:
+    cert, rec = st.cert, st.cert.record
+    pr = rec["proof"]
+    if pr is None:
+        made = (rec.get("training") or {}).get("search") or {}
+        last = f" (training's last search: {made.get('verdict')}: {made.get('reason')})" if made.get("reason") else ""
+        return Report(UNKNOWN, "box", cert.rho, f"the file holds no proof (no certified partition of X){last}; "
+                      "`ccmcert verify --search` searches for one")
+    try:
+        bits = unpack_bits(pr["bits"], int(pr["n_bits"]))
+        margins = pr["margins"].numpy().astype(np.float64)
+        dims = pr["dims"].numpy().astype(np.uint8)
+    except KeyError as exc:
+        return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: it has no {exc} entry")
+    except (TypeError, ValueError, AttributeError) as exc:
+        return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
+    o = st.options
+    report = recheck_leaves(st.loop, cert.domain, Proof(bits, margins, dims), cert.delta, tolerance=o.tolerance,
+                            progress=o.progress, max_memory=o.max_memory)
+    ev = report.evidence or {}
+    made_by = str(rec.get("versions", {}).get("ccmcert", "?"))
+    if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
+            and made_by != __version__:
+        report = dataclasses.replace(report, reason=report.reason + (
+            f" (the file was written by ccmcert {made_by}, this is ccmcert {__version__}, whose bounds differ; every "
+            "stored leaf still passes: `ccmcert verify --search` certifies afresh, or train again)"))
+    return report
+
+
+def _check_proof(st: _State) -> tuple:
+    cert, o = st.cert, st.options
     if cert.method == "thm2":
-        report = theorem2(loop, domain, numbers=nums)
-    elif search:
-        report = region_search(loop, domain, cert.delta, max_boxes or spec.certificate.max_boxes,
-                               spec.certificate.max_depth, progress=progress, max_memory=max_memory)
-    elif rec["proof"] is None:
-        report = Report(UNKNOWN, "box", cert.rho, "the file holds no proof (no certified partition of X); "
-                        "`ccmcert verify --search` searches for one")
+        report = theorem2(st.loop, cert.domain, numbers=st.numbers["_theorem2"])
+    elif o.search:
+        spec = cert.system
+        report = region_search(st.loop, cert.domain, cert.delta, o.max_boxes or spec.certificate.max_boxes,
+                               spec.certificate.max_depth, progress=o.progress, max_memory=o.max_memory)
     else:
-        pr = rec["proof"]
-        try:
-            bits = unpack_bits(pr["bits"], int(pr["n_bits"]))
-            margins = pr["margins"].numpy().astype(np.float64)
-            dims = pr["dims"].numpy().astype(np.uint8)
-        except KeyError as exc:
-            report = Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: it has no {exc} entry")
-        except (TypeError, ValueError, AttributeError) as exc:
-            report = Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
-        else:
-            report = recheck_leaves(loop, domain, Proof(bits, margins, dims), cert.delta, tolerance=tolerance,
-                                    progress=progress, max_memory=max_memory)
-            ev = report.evidence or {}
-            made_by = str(rec.get("versions", {}).get("ccmcert", "?"))
-            if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
-                    and made_by != __version__:
-                report.reason += (f" (the file was written by ccmcert {made_by}, this is ccmcert {__version__}, whose "
-                                  "bounds differ; every stored leaf still passes: `ccmcert verify --search` "
-                                  "certifies afresh, or train again)")
+        report = _stored_proof(st)
+    st.proof_report = report
+    return (PASSED if report.certified else FAILED), report.reason, (None if report.certified else report)
 
-    if resid > 1e-9 * scale and report.certified:
-        report = Report(UNKNOWN, report.method, cert.rho,
-                        f"the controller does not hold the equilibrium: |f(x*) + g u(x*)| = {resid:.3g}, "
-                        "so contraction does not certify convergence to x*", evidence=report.evidence)
 
-    fals = None
-    if falsify_n > 0:
-        fals = falsify(loop, domain, loop.dynamics.x_star, falsify_n, seed=seed)
-        if fals["counterexample"]:
-            report = Report(FALSIFIED, report.method, cert.rho,
-                            f"the falsifier found lambda_max(Q(x)) = {fals['worst_lambda']:.6g} > 0 at x = {fals['worst_x']}",
-                            evidence=report.evidence, counterexample=fals["worst_x"],
-                            counterexample_lambda=fals["worst_lambda"])
+def _check_region(st: _State) -> tuple:
+    cert = st.cert
+    roa = region_of_attraction(st.loop, cert.domain, st.loop.dynamics.x_star, st.residual)
+    st.roa = roa
+    if roa is None:
+        return FAILED, "no region fits", Report(
+            UNKNOWN, cert.method, cert.rho, "Q < 0 holds on X, but no region of attraction fits in X: the "
+            f"closed loop's equilibrium may lie up to {equilibrium.offset_bound(st.residual, 1.0, 1.0, cert.rho):.3g} "
+            "(times the metric's overshoot) from x*, beyond the distance to X's boundary")
+    rec_roa = cert.record.get("roa")
+    if rec_roa is None or not _close(roa["ball_radius"], rec_roa.get("ball_radius", math.nan), 1e-6):
+        st.disagreements.append("roa")
+        return FAILED, "the recorded region disagrees", _altered(st)
+    return PASSED, f"ball radius {roa['ball_radius']:.4g}, offset {roa['equilibrium_offset']:.3g}", None
 
-    if report.certified:
-        report.roa = region_of_attraction(loop, domain, loop.dynamics.x_star)
-        rec_roa = rec.get("roa")
-        if rec_roa is None or not _close(report.roa["ball_radius"], rec_roa.get("ball_radius", math.nan), 1e-6):
-            disagreements.append("roa")
-    if disagreements and report.certified:
-        report = Report(UNKNOWN, report.method, cert.rho,
-                        f"recorded fields disagree with the recomputation: {', '.join(disagreements)}; "
-                        "the file was altered or made by another build, so it is not certified as it stands",
-                        evidence=report.evidence)
-    numbers = {"c1": nums["c1"], "c2": nums["c2"], "eta": -(nums["c1"] + nums["c2"]),
-               "L": nums["L"].tolist(), "U": nums["U"].tolist(),
-               "du_L": nums["du_L"].tolist(), "du_U": nums["du_U"].tolist()}
-    return VerifyResult(report, str(rec["verdict"].get("verdict")), disagreements, numbers, fals, resid,
-                        time.time() - t0)
+
+CHECKS: tuple[tuple[str, CheckFn], ...] = (
+    ("counterexample", _check_counterexample),
+    ("falsifier", _check_falsifier),
+    ("equilibrium", _check_equilibrium),
+    ("recorded numbers", _check_numbers),
+    ("proof", _check_proof),
+    ("region of attraction", _check_region),
+)
+
+
+def verify_certificate(cert: Certificate, options: Options | None = None, **kw) -> VerifyResult:
+    """Run the checks in order; the first that does not pass decides (module docstring)."""
+    options = options or Options(**kw)
+    t0 = time.time()
+    st = _State(cert, options, cert.loop())
+    checks, decided = [], None
+    for name, fn in CHECKS:
+        if decided is not None:
+            checks.append(Check(name, SKIPPED, "not reached: an earlier check decided"))
+            continue
+        status, detail, decided = fn(st)
+        checks.append(Check(name, status, detail))
+    if decided is None:
+        decided = dataclasses.replace(st.proof_report, roa=st.roa)
+    numbers = {k: v for k, v in st.numbers.items() if not k.startswith("_")}
+    return VerifyResult(decided, str(cert.record["verdict"].get("verdict")), tuple(checks),
+                        tuple(st.disagreements), numbers, st.falsifier, st.residual, time.time() - t0)

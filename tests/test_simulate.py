@@ -30,7 +30,7 @@ def cert_path(tmp_path_factory) -> Path:
     result = train(spec, seed=0)
     assert result.report.certified, result.report.reason
     path = tmp_path_factory.mktemp("cert") / "pendulum.pt"
-    artifact.save(record_from_training(spec, result, 0), path)
+    artifact.save(record_from_training(spec, result, 0)[0], path)
     return path
 
 
