@@ -50,3 +50,15 @@ def threshold_rho(A, B, K, M=None) -> float:
 
 
 PENDULUM_DYNAMICS = dict(grav=9.81, m=0.15, l=0.5, c=0.1)
+
+
+def linear_closed_loop(spec, K, M, rho: float) -> ClosedLoop:
+    """The closed loop of u = u* - K (x - x*) and the constant metric M on `spec`, the
+    network bypassed (W_o = 0, so du/dx = -K exactly). The one place where the tests and
+    bench/lmi.py build ccmcert's closed-loop classes for an LMI design."""
+    dyn = spec.dynamics
+    ctrl = Controller(spec.n, spec.m, (2,), 0.3, dyn.x_star, dyn.u_star, torch.tensor(K, dtype=torch.float64))
+    with torch.no_grad():
+        ctrl.W_o.zero_()
+    metric = ConstantMetric(spec.n, 0.0, torch.tensor(M, dtype=torch.float64))
+    return ClosedLoop(dyn, ctrl, metric, float(rho))

@@ -1,0 +1,441 @@
+"""Convex synthesis of a linear feedback and a constant contraction metric (docs/synthesis.md).
+
+For u = u* - K (x - x*) and a constant metric M, the congruence W = M^-1, Y = K W turns
+the contraction condition Q = Sym[M (A - g K)] + 2 rho M < 0 into the LMI
+
+    A W + W A' - g Y - Y' g' + 2 rho W < 0                                  (LMI-c)
+
+for every open-loop Jacobian A = df/dx(x), x in X. Here it is imposed on finitely many
+samples of df/dx (a grid over the coordinates df/dx depends on, extra points, and the
+vertices of an interval enclosure where it has few varying entries) and solved with
+cvxpy + Clarabel (SCS if Clarabel fails). The SDP is a design tool, never a
+certificate: it sees points and floating point; `certify.region_search` decides.
+
+Library rules: nothing here prints; results are frozen dataclasses; a solver failure or
+an infeasible LMI is a result with `feasible=False` and a one-line `message`; only bad
+input raises (`ConfigError`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import torch
+
+from .errors import ConfigError, one_line
+from .interval import Interval
+
+SOLVERS = ("CLARABEL", "SCS")  # in order of preference: interior point first, then first order
+_SOLVED = ("optimal", "optimal_inaccurate")
+MAX_SAMPLES = 20_000
+
+
+# ------------------------------------------------------------ Jacobian samples
+
+
+@dataclass(frozen=True, eq=False)
+class JacobianSamples:
+    """Points of the range of df/dx over X, on which the LMIs are imposed.
+
+    `covers` is True when, in exact arithmetic, the convex hull of `A` contains df/dx(x)
+    for every x in X (so that LMI-c on the samples implies it on X): df/dx affine in x
+    (the grid's corners span its range), or the enclosure's vertices included."""
+
+    A: np.ndarray                  # (S, n, n)
+    coords: tuple[int, ...]        # state indices df/dx depends on
+    points: int                    # grid points per dependent coordinate
+    n_vertices: int                # how many of the samples are enclosure vertices
+    covers: bool
+
+
+def jacobian_dependencies(spec) -> tuple[int, ...]:
+    """Indices k of the states that df/dx depends on, read from the CasADi graph."""
+    J = ca.densify(spec.jacobian)
+    return tuple(k for k in range(spec.n) if ca.depends_on(J, spec.x[k]))
+
+
+def jacobian_is_affine(spec) -> bool:
+    """df/dx is affine in x: its derivative d2f/dx2 has no state in it."""
+    H = ca.jacobian(ca.vec(ca.densify(spec.jacobian)), spec.x)
+    return not ca.depends_on(H, spec.x)
+
+
+def _bounded(spec, domain: np.ndarray, coords: tuple[int, ...]) -> None:
+    bad = [spec.states[k] for k in coords if not np.isfinite(domain[k]).all()]
+    if bad:
+        raise ConfigError(f"df/dx depends on {', '.join(bad)}, whose domain is unbounded: "
+                          "the Jacobian samples need a bounded interval for each")
+
+
+def grid_points(spec, points: int, domain: np.ndarray | None = None) -> np.ndarray:
+    """States (G, n): `points` evenly spaced values (ends included) of each coordinate df/dx
+    depends on, the other coordinates at x* (df/dx does not see them), and x* itself."""
+    if points < 2:
+        raise ConfigError(f"points must be at least 2 (the interval's ends), got {points}")
+    domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
+    coords = jacobian_dependencies(spec)
+    _bounded(spec, domain, coords)
+    if points ** len(coords) > MAX_SAMPLES:
+        raise ConfigError(f"{points}^{len(coords)} grid points exceed {MAX_SAMPLES}: "
+                          f"df/dx depends on {len(coords)} states; use fewer points")
+    axes = [np.linspace(domain[k, 0], domain[k, 1], points) for k in coords]
+    x = np.tile(np.asarray(spec.x_star, dtype=np.float64), (points ** len(coords), 1))
+    if coords:
+        x[:, list(coords)] = np.array(list(itertools.product(*axes))).reshape(-1, len(coords))
+    return _unique_rows(np.vstack([x, spec.x_star[None]]))
+
+
+def _unique_rows(x: np.ndarray) -> np.ndarray:
+    """The rows of x without repeats, in their first order."""
+    _, first = np.unique(x, axis=0, return_index=True)
+    return x[np.sort(first)]
+
+
+def jacobians_at(spec, x: np.ndarray) -> np.ndarray:
+    """df/dx at the states x (G, n): (G, n, n) float64."""
+    xt = torch.as_tensor(np.asarray(x, dtype=np.float64).reshape(-1, spec.n))
+    return spec.dynamics.jacobian(xt).detach().numpy().astype(np.float64)
+
+
+def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int = 6) -> np.ndarray | None:
+    """The 2^P vertices of the interval enclosure of df/dx over the box X, P the number
+    of entries whose enclosure has positive width; None when P > max_params.
+
+    df/dx(x) lies in that interval matrix for every x in X, and LMI-c is affine in A, so
+    the LMIs at the vertices imply it on all of X (in exact arithmetic). It is looser than
+    the true range where entries are correlated (several entries of one angle), so it is
+    used only when few entries vary."""
+    domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
+    _bounded(spec, domain, jacobian_dependencies(spec))
+    box = torch.as_tensor(domain, dtype=torch.float64)
+    enc = spec.dynamics.jacobian_interval(Interval(box[None, :, 0], box[None, :, 1]))
+    lo, hi = enc.lo[0].numpy().astype(np.float64), enc.hi[0].numpy().astype(np.float64)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return None
+    varying = np.argwhere(hi - lo > 1e-12 * (1.0 + np.abs(lo) + np.abs(hi)))
+    if len(varying) > max_params:
+        return None
+    base = 0.5 * (lo + hi)
+    out = np.repeat(base[None], 2 ** len(varying), axis=0)
+    for v, corner in enumerate(itertools.product((0, 1), repeat=len(varying))):
+        for (i, j), c in zip(varying, corner):
+            out[v, i, j] = hi[i, j] if c else lo[i, j]
+    return out
+
+
+def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, vertices: bool = True,
+                     max_vertex_params: int = 6, domain: np.ndarray | None = None) -> JacobianSamples:
+    """df/dx on a grid over X (see `grid_points`), at the `extra` states (k, n) (for example
+    where the verifier failed), and, with `vertices`, at the enclosure's vertices
+    (`enclosure_vertices`) where at most `max_vertex_params` entries vary."""
+    domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
+    x = grid_points(spec, points, domain)
+    if extra is not None:
+        x = np.vstack([x, np.asarray(extra, dtype=np.float64).reshape(-1, spec.n)])
+    A = jacobians_at(spec, x)
+    V = enclosure_vertices(spec, domain, max_vertex_params) if vertices else None
+    if V is not None:
+        A = np.concatenate([A, V])
+    covers = jacobian_is_affine(spec) or V is not None
+    return JacobianSamples(A=A, coords=jacobian_dependencies(spec), points=points,
+                           n_vertices=0 if V is None else len(V), covers=covers)
+
+
+# ---------------------------------------------------------------- the solver layer
+
+
+def _cvxpy():
+    """cvxpy, imported on first use: it takes over a second to import, and most commands
+    never solve an SDP."""
+    import cvxpy
+    return cvxpy
+
+
+def _solve(problem) -> tuple[str, str, str]:
+    """Solve with Clarabel, else SCS: (cvxpy status, solver used, what went wrong first).
+    A solver exception is reported, never raised."""
+    cp = _cvxpy()
+    trouble = ""
+    for name in SOLVERS:
+        if name not in cp.installed_solvers():
+            trouble = trouble or f"{name} is not installed"
+            continue
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # cvxpy's inaccuracy warnings: the status says it
+                problem.solve(solver=name)
+        except (cp.error.SolverError, ArithmeticError, ValueError) as exc:
+            trouble = trouble or f"{name} failed: {exc}"
+            continue
+        if problem.status in _SOLVED:
+            return problem.status, name, trouble
+        trouble = trouble or f"{name} returned status {problem.status}"
+    return str(problem.status), "", trouble or "no solver available"
+
+
+def _contraction_lmi(A: np.ndarray, B: np.ndarray, rho: float, W, Y):
+    """The left-hand side of LMI-c for one sample, as a symmetric cvxpy expression."""
+    S = A @ W - B @ Y
+    L = S + S.T + 2.0 * rho * W
+    return 0.5 * (L + L.T)
+
+
+def lmi_residual(A_samples: np.ndarray, B: np.ndarray, rho: float, W: np.ndarray, Y: np.ndarray) -> float:
+    """max over the samples of lambda_max(A W + W A' - B Y - Y' B' + 2 rho W), recomputed in
+    float64 from the returned W and Y (the solver's own margin is only within its tolerance)."""
+    S = A_samples @ W - B @ Y
+    L = S + np.swapaxes(S, -1, -2) + 2.0 * rho * W
+    return float(np.linalg.eigvalsh(0.5 * (L + np.swapaxes(L, -1, -2)))[:, -1].max())
+
+
+def _checked_inputs(A_samples, B, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    A = np.asarray(A_samples, dtype=np.float64)
+    A = A[None] if A.ndim == 2 else A
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or A.shape[0] == 0:
+        raise ConfigError(f"A_samples must be (S, n, n) with S >= 1, got shape {A.shape}")
+    if B.ndim != 2 or B.shape[0] != A.shape[1]:
+        raise ConfigError(f"B must be (n, m) with n = {A.shape[1]}, got shape {B.shape}")
+    if not (np.isfinite(A).all() and np.isfinite(B).all() and math.isfinite(rho)):
+        raise ConfigError("A_samples, B and rho must be finite")
+    return A, B
+
+
+def _gain_and_metric(W: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K = Y W^-1 and M = W^-1 (symmetrised), from the congruence W = M^-1, Y = K W."""
+    W = 0.5 * (W + W.T)
+    K = np.linalg.solve(W, Y.T).T
+    M = np.linalg.inv(W)
+    return K, 0.5 * (M + M.T)
+
+
+# ------------------------------------------------------- robust contraction LMI
+
+
+@dataclass(frozen=True, eq=False)
+class LmiResult:
+    """A robust linear feedback u = u* - K (x - x*) and constant metric M = W^-1 with
+
+        A_s W + W A_s' - B Y - Y' B' + 2 rho W <= -t I   for every sample A_s,
+
+    t = `margin` (maximised). `feasible` means the solver finished and t > 0, also when
+    recomputed from the returned W, Y (`sample_margin`). K, M, W, Y are None when the
+    solver gave no solution; with a negative margin they are the best it found."""
+
+    feasible: bool
+    rho: float
+    margin: float            # the solver's t (nan without a solution)
+    sample_margin: float     # -max_s lambda_max(LMI-c at A_s), recomputed in float64
+    rate_bound: float        # rho + t / (2 lambda_max(W)): the rate LMI-c proves on the samples
+    K: np.ndarray | None     # (m, n)
+    M: np.ndarray | None     # (n, n)
+    W: np.ndarray | None
+    Y: np.ndarray | None
+    status: str
+    solver: str
+    seconds: float
+    samples: int
+    message: str
+
+
+def robust_contraction_lmi(A_samples, B, rho: float, w_min: float = 1.0, w_max: float = 1000.0,
+                           y_max: float = 1000.0) -> LmiResult:
+    """Maximise t subject to LMI-c + t I <= 0 for every sample, w_min I <= W <= w_max I
+    (conditioning of M) and |Y|_F <= y_max (size of K). The problem is always feasible
+    (t may be negative), so a non-positive t is the answer "no such K, M in these bounds".
+
+    Monotone in rho: a solution at rho is one at every smaller rate (2 rho W grows with
+    rho), so feasibility can be bisected (`largest_feasible_rho`)."""
+    cp = _cvxpy()
+    A, B = _checked_inputs(A_samples, B, rho)
+    if not 0.0 < w_min <= w_max or not y_max > 0.0:
+        raise ConfigError(f"need 0 < w_min <= w_max and y_max > 0, got w_min={w_min}, w_max={w_max}, y_max={y_max}")
+    n, m = B.shape
+    W, Y, t = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
+    eye = np.eye(n)
+    cons = [_contraction_lmi(As, B, rho, W, Y) + t * eye << 0 for As in A]
+    cons += [W >> w_min * eye, W << w_max * eye, cp.norm(Y, "fro") <= y_max]
+    t0 = time.perf_counter()
+    status, solver, trouble = _solve(cp.Problem(cp.Maximize(t), cons))
+    secs = time.perf_counter() - t0
+    if status not in _SOLVED or W.value is None:
+        return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver, secs,
+                         len(A), one_line(f"the contraction LMI at rho={rho:g} was not solved ({trouble}); "
+                                          "fall back to LQR"))
+    return _lmi_result(A, B, rho, np.asarray(W.value), np.asarray(Y.value), float(t.value), status, solver, secs)
+
+
+def _lmi_result(A, B, rho, W, Y, t, status, solver, secs) -> LmiResult:
+    W = 0.5 * (W + W.T)
+    K, M = _gain_and_metric(W, Y)
+    checked = -lmi_residual(A, B, rho, W, Y)
+    rate = rho + t / (2.0 * float(np.linalg.eigvalsh(W)[-1]))
+    feasible = t > 0.0 and checked > 0.0
+    if feasible:
+        msg = (f"LMI feasible at rho={rho:g}: margin {t:.4g} on {len(A)} Jacobian samples "
+               f"(rate up to {rate:.4g} there), |K|={np.linalg.norm(K):.3g}, cond(M)={np.linalg.cond(M):.3g} "
+               f"[{solver}, {secs:.2f} s]")
+    else:
+        msg = (f"LMI infeasible at rho={rho:g}: best margin {t:.4g} <= 0 on {len(A)} Jacobian samples "
+               f"(no linear K with constant M in the bounds on W and Y); fall back to LQR")
+    if status != "optimal":
+        msg += f" (solver status {status})"
+    return LmiResult(feasible, rho, t, checked, rate, K, M, W, Y, status, solver, secs, len(A), one_line(msg))
+
+
+# --------------------------------------------------------------- the rate scan
+
+
+@dataclass(frozen=True, eq=False)
+class RateScan:
+    """The largest rate at which the robust contraction LMI is feasible, by bisection."""
+
+    rho: float                       # largest feasible rate found (0.0 if none)
+    best: LmiResult | None           # the LMI solution at `rho`
+    tried: tuple = field(default=())  # (rho, margin) of every solve, in order
+    seconds: float = 0.0
+    message: str = ""
+
+
+def largest_feasible_rho(A_samples, B, rho_max: float = 100.0, rel_tol: float = 0.02, **bounds) -> RateScan:
+    """Bisect rho in (0, rho_max] for the largest rate at which `robust_contraction_lmi`
+    is feasible (feasibility is monotone in rho). First doubles from 0.1 to bracket the
+    threshold, then bisects to a relative width `rel_tol`. `bounds`: w_min, w_max, y_max."""
+    t0 = time.perf_counter()
+    tried = []
+
+    def solve(rho):
+        r = robust_contraction_lmi(A_samples, B, rho, **bounds)
+        tried.append((rho, r.margin))
+        return r
+
+    lo, best, hi = 0.0, None, 0.1
+    while hi <= rho_max:
+        r = solve(hi)
+        if not r.feasible:
+            break
+        lo, best, hi = hi, r, 2.0 * hi
+    else:
+        return RateScan(lo, best, tuple(tried), time.perf_counter() - t0,
+                        f"feasible up to rho_max={rho_max:g} (not bracketed)")
+    hi = min(hi, rho_max)
+    while hi - lo > rel_tol * hi:
+        mid = 0.5 * (lo + hi)
+        r = solve(mid)
+        if r.feasible:
+            lo, best = mid, r
+        else:
+            hi = mid
+    msg = (f"the contraction LMI is feasible up to rho={lo:.4g} and infeasible at {hi:.4g}" if best
+           else f"the contraction LMI is infeasible already at rho={hi:.4g}")
+    return RateScan(lo, best, tuple(tried), time.perf_counter() - t0, msg)
+
+
+# ------------------------------------------------ largest invariant ellipsoid
+
+
+@dataclass(frozen=True, eq=False)
+class EllipsoidResult:
+    """The largest invariant ellipsoid E = {(x - x*)' M (x - x*) <= level} of the robust
+    linear feedback under input limits, M = W^-1, level = 1 (Boyd et al. 1994, section 7)."""
+
+    feasible: bool
+    rho: float
+    K: np.ndarray | None
+    M: np.ndarray | None
+    W: np.ndarray | None
+    Y: np.ndarray | None
+    level: float
+    volume: float                   # vol(E) = vol(unit ball) sqrt(det W)
+    log_det: float                  # log det W
+    sample_margin: float            # as in LmiResult
+    input_peak: np.ndarray | None   # max over E of |K_j (x - x*)| = sqrt(K_j W K_j'), per input
+    input_limit: np.ndarray         # ubar_j = min(u*_j - lo_j, hi_j - u*_j)
+    status: str
+    solver: str
+    seconds: float
+    message: str
+
+
+def input_margins(u_star, u_bounds) -> np.ndarray:
+    """ubar_j = min(u*_j - lo_j, hi_j - u*_j): the symmetric limit on u_j - u*_j that keeps
+    u_j inside [lo_j, hi_j]. u* must lie strictly inside (else ConfigError)."""
+    u_star = np.asarray(u_star, dtype=np.float64).reshape(-1)
+    ub = np.asarray(u_bounds, dtype=np.float64).reshape(-1, 2)
+    if ub.shape[0] != u_star.shape[0]:
+        raise ConfigError(f"u_bounds must be ({u_star.shape[0]}, 2), got shape {np.shape(u_bounds)}")
+    ubar = np.minimum(u_star - ub[:, 0], ub[:, 1] - u_star)
+    if not (np.isfinite(ubar).all() and (ubar > 0).all()):
+        raise ConfigError(f"u* = {u_star.tolist()} must lie strictly inside the input bounds {ub.tolist()}")
+    return ubar
+
+
+def box_half_widths(domain, x_star) -> np.ndarray:
+    """h_i = min(x*_i - lo_i, hi_i - x*_i): the largest box centred at x* inside X."""
+    d = np.asarray(domain, dtype=np.float64)
+    xs = np.asarray(x_star, dtype=np.float64)
+    return np.minimum(xs - d[:, 0], d[:, 1] - xs)
+
+
+def unit_ball_volume(n: int) -> float:
+    return math.pi ** (n / 2) / math.gamma(n / 2 + 1)
+
+
+def invariant_ellipsoid_lmi(A_samples, B, rho: float, u_star, u_bounds, half_widths,
+                            margin: float = 1e-3) -> EllipsoidResult:
+    """Maximise log det W subject to
+
+        LMI-c + margin I <= 0                 for every sample (contraction at rate rho),
+        [[ubar_j^2, Y_j], [Y_j', W]] >= 0     for every input j (|u_j - u*_j| <= ubar_j on E),
+        W_ii <= h_i^2                         (E inside the box of half-widths h around x*).
+
+    The second is the Schur complement of Y_j W^-1 Y_j' <= ubar_j^2, and
+    max over E of |K_j (x - x*)| = sqrt(K_j W K_j') = sqrt(Y_j W^-1 Y_j'). With contraction in
+    the constant metric M = W^-1 the sublevel set E is forward invariant, and no input
+    saturates inside it. `margin` is in W-coordinates: lambda_max(Q) <= -margin / lambda_max(W)^2."""
+    cp = _cvxpy()
+    A, B = _checked_inputs(A_samples, B, rho)
+    n, m = B.shape
+    ubar = input_margins(u_star, u_bounds)
+    h = np.asarray(half_widths, dtype=np.float64).reshape(-1)
+    if ubar.shape[0] != m or h.shape[0] != n or not (np.isfinite(h).all() and (h > 0).all()):
+        raise ConfigError(f"need {m} input bounds and {n} positive finite half-widths, got {ubar.shape[0]} and {h.tolist()}")
+    W, Y = cp.Variable((n, n), symmetric=True), cp.Variable((m, n))
+    eye = np.eye(n)
+    cons = [_contraction_lmi(As, B, rho, W, Y) + margin * eye << 0 for As in A]
+    cons += [cp.bmat([[np.array([[ubar[j] ** 2]]), Y[j:j + 1, :]], [Y[j:j + 1, :].T, W]]) >> 0 for j in range(m)]
+    cons += [cp.diag(W) <= h ** 2]
+    t0 = time.perf_counter()
+    status, solver, trouble = _solve(cp.Problem(cp.Maximize(cp.log_det(W)), cons))
+    secs = time.perf_counter() - t0
+    if status not in _SOLVED or W.value is None:
+        return EllipsoidResult(False, rho, None, None, None, None, 1.0, 0.0, -math.inf, math.nan, None, ubar, status,
+                               solver, secs, one_line(f"no invariant ellipsoid at rho={rho:g} under the input limits "
+                                                      f"{ubar.tolist()} ({trouble or status})"))
+    return _ellipsoid_result(A, B, rho, np.asarray(W.value), np.asarray(Y.value), ubar, status, solver, secs)
+
+
+def _ellipsoid_result(A, B, rho, W, Y, ubar, status, solver, secs) -> EllipsoidResult:
+    W = 0.5 * (W + W.T)
+    K, M = _gain_and_metric(W, Y)
+    sign, log_det = np.linalg.slogdet(W)
+    checked = -lmi_residual(A, B, rho, W, Y)
+    peak = np.sqrt(np.maximum(np.einsum("ji,ik,jk->j", K, W, K), 0.0))
+    n = W.shape[0]
+    volume = unit_ball_volume(n) * math.exp(0.5 * log_det) if sign > 0 else 0.0
+    feasible = sign > 0 and checked > 0.0
+    msg = (f"invariant ellipsoid at rho={rho:g}: volume {volume:.4g}, semi-axes "
+           f"{np.sqrt(np.clip(np.linalg.eigvalsh(W), 0, None)).round(4).tolist()}, input peaks "
+           f"{peak.round(4).tolist()} <= {ubar.tolist()} [{solver}, {secs:.2f} s]" if feasible else
+           f"the invariant-ellipsoid LMI at rho={rho:g} returned W, Y that fail it on the samples "
+           f"(margin {checked:.3g}); fall back to LQR")
+    if status != "optimal":
+        msg += f" (solver status {status})"
+    return EllipsoidResult(feasible, rho, K, M, W, Y, 1.0, volume, float(log_det), checked, peak, ubar, status,
+                           solver, secs, one_line(msg))

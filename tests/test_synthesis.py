@@ -1,0 +1,151 @@
+"""Convex synthesis (ccmcert/synthesis.py): the robust contraction LMI against systems with a
+known threshold, its K and M re-verified by the branch and bound (the SDP is never the
+certificate), the solver fallbacks, and the largest invariant ellipsoid against a hand
+computation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ccmcert import synthesis as sy
+from ccmcert.certify import CERTIFIED, region_search
+from ccmcert.errors import ConfigError
+from ccmcert.spec import load_system, loads_system
+
+from problems import linear_closed_loop, linear_yaml
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+# The first mode is uncontrollable at rate a: contraction at rate rho is possible iff rho < a.
+RATE_A = 1.0
+A_UNC = np.array([[-RATE_A, 0.0], [0.0, 0.0]])
+B_UNC = np.array([[0.0], [1.0]])
+
+
+def _certify(spec, K, M, rho):
+    loop = linear_closed_loop(spec, K, M, rho)
+    return region_search(loop, loop.dynamics.domain, 1e-6, 50_000, 20)
+
+
+def test_threshold_of_an_uncontrollable_mode():
+    """Feasible below rho = a, infeasible above; the margin is the hand value: the (1,1) entry
+    of the LMI is 2 (rho - a) W_11, whatever K, so t* = 2 (a - rho) w_max below the threshold
+    and 2 (a - rho) w_min above it."""
+    for factor in (0.9, 0.99):
+        r = sy.robust_contraction_lmi(A_UNC, B_UNC, factor * RATE_A)
+        assert r.feasible, r.message
+        assert r.margin == pytest.approx(2 * (1 - factor) * RATE_A * 1000.0, rel=1e-4)
+        assert r.sample_margin > 0 and r.K.shape == (1, 2) and r.M.shape == (2, 2)
+        np.testing.assert_allclose(r.M, r.M.T, rtol=0, atol=0)
+        np.testing.assert_allclose(r.M @ r.W, np.eye(2), atol=1e-8)
+    for factor in (1.01, 1.1):
+        r = sy.robust_contraction_lmi(A_UNC, B_UNC, factor * RATE_A)
+        assert not r.feasible
+        assert r.margin == pytest.approx(-2 * (factor - 1) * RATE_A * 1.0, rel=1e-4)
+        assert "infeasible" in r.message and "\n" not in r.message
+
+
+def test_lmi_design_is_certified_by_branch_and_bound_below_the_threshold_only():
+    spec_lo = loads_system(linear_yaml(A_UNC, B_UNC, rho=0.9 * RATE_A))
+    samples = sy.jacobian_samples(spec_lo)
+    assert samples.coords == () and samples.covers  # a linear system: one Jacobian
+    good = sy.robust_contraction_lmi(samples.A, spec_lo.g, 0.9 * RATE_A)
+    assert good.feasible
+    assert _certify(spec_lo, good.K, good.M, 0.9 * RATE_A).verdict == CERTIFIED
+    # above the threshold no K, M can be certified: neither the design made below it...
+    assert _certify(spec_lo, good.K, good.M, 1.1 * RATE_A).verdict != CERTIFIED
+    # ...nor the solver's best (infeasible) answer at that rate
+    bad = sy.robust_contraction_lmi(samples.A, spec_lo.g, 1.1 * RATE_A)
+    assert not bad.feasible and bad.K is not None
+    assert _certify(spec_lo, bad.K, bad.M, 1.1 * RATE_A).verdict != CERTIFIED
+
+
+def test_pendulum_lmi_design_certifies_the_domain():
+    spec = load_system("systems/pendulum.yaml")
+    samples = sy.jacobian_samples(spec, points=5)
+    assert samples.coords == (0,)              # df/dx depends on theta only
+    assert samples.n_vertices == 2 and samples.covers  # one varying entry, -g/l cos(theta)
+    r = sy.robust_contraction_lmi(samples.A, spec.g, 0.5)
+    assert r.feasible, r.message
+    rep = _certify(spec, r.K, r.M, 0.5)
+    assert rep.verdict == CERTIFIED, rep.reason
+
+
+def test_samples_follow_the_dependencies_and_the_enclosure_holds_them():
+    spec = load_system("systems/quadrotor_hcd.yaml")
+    assert sy.jacobian_dependencies(spec) == (6, 7, 8)  # f, phi, theta; not psi
+    s = sy.jacobian_samples(spec, points=3, extra=np.array([spec.x_star + 0.1]))
+    # the 3^3 grid holds x* already; one extra point; 8 entries vary, so no vertices
+    assert s.A.shape == (3 ** 3 + 1, 10, 10) and s.n_vertices == 0 and not s.covers
+    m3 = load_system("systems/manchester3d.yaml")
+    assert sy.jacobian_is_affine(m3) and sy.jacobian_samples(m3, points=2).covers
+    pend = load_system("systems/pendulum.yaml")
+    V = sy.enclosure_vertices(pend)
+    grid = sy.jacobians_at(pend, sy.grid_points(pend, 41))
+    assert (grid >= V.min(0) - 1e-12).all() and (grid <= V.max(0) + 1e-12).all()
+
+
+def test_solver_failure_and_fallback_do_not_raise(monkeypatch):
+    monkeypatch.setattr(sy, "SOLVERS", ("NO_SUCH_SOLVER", "SCS"))
+    r = sy.robust_contraction_lmi(A_UNC, B_UNC, 0.5)
+    assert r.solver == "SCS" and r.feasible, r.message
+    monkeypatch.setattr(sy, "SOLVERS", ("NO_SUCH_SOLVER",))
+    r = sy.robust_contraction_lmi(A_UNC, B_UNC, 0.5)
+    assert not r.feasible and r.K is None and "not solved" in r.message and "LQR" in r.message
+
+    import cvxpy as cp
+
+    def broken(self, *args, **kwargs):
+        raise cp.error.SolverError("numerical trouble")
+    monkeypatch.setattr(sy, "SOLVERS", ("CLARABEL",))
+    monkeypatch.setattr(cp.Problem, "solve", broken)
+    r = sy.robust_contraction_lmi(A_UNC, B_UNC, 0.5)
+    assert not r.feasible and "numerical trouble" in r.message
+
+
+def test_bad_input_is_a_config_error():
+    with pytest.raises(ConfigError, match="B must be"):
+        sy.robust_contraction_lmi(A_UNC, np.ones((3, 1)), 0.5)
+    with pytest.raises(ConfigError, match="w_min"):
+        sy.robust_contraction_lmi(A_UNC, B_UNC, 0.5, w_min=10.0, w_max=1.0)
+    with pytest.raises(ConfigError, match="strictly inside"):
+        sy.input_margins([1.0], [[-1.0, 1.0]])
+
+
+def test_largest_feasible_rho_brackets_the_threshold():
+    scan = sy.largest_feasible_rho(A_UNC, B_UNC, rel_tol=0.01)
+    assert 0.98 * RATE_A <= scan.rho < RATE_A
+    assert scan.best.feasible and scan.best.rho == scan.rho
+    assert all((m > 0) == (rho < RATE_A) for rho, m in scan.tried)
+
+
+def test_invariant_ellipsoid_matches_the_hand_computation():
+    """xdot = diag(1, -2) x + u, rho = 0.5, u* = (0.5, 0), u in [-1, 3] x [-1, 1] (so
+    ubar = (1.5, 1)), box half-widths (3, 1.5). By symmetry (x2 -> -x2) the optimum is
+    diagonal and decouples: mode 1 needs K_1 >= a_1 + rho = 1.5 and K_1 sqrt(W_11) <= 1.5,
+    so W_11 = 1 (input-limited); mode 2 contracts at rate 2 > rho with K_2 = 0, so
+    W_22 = h_2^2 = 2.25 (box-limited). Volume pi sqrt(W_11 W_22) = 1.5 pi."""
+    A, B = np.diag([1.0, -2.0]), np.eye(2)
+    bounds = np.array([[-1.0, 3.0], [-1.0, 1.0]])
+    r = sy.invariant_ellipsoid_lmi(A, B, 0.5, [0.5, 0.0], bounds, [3.0, 1.5], margin=1e-6)
+    assert r.feasible, r.message
+    assert r.level == 1.0
+    exact = 1.5 * math.pi
+    assert r.volume == pytest.approx(exact, rel=0.01)
+    assert r.volume <= exact * (1 + 1e-6)
+    np.testing.assert_allclose(np.diag(r.W), [1.0, 2.25], rtol=0.01)
+    np.testing.assert_allclose(r.input_limit, [1.5, 1.0])
+    # K maps E into the input bounds: max over E of |K_j (x - x*)| = sqrt(K_j W K_j') <= ubar_j
+    peak = np.sqrt(np.einsum("ji,ik,jk->j", r.K, r.W, r.K))
+    assert (peak <= r.input_limit * (1 + 1e-6)).all()
+    assert (np.sqrt(np.diag(r.W)) <= np.array([3.0, 1.5]) * (1 + 1e-6)).all()  # E inside the box
+    np.testing.assert_allclose(r.M @ r.W, np.eye(2), atol=1e-8)
+    assert r.K[0, 0] == pytest.approx(1.5, rel=1e-3)
+
+
+def test_invariant_ellipsoid_infeasible_rate_is_a_result():
+    r = sy.invariant_ellipsoid_lmi(A_UNC, B_UNC, 1.1 * RATE_A, [0.0], [[-1.0, 1.0]], [1.0, 1.0])
+    assert not r.feasible and r.K is None and "\n" not in r.message
