@@ -44,12 +44,14 @@ class JacobianSamples:
     """Points of the range of df/dx over X, on which the LMIs are imposed.
 
     `covers` is True when, in exact arithmetic, the convex hull of `A` contains df/dx(x)
-    for every x in X (so that LMI-c on the samples implies it on X): df/dx affine in x
-    (the grid's corners span its range), or the enclosure's vertices included."""
+    for every x in X (so that LMI-c on the samples implies it on X): df/dx affine in each
+    coordinate it depends on (multi-affine: the grid's corners span its range), or the
+    enclosure's vertices included."""
 
     A: np.ndarray                  # (S, n, n)
     coords: tuple[int, ...]        # state indices df/dx depends on
-    points: int                    # grid points per dependent coordinate
+    affine: tuple[int, ...]        # those in which df/dx is affine (two grid points suffice)
+    points: int                    # grid points per other dependent coordinate
     n_vertices: int                # how many of the samples are enclosure vertices
     covers: bool
 
@@ -60,10 +62,12 @@ def jacobian_dependencies(spec) -> tuple[int, ...]:
     return tuple(k for k in range(spec.n) if ca.depends_on(J, spec.x[k]))
 
 
-def jacobian_is_affine(spec) -> bool:
-    """df/dx is affine in x: its derivative d2f/dx2 has no state in it."""
-    H = ca.jacobian(ca.vec(ca.densify(spec.jacobian)), spec.x)
-    return not ca.depends_on(H, spec.x)
+def affine_coordinates(spec) -> tuple[int, ...]:
+    """The coordinates k that df/dx depends on affinely: d(df/dx)/dx_k has no x_k in it
+    (the other coordinates may appear: x_k x_j is affine in each)."""
+    J = ca.vec(ca.densify(spec.jacobian))
+    return tuple(k for k in jacobian_dependencies(spec)
+                 if not ca.depends_on(ca.jacobian(J, spec.x[k]), spec.x[k]))
 
 
 def _bounded(spec, domain: np.ndarray, coords: tuple[int, ...]) -> None:
@@ -74,18 +78,24 @@ def _bounded(spec, domain: np.ndarray, coords: tuple[int, ...]) -> None:
 
 
 def grid_points(spec, points: int, domain: np.ndarray | None = None) -> np.ndarray:
-    """States (G, n): `points` evenly spaced values (ends included) of each coordinate df/dx
-    depends on, the other coordinates at x* (df/dx does not see them), and x* itself."""
+    """States (G, n): evenly spaced values (ends included) of each coordinate df/dx depends
+    on, the other coordinates at x* (df/dx does not see them), and x* itself.
+
+    `points` values per coordinate, except the ends only along a coordinate in which df/dx
+    is affine (`affine_coordinates`): with the others fixed, df/dx at an inner value is a
+    convex combination of its values at the ends, and LMI-c is affine in A, so the inner
+    values add no constraint."""
     if points < 2:
         raise ConfigError(f"points must be at least 2 (the interval's ends), got {points}")
     domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
-    coords = jacobian_dependencies(spec)
+    coords, affine = jacobian_dependencies(spec), set(affine_coordinates(spec))
     _bounded(spec, domain, coords)
-    if points ** len(coords) > MAX_SAMPLES:
-        raise ConfigError(f"{points}^{len(coords)} grid points exceed {MAX_SAMPLES}: "
-                          f"df/dx depends on {len(coords)} states; use fewer points")
-    axes = [np.linspace(domain[k, 0], domain[k, 1], points) for k in coords]
-    x = np.tile(np.asarray(spec.x_star, dtype=np.float64), (points ** len(coords), 1))
+    axes = [np.linspace(domain[k, 0], domain[k, 1], 2 if k in affine else points) for k in coords]
+    size = math.prod(len(a) for a in axes)
+    if size > MAX_SAMPLES:
+        raise ConfigError(f"{size} grid points exceed {MAX_SAMPLES}: df/dx depends on "
+                          f"{len(coords)} states, {len(coords) - len(affine)} of them non-affinely; use fewer points")
+    x = np.tile(np.asarray(spec.x_star, dtype=np.float64), (size, 1))
     if coords:
         x[:, list(coords)] = np.array(list(itertools.product(*axes))).reshape(-1, len(coords))
     return _unique_rows(np.vstack([x, spec.x_star[None]]))
@@ -142,9 +152,9 @@ def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, ver
     V = enclosure_vertices(spec, domain, max_vertex_params) if vertices else None
     if V is not None:
         A = np.concatenate([A, V])
-    covers = jacobian_is_affine(spec) or V is not None
-    return JacobianSamples(A=A, coords=jacobian_dependencies(spec), points=points,
-                           n_vertices=0 if V is None else len(V), covers=covers)
+    coords, affine = jacobian_dependencies(spec), affine_coordinates(spec)
+    return JacobianSamples(A=A, coords=coords, affine=affine, points=points, n_vertices=0 if V is None else len(V),
+                           covers=affine == coords or V is not None)
 
 
 # ---------------------------------------------------------------- the solver layer
@@ -343,7 +353,8 @@ def largest_feasible_rho(A_samples, B, rho_max: float = 100.0, rel_tol: float = 
 @dataclass(frozen=True, eq=False)
 class EllipsoidResult:
     """The largest invariant ellipsoid E = {(x - x*)' M (x - x*) <= level} of the robust
-    linear feedback under input limits, M = W^-1, level = 1 (Boyd et al. 1994, section 7)."""
+    linear feedback under input limits, M = W^-1, level = 1 (Boyd, El Ghaoui, Feron and Balakrishnan 1994,
+    state-feedback synthesis for polytopic LDIs under input constraints)."""
 
     feasible: bool
     rho: float

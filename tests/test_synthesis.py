@@ -77,11 +77,21 @@ def test_pendulum_lmi_design_certifies_the_domain():
 def test_samples_follow_the_dependencies_and_the_enclosure_holds_them():
     spec = load_system("systems/quadrotor_hcd.yaml")
     assert sy.jacobian_dependencies(spec) == (6, 7, 8)  # f, phi, theta; not psi
+    assert sy.affine_coordinates(spec) == (6,)          # f enters linearly: its ends suffice
     s = sy.jacobian_samples(spec, points=3, extra=np.array([spec.x_star + 0.1]))
-    # the 3^3 grid holds x* already; one extra point; 8 entries vary, so no vertices
-    assert s.A.shape == (3 ** 3 + 1, 10, 10) and s.n_vertices == 0 and not s.covers
-    m3 = load_system("systems/manchester3d.yaml")
-    assert sy.jacobian_is_affine(m3) and sy.jacobian_samples(m3, points=2).covers
+    # 2 x 3 x 3 grid, x* (thrust grav is not an end), one extra; 8 entries vary: no vertices
+    assert s.A.shape == (2 * 3 * 3 + 1 + 1, 10, 10) and s.n_vertices == 0 and not s.covers
+    # the inner thrust values are convex combinations of the ends' Jacobians
+    x = sy.grid_points(spec, 3)
+    mid = x[0].copy()
+    mid[6] = 0.3 * x[0, 6] + 0.7 * x[9, 6]
+    assert x[9, 7:9].tolist() == x[0, 7:9].tolist()
+    np.testing.assert_allclose(sy.jacobians_at(spec, mid[None])[0],
+                               0.3 * sy.jacobians_at(spec, x[:1])[0] + 0.7 * sy.jacobians_at(spec, x[9:10])[0], atol=1e-12)
+    m3 = load_system("systems/manchester3d.yaml")  # df/dx affine in x: the corners cover it
+    assert sy.affine_coordinates(m3) == (0, 2)
+    s3 = sy.jacobian_samples(m3, points=5, vertices=False)
+    assert s3.covers and len(s3.A) == 2 * 2 + 1
     pend = load_system("systems/pendulum.yaml")
     V = sy.enclosure_vertices(pend)
     grid = sy.jacobians_at(pend, sy.grid_points(pend, 41))
