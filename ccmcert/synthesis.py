@@ -32,7 +32,8 @@ from .errors import ConfigError, one_line
 from .interval import Interval
 
 SOLVERS = ("CLARABEL", "SCS")  # in order of preference: interior point first, then first order
-_SOLVED = ("optimal", "optimal_inaccurate")
+_SOLVED = ("optimal", "optimal_inaccurate")   # a solution to re-check (lmi_residual)
+_DECIDED = _SOLVED + ("infeasible",)           # an answer: no need to ask the next solver
 MAX_SAMPLES = 20_000
 
 
@@ -169,7 +170,9 @@ def _cvxpy():
 
 def _solve(problem) -> tuple[str, str, str]:
     """Solve with Clarabel, else SCS: (cvxpy status, solver used, what went wrong first).
-    A solver exception is reported, never raised."""
+    The next solver is tried only when one raises or stops without an answer (an
+    inaccurate infeasibility, an iteration limit); a solver exception is reported, never
+    raised."""
     cp = _cvxpy()
     trouble = ""
     for name in SOLVERS:
@@ -183,8 +186,8 @@ def _solve(problem) -> tuple[str, str, str]:
         except (cp.error.SolverError, ArithmeticError, ValueError) as exc:
             trouble = trouble or f"{name} failed: {exc}"
             continue
-        if problem.status in _SOLVED:
-            return problem.status, name, trouble
+        if problem.status in _DECIDED:
+            return problem.status, name, trouble or (f"{name}: {problem.status}" if problem.status not in _SOLVED else "")
         trouble = trouble or f"{name} returned status {problem.status}"
     return str(problem.status), "", trouble or "no solver available"
 
@@ -217,6 +220,14 @@ def _checked_inputs(A_samples, B, rho: float) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
+def rate_bound(rho: float, t: float, W: np.ndarray) -> float:
+    """The rate that LMI-c with margin t proves on the samples: L + t I <= 0 with
+    t I >= (t / lambda_max(W)) W for t >= 0, and t I >= (t / lambda_min(W)) W for t < 0, so
+    L + 2 (t / (2 lambda)) W <= 0, i.e. contraction at rate rho + t / (2 lambda)."""
+    w = np.linalg.eigvalsh(0.5 * (W + W.T))
+    return rho + t / (2.0 * float(w[-1] if t >= 0 else w[0]))
+
+
 def _gain_and_metric(W: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """K = Y W^-1 and M = W^-1 (symmetrised), from the congruence W = M^-1, Y = K W."""
     W = 0.5 * (W + W.T)
@@ -242,7 +253,7 @@ class LmiResult:
     rho: float
     margin: float            # the solver's t (nan without a solution)
     sample_margin: float     # -max_s lambda_max(LMI-c at A_s), recomputed in float64
-    rate_bound: float        # rho + t / (2 lambda_max(W)): the rate LMI-c proves on the samples
+    rate_bound: float        # the rate LMI-c proves on the samples (`rate_bound`)
     K: np.ndarray | None     # (m, n)
     M: np.ndarray | None     # (n, n)
     W: np.ndarray | None
@@ -285,7 +296,7 @@ def _lmi_result(A, B, rho, W, Y, t, status, solver, secs) -> LmiResult:
     W = 0.5 * (W + W.T)
     K, M = _gain_and_metric(W, Y)
     checked = -lmi_residual(A, B, rho, W, Y)
-    rate = rho + t / (2.0 * float(np.linalg.eigvalsh(W)[-1]))
+    rate = rate_bound(rho, t, W)
     feasible = t > 0.0 and checked > 0.0
     if feasible:
         msg = (f"LMI feasible at rho={rho:g}: margin {t:.4g} on {len(A)} Jacobian samples "

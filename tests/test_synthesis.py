@@ -41,11 +41,13 @@ def test_threshold_of_an_uncontrollable_mode():
         assert r.sample_margin > 0 and r.K.shape == (1, 2) and r.M.shape == (2, 2)
         np.testing.assert_allclose(r.M, r.M.T, rtol=0, atol=0)
         np.testing.assert_allclose(r.M @ r.W, np.eye(2), atol=1e-8)
+        assert r.rate_bound <= RATE_A * (1 + 1e-6)  # a proven rate never beats the threshold
     for factor in (1.01, 1.1):
         r = sy.robust_contraction_lmi(A_UNC, B_UNC, factor * RATE_A)
         assert not r.feasible
         assert r.margin == pytest.approx(-2 * (factor - 1) * RATE_A * 1.0, rel=1e-4)
         assert "infeasible" in r.message and "\n" not in r.message
+        assert r.rate_bound <= RATE_A * (1 + 1e-6)
 
 
 def test_lmi_design_is_certified_by_branch_and_bound_below_the_threshold_only():
