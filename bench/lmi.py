@@ -6,9 +6,11 @@ ccmcert's own branch and bound on the file's X. Prints a table and writes bench/
     python bench/lmi.py pendulum quadrotor_hcd
 
 Columns: the Jacobian samples (count; 'hull' when their convex hull provably holds df/dx
-over X), the SDP's time and margin at the file's rho, the verdict of region_search on X at
-that rho (time, boxes, leaves), and a coarse scan of rho: the largest rate at which the
-LMI is feasible AND region_search certifies, and what stopped the scan at the next rate.
+over X), the SDP's time and margin at the file's rho, the gain bound |Y|_F <= y_max of the
+design (1000; 100 where the first design was not certified: large gains widen the
+verifier's enclosures), the verdict of region_search on X at that rho (time, boxes,
+leaves), and a coarse scan of rho: the largest rate at which the LMI is feasible AND
+region_search certifies, and what stopped the scan at the next rate.
 """
 
 from __future__ import annotations
@@ -29,11 +31,12 @@ from problems import linear_closed_loop  # noqa: E402  the one place that builds
 RATES = (0.01, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
 POINTS = 5             # grid points per coordinate df/dx depends on
 MAX_BOXES = 500_000
+GAIN_BOUNDS = (1000.0, 100.0)  # y_max of the design; the smaller one is tried only where the first is not certified
 TIME_LIMIT = 120.0     # seconds per region_search (the verdict is UNKNOWN past it)
 
 
-def design(spec, samples, rho: float) -> sy.LmiResult:
-    return sy.robust_contraction_lmi(samples.A, spec.g, rho)
+def design(spec, samples, rho: float, y_max: float = GAIN_BOUNDS[0]) -> sy.LmiResult:
+    return sy.robust_contraction_lmi(samples.A, spec.g, rho, y_max=y_max)
 
 
 def check(spec, r: sy.LmiResult, rho: float):
@@ -42,19 +45,33 @@ def check(spec, r: sy.LmiResult, rho: float):
     return region_search(loop, loop.dynamics.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT)
 
 
+def certified_design(spec, samples, rho: float) -> tuple[sy.LmiResult, object | None, float]:
+    """The design at rho with the default gain bound, and, if the branch and bound does not
+    certify it, with the smaller one (large gains widen the verifier's enclosures): the
+    last design, its report (None if the LMI is infeasible) and its y_max."""
+    r, rep, y = None, None, GAIN_BOUNDS[0]
+    for y in GAIN_BOUNDS:
+        r = design(spec, samples, rho, y)
+        if not r.feasible:
+            break
+        rep = check(spec, r, rho)
+        if rep.certified:
+            break
+    return r, (rep if r.feasible else None), y
+
+
 def scan(spec, samples) -> tuple[float | None, str, list[dict]]:
     """The coarse scan: stops at the first rate where the LMI is infeasible or the branch
     and bound does not certify (both are monotone in rho for a fixed design; the design
     changes with rho, so this is the largest rate on the scan, not a sharp threshold)."""
     best, stop, trail = None, "", []
     for rho in RATES:
-        r = design(spec, samples, rho)
-        step = {"rho": rho, "margin": r.margin, "sdp_s": round(r.seconds, 2), "rate_bound": r.rate_bound}
+        r, rep, y = certified_design(spec, samples, rho)
+        step = {"rho": rho, "y_max": y, "margin": r.margin, "sdp_s": round(r.seconds, 2), "rate_bound": r.rate_bound}
         trail.append(step)
-        if not r.feasible:
+        if rep is None:
             stop = f"LMI infeasible at {rho:g} (margin {r.margin:.3g})"
             break
-        rep = check(spec, r, rho)
         step.update(verdict=rep.verdict, bb_s=round(rep.seconds, 1), boxes=rep.evidence.get("boxes"),
                     leaves=rep.evidence.get("leaves"))
         if not rep.certified:
@@ -74,10 +91,9 @@ def row(path) -> dict:
     samples = sy.jacobian_samples(spec, POINTS)
     out["samples"] = f"{len(samples.A)}{' hull' if samples.covers else ''}"
     out["sample_s"] = f"{time.perf_counter() - t:.2f}"
-    r = design(spec, samples, spec.certificate.rho)
-    out.update(sdp_s=f"{r.seconds:.2f}", margin=f"{r.margin:.4g}", lmi=r.message)
-    if r.feasible:
-        rep = check(spec, r, spec.certificate.rho)
+    r, rep, y = certified_design(spec, samples, spec.certificate.rho)
+    out.update(sdp_s=f"{r.seconds:.2f}", margin=f"{r.margin:.4g}", y_max=y, lmi=r.message)
+    if rep is not None:
         out.update(verdict=rep.verdict, bb_s=f"{rep.seconds:.1f}", boxes=rep.evidence.get("boxes", ""),
                    leaves=rep.evidence.get("leaves", ""))
     else:
@@ -95,13 +111,15 @@ def main() -> None:
     for p in paths:
         rows.append(row(p))
         print({k: v for k, v in rows[-1].items() if k not in ("scan", "lmi")}, flush=True)
-    cols = ["system", "n", "rho", "samples", "sdp_s", "margin", "verdict", "bb_s", "boxes", "leaves",
+    cols = ["system", "n", "rho", "samples", "sdp_s", "margin", "y_max", "verdict", "bb_s", "boxes", "leaves",
             "largest_rho", "stops", "note"]
     print(table(rows, cols))
     print("margin by rho (SDP seconds):")
     for r in rows:
         if "scan" in r:
-            print(f"  {r['system']}: " + ", ".join(f"{s['rho']:g}: {s['margin']:.4g} ({s['sdp_s']} s)" for s in r["scan"]))
+            print(f"  {r['system']}: " + ", ".join(f"{s['rho']:g}: {s['margin']:.4g} ({s['sdp_s']} s"
+                                                   f"{', y_max ' + format(s['y_max'], 'g') if s['y_max'] != GAIN_BOUNDS[0] else ''})"
+                                                   for s in r["scan"]))
     print("machine:", machine())
     print("wrote", write_json("lmi", {"rows": rows, "machine": machine(), "points": POINTS, "rates": RATES}))
 
