@@ -302,6 +302,9 @@ def _lmi_result(A, B, rho, W, Y, t, status, solver, secs) -> LmiResult:
         msg = (f"LMI feasible at rho={rho:g}: margin {t:.4g} on {len(A)} Jacobian samples "
                f"(rate up to {rate:.4g} there), |K|={np.linalg.norm(K):.3g}, cond(M)={np.linalg.cond(M):.3g} "
                f"[{solver}, {secs:.2f} s]")
+    elif t > 0.0:
+        msg = (f"LMI at rho={rho:g}: the solver's margin {t:.3g} is within its tolerance, the returned W, Y "
+               f"miss the samples by {-checked:.3g}; treated as infeasible, fall back to LQR")
     else:
         msg = (f"LMI infeasible at rho={rho:g}: best margin {t:.4g} <= 0 on {len(A)} Jacobian samples "
                f"(no linear K with constant M in the bounds on W and Y); fall back to LQR")
@@ -324,10 +327,12 @@ class RateScan:
     message: str = ""
 
 
-def largest_feasible_rho(A_samples, B, rho_max: float = 100.0, rel_tol: float = 0.02, **bounds) -> RateScan:
-    """Bisect rho in (0, rho_max] for the largest rate at which `robust_contraction_lmi`
-    is feasible (feasibility is monotone in rho). First doubles from 0.1 to bracket the
-    threshold, then bisects to a relative width `rel_tol`. `bounds`: w_min, w_max, y_max."""
+def largest_feasible_rho(A_samples, B, rho_max: float = 100.0, rho_min: float = 1e-3, rel_tol: float = 0.02,
+                         **bounds) -> RateScan:
+    """The largest rate in [rho_min, rho_max] at which `robust_contraction_lmi` is feasible
+    (feasibility is monotone in rho): doubling (or halving) from 0.1 brackets the
+    threshold, then bisection narrows it to a relative width `rel_tol`. `bounds`: w_min,
+    w_max, y_max. rho = 0.0 and best = None when even rho_min is infeasible."""
     t0 = time.perf_counter()
     tried = []
 
@@ -336,26 +341,26 @@ def largest_feasible_rho(A_samples, B, rho_max: float = 100.0, rel_tol: float = 
         tried.append((rho, r.margin))
         return r
 
-    lo, best, hi = 0.0, None, 0.1
-    while hi <= rho_max:
-        r = solve(hi)
-        if not r.feasible:
-            break
-        lo, best, hi = hi, r, 2.0 * hi
-    else:
-        return RateScan(lo, best, tuple(tried), time.perf_counter() - t0,
-                        f"feasible up to rho_max={rho_max:g} (not bracketed)")
-    hi = min(hi, rho_max)
+    def done(lo, best, msg):
+        return RateScan(lo, best, tuple(tried), time.perf_counter() - t0, one_line(msg))
+
+    rho = min(max(0.1, rho_min), rho_max)
+    r = solve(rho)
+    lo, best, hi = (rho, r, None) if r.feasible else (None, None, rho)
+    while hi is None:  # up: double until infeasible
+        if lo >= rho_max:
+            return done(lo, best, f"the contraction LMI is feasible up to rho_max={rho_max:g}")
+        r = solve(min(2.0 * lo, rho_max))
+        lo, best, hi = (r.rho, r, None) if r.feasible else (lo, best, r.rho)
+    while lo is None:  # down: halve until feasible
+        if hi <= rho_min:
+            return done(0.0, None, f"the contraction LMI is infeasible already at rho={hi:.4g}")
+        r = solve(max(0.5 * hi, rho_min))
+        lo, best, hi = (r.rho, r, hi) if r.feasible else (None, None, r.rho)
     while hi - lo > rel_tol * hi:
-        mid = 0.5 * (lo + hi)
-        r = solve(mid)
-        if r.feasible:
-            lo, best = mid, r
-        else:
-            hi = mid
-    msg = (f"the contraction LMI is feasible up to rho={lo:.4g} and infeasible at {hi:.4g}" if best
-           else f"the contraction LMI is infeasible already at rho={hi:.4g}")
-    return RateScan(lo, best, tuple(tried), time.perf_counter() - t0, msg)
+        r = solve(0.5 * (lo + hi))
+        lo, best, hi = (r.rho, r, hi) if r.feasible else (lo, best, r.rho)
+    return done(lo, best, f"the contraction LMI is feasible up to rho={lo:.4g} and infeasible at {hi:.4g}")
 
 
 # ------------------------------------------------ largest invariant ellipsoid

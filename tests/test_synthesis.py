@@ -132,6 +132,11 @@ def test_largest_feasible_rho_brackets_the_threshold():
     assert 0.98 * RATE_A <= scan.rho < RATE_A
     assert scan.best.feasible and scan.best.rho == scan.rho
     assert all((m > 0) == (rho < RATE_A) for rho, m in scan.tried)
+    # an unstable uncontrollable mode: no rate at all, found by halving, not an endless bisection
+    none = sy.largest_feasible_rho(-A_UNC, B_UNC)
+    assert none.rho == 0.0 and none.best is None and "infeasible already" in none.message
+    low = sy.largest_feasible_rho(0.05 * A_UNC, B_UNC, rel_tol=0.01)  # threshold 0.05, below the start 0.1
+    assert 0.049 <= low.rho < 0.05
 
 
 def test_invariant_ellipsoid_matches_the_hand_computation():
