@@ -47,3 +47,19 @@ class ArtifactError(CcmcertError):
 
 class ConfigError(CcmcertError):
     """An option or setting has a value the tool cannot use."""
+
+
+class NotCertifiedError(CcmcertError):
+    """An operation that needs a CERTIFIED certificate was given another verdict (the CLI exits 1)."""
+
+
+class ExportError(CcmcertError):
+    """An exported controller cannot be written or read. The message names the file."""
+
+    def __init__(self, path: str, message: str):
+        self.path = str(path)
+        super().__init__(one_line(f"{path}: {message}"))
+
+
+class ExportCheckError(ExportError):
+    """The exported function disagrees with the certificate's controller; nothing was written (the CLI exits 1)."""
