@@ -256,6 +256,9 @@ def verify(
     seed: int = typer.Option(0, "--seed", help="Seed of the falsifier."),
     max_memory: int = typer.Option(4096, "--max-memory", help="MiB the verifier may use; it works in batches that "
                                    "fit, or refuses up front."),
+    against: Optional[Path] = typer.Option(None, "--against", help="Also re-check an export written by `ccmcert "
+                                           "export` (.casadi, .c or .onnx): its metadata must name this file's "
+                                           "sha256 and its function must agree with the controller; exit 1 if not."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Re-check a certificate offline from its weights alone.
@@ -265,15 +268,21 @@ def verify(
     Exit 0 only if CERTIFIED: suitable as a CI gate."""
     from .verify import verify_certificate
 
+    checked = None
     try:
         cert = artifact.load_certificate(certificate)
         res = verify_certificate(cert, search=search, falsify_n=falsify, seed=seed,
                                  progress=RichProgress(err if as_json else out), max_memory=_mib(max_memory))
+        if against is not None:
+            from .export import check_against
+            checked = check_against(cert, against)
     except CcmcertError as exc:
         _fail(exc)
     rep = res.report
+    agrees = checked is None or checked.agrees
     if as_json:
-        _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict()})
+        _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict(),
+                     "against": checked.to_dict() if checked is not None else None})
     else:
         out.print(_verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
         t = Table(show_header=False, title="recomputed")
@@ -285,11 +294,66 @@ def verify(
                       f"{res.falsifier['worst_lambda']:.4g} at {[round(v, 4) for v in res.falsifier['worst_x']]}")
         if res.disagreements:
             t.add_row("[red]disagreeing fields[/]", ", ".join(res.disagreements))
+        if checked is not None:
+            t.add_row(escape(f"export {against}"), _against_text(checked))
         out.print(t)
         rt = _roa_table(rep.roa)
         if rt is not None:
             out.print(rt)
-    raise typer.Exit(EXIT_OK if rep.certified else EXIT_NOT_CERTIFIED)
+    raise typer.Exit(EXIT_OK if rep.certified and agrees else EXIT_NOT_CERTIFIED)
+
+
+def _against_text(checked) -> str:
+    c = checked.check
+    if checked.agrees:
+        return (f"agrees: max |difference| {c.max_difference:.3g} on {c.points} points "
+                f"(tolerance {c.tolerance:g} relative; {escape(c.evaluated_by)})")
+    return "[bold red]DISAGREES[/]: " + escape("; ".join(checked.problems))
+
+
+@app.command("export")
+def export_cmd(
+    certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
+    fmt: str = typer.Option(..., "--format", help="casadi (a CasADi Function, OUT.casadi + OUT.casadi.json), c "
+                            "(C99 source OUT.c + header OUT.h, entry point ccmcert_controller) or onnx (OUT.onnx, "
+                            "float64; needs the extra: pip install 'ccmcert[export]')."),
+    output: Path = typer.Option(..., "-o", "--output", help="The file to write; its suffix must be the format's "
+                                "(.casadi, .c, .onnx)."),
+    force: bool = typer.Option(False, "--force", help="Export a certificate whose verdict is not CERTIFIED; the "
+                               "export is marked certified: false."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Export the certified controller u(x) as a CasADi function, C code or an ONNX model.
+
+    The export is checked before it is written: evaluated from the staged files, it must agree
+    with the certificate's controller on the proof's leaf centres, x*, the corners of X and
+    10,000 random points of X to 1e-12 (1 + |u|). Exit 0 written, 1 nothing written (the
+    certificate is not CERTIFIED, or the check failed), 2 bad input."""
+    from .errors import ExportCheckError, NotCertifiedError
+    from .export import export_controller
+
+    try:
+        cert = artifact.load_certificate(certificate)
+        res = export_controller(cert, fmt, output, force=force)
+    except (NotCertifiedError, ExportCheckError) as exc:
+        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        if as_json:
+            _print_json({"file": str(certificate), "format": fmt, "files": [], "error": str(exc)})
+        raise typer.Exit(EXIT_NOT_CERTIFIED)
+    except CcmcertError as exc:
+        _fail(exc)
+    if as_json:
+        _print_json({"file": str(certificate), **res.to_dict()})
+        raise typer.Exit(EXIT_OK)
+    c = res.check
+    t = Table(show_header=False, title=escape(f"{certificate} ({cert.system.name}): exported in {res.seconds:.2f} s"))
+    t.add_row("format", res.format)
+    t.add_row("files written", escape(", ".join(res.files)))
+    t.add_row("max difference", f"{c.max_difference:.3g} (max relative {c.max_relative:.3g}, tolerance {c.tolerance:g})")
+    t.add_row("points checked", f"{c.points} ({c.leaf_centres} leaf centres); {escape(c.evaluated_by)}")
+    t.add_row("certified", "yes" if res.certified else f"[bold red]no[/] (verdict {res.verdict}, exported with --force)")
+    out.print(t)
+    raise typer.Exit(EXIT_OK)
 
 
 @app.command("grid-bound")

@@ -211,7 +211,7 @@ def output_paths(fmt: str, output: str | Path) -> Path:
         raise ConfigError(f"format {shown(fmt)}: allowed: {', '.join(FORMATS)}")
     output = Path(output)
     if output.suffix.lower() != SUFFIX[fmt]:
-        raise ConfigError(f"{output}: a {fmt} export is written to a file ending in {SUFFIX[fmt]}, "
+        raise ConfigError(f"{output}: the {fmt} format is written to a file ending in {SUFFIX[fmt]}, "
                           f"e.g. {output.with_suffix(SUFFIX[fmt])}")
     if fmt == "c" and not re.fullmatch(r"[A-Za-z0-9_.-]+", output.name):
         raise ConfigError(f"{output}: the C file's name goes into its #include of the header; use letters, digits "
