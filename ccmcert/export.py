@@ -275,7 +275,8 @@ def export_controller(cert: Certificate, fmt: str, output: str | Path, *, force:
     output = output_paths(fmt, output)
     if cert.verdict != CERTIFIED and not force:
         raise NotCertifiedError(f"{cert.path}: the recorded verdict is {cert.verdict}, not CERTIFIED; refusing to "
-                                "export its controller (force it to export one marked certified: false)")
+                                "export its controller (force=True, --force on the command line, exports it marked "
+                                "certified: false)")
     if fmt == "onnx":
         require_onnx()
     meta = export_metadata(cert, fmt)
