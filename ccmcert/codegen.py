@@ -75,6 +75,8 @@ def _array(t: torch.Tensor) -> np.ndarray:
 
 
 def controller_weights(ctrl) -> Weights:
+    """Read a `nets.Controller` through its public attributes only (layers(), W_o, b_o, K, x_star,
+    u_star, scale, anchor, alpha, n, m)."""
     with torch.no_grad():
         z = ctrl.x_star[None].to(DTYPE)
         for W, b in ctrl.layers():
