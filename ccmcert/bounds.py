@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import activation as act
 from . import affine as af
 from . import equilibrium
 from . import interval as iv
@@ -81,7 +82,7 @@ def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[I
         # below (each term takes its extreme alone either way), as two (m n, h) matrix products.
         W, b = ctrl.layers()[0]
         pre = _pre_activation(W, b, box)
-        slope = iv.activation_slope(pre, ctrl.alpha)  # (B, h), > 0
+        slope = act.activation_slope(pre, ctrl.alpha)  # (B, h), > 0
         # s C and -K folded in: each entry of s C is two rounded products (gamma_(h+2)), and
         # the addition of -K one more rounding on the magnitudes.
         C = ctrl.scale * _one_layer_terms(ctrl)
@@ -99,13 +100,13 @@ def _jacobian_natural(ctrl: Controller, box: Interval) -> tuple[Interval, list[I
     for W, b in ctrl.layers():
         pre = _pre_activation(W, b, z)
         pres.append(pre)
-        slope = iv.activation_slope(pre, ctrl.alpha)
+        slope = act.activation_slope(pre, ctrl.alpha)
         if J is None:
             WJ = iv.point(W.expand(B, *W.shape))
         else:
             WJ = iv.matmul_point(W, J)
         J = iv.mul(Interval(slope.lo.unsqueeze(-1), slope.hi.unsqueeze(-1)), WJ)
-        z = iv.activation(pre, ctrl.alpha)
+        z = act.activation(pre, ctrl.alpha)
     if J is None:
         out = iv.point(ctrl.W_o.expand(B, *ctrl.W_o.shape))
     else:
@@ -137,9 +138,7 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
         P = p.interval() if pres is None else intersect(p.interval(), pres[l])
         t, finite = af.grid(P)  # one grid and one logistic evaluation serve sigma and sigma'
         s = torch.sigmoid(t)
-        # sigma' on the grid; sigma'' = (1 - alpha) s (1 - s) over its pieces, |sigma''| <= (1 - alpha) / 4
-        d = af.linearise(p, t, finite, alpha + (1.0 - alpha) * s, *iv.curvature_pieces_raw(s, alpha),
-                         iv.curvature_margin(alpha), 0.25 * (1.0 - alpha))
+        d = act.linearise_slope(p, t, finite, s, alpha)
         if len(layers) == 1:  # du/dx = -K + s C d: one product with the (m n, h) term matrix
             B, n = box.lo.shape
             J = af.linear(_one_layer_terms(ctrl), d, extra_terms=1)
@@ -147,10 +146,7 @@ def controller_jacobian_affine(ctrl: Controller, box: Interval, pres: list[Inter
             return af.scale_add(ctrl.scale, J, -ctrl.K)
         T = af.mul_point(_rows(d), W) if T is None else af.mul(_rows(d), af.linear(W, T))
         if l + 1 < len(layers):
-            # sigma on the grid; sigma' = alpha + (1 - alpha) s is increasing, within (alpha, 1)
-            sp = iv.softplus(t)  # sigma cancels near its root: its round-off scales with the terms
-            z = af.linearise(p, t, finite, alpha * t + (1.0 - alpha) * sp, *iv.slope_pieces_raw(s, alpha),
-                             iv.slope_margin(alpha), 1.0, alpha * t.abs() + (1.0 - alpha) * sp)
+            z = act.linearise_value(p, t, finite, s, alpha)
     if T is None:
         B, n = box.lo.shape
         T = af.Affine(torch.eye(n, dtype=DTYPE).expand(B, n, n), torch.zeros(B, n, n, n, dtype=DTYPE),
@@ -184,7 +180,7 @@ def controller_value_box(ctrl: Controller, box: Interval) -> Interval:
     """Enclosure of u(x) over each box (B, n) -> (B, m), by interval propagation."""
     def network(z: Interval) -> Interval:
         for W, b in ctrl.layers():
-            z = iv.activation(_pre_activation(W, b, z), ctrl.alpha)
+            z = act.activation(_pre_activation(W, b, z), ctrl.alpha)
         out = iv.add(iv.matmul_point(ctrl.W_o, Interval(z.lo.unsqueeze(-1), z.hi.unsqueeze(-1))),
                      iv.point(ctrl.b_o.unsqueeze(-1)))
         return Interval(out.lo[..., 0], out.hi[..., 0])

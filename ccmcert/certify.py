@@ -21,7 +21,8 @@ from .bounds import (ClosedLoop, algorithm1, bytes_per_box, lambda_max_lower, ne
                      q_upper_bound)
 from .errors import ConfigError
 from .gridbound import grid_bound
-from .interval import UNIT, Interval
+from ._rounding import UNIT
+from .interval import Interval
 
 DTYPE = torch.float64
 CERTIFIED, FALSIFIED, UNKNOWN = "CERTIFIED", "FALSIFIED", "UNKNOWN"

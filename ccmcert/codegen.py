@@ -10,7 +10,7 @@ float64, with the same order of operations:
     u(x) = u* - K (x - x*) + s (N(x) - N(x*))      (anchor)
     u(x) =    - K (x - x*) + s N(x)               (no anchor)
     N(x) = W_o z_L + b_o,  z_l = sigma(W_l z_{l-1} + b_l),  sigma(s) = alpha s + (1 - alpha) softplus(s),
-    softplus(s) = max(s, 0) + log1p(exp(-|s|))     (interval.softplus: accurate for every s).
+    softplus(s) = max(s, 0) + log1p(exp(-|s|))     (activation.softplus: accurate for every s).
 
 It is written once (`_formula`) against two small backends, CasADi MX and ONNX nodes, so the
 formats cannot drift apart; the C code is generated from the CasADi function.
@@ -34,7 +34,7 @@ import torch
 
 from . import __version__
 from .errors import ConfigError, ExportCheckError, ExportError, shown
-from .interval import leaky_softplus
+from .activation import leaky_softplus
 
 DTYPE = torch.float64
 EXPORT_FORMAT = "ccmcert-export"

@@ -20,8 +20,8 @@ import math
 import torch
 
 from . import interval as iv
-from ._rounding import gamma
-from .interval import TINY, Interval
+from ._rounding import TINY, gamma
+from .interval import Interval
 
 Tensor = torch.Tensor
 

@@ -20,7 +20,8 @@ import torch
 
 from . import interval as iv
 from .bounds import neural_metric_box
-from .interval import UNIT, Interval
+from ._rounding import UNIT
+from .interval import Interval
 
 DTYPE = torch.float64
 MAX_POINTS = 4_000_000

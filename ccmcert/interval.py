@@ -23,7 +23,7 @@ import torch
 
 Tensor = torch.Tensor
 
-from ._rounding import REL, TINY, UNIT, gamma
+from ._rounding import gamma
 from ._rounding import down as _down
 from ._rounding import nan_matmul as _nan_matmul
 from ._rounding import up as _up
@@ -261,92 +261,6 @@ def tan(a: Interval) -> Interval:
     return _fail_where(bad, _monotone_inc(torch.tan, a))
 
 
-# ------------------------------------------------- the activation of the controller
-
-
-def softplus(s: Tensor) -> Tensor:
-    """log(1 + e^s) to full precision for every s (torch's softplus returns s above a
-    threshold of 20, an error of up to 2e-9 that no round-off margin covers)."""
-    return torch.clamp(s, min=0.0) + torch.log1p(torch.exp(-s.abs()))
-
-
-def leaky_softplus(s: Tensor, alpha: float) -> Tensor:
-    """The paper's smooth leaky ReLU sigma(s) = alpha s + (1 - alpha) log(1 + e^s)."""
-    return alpha * s + (1.0 - alpha) * softplus(s)
-
-
-def leaky_softplus_slope(s: Tensor, alpha: float) -> Tensor:
-    """sigma'(s) = alpha + (1 - alpha) sigmoid(s), increasing, in (alpha, 1)."""
-    return alpha + (1.0 - alpha) * torch.sigmoid(s)
-
-
-def activation(a: Interval, alpha: float) -> Interval:
-    """[sigma(lo), sigma(hi)] (sigma is increasing). sigma = alpha s + (1 - alpha) softplus(s)
-    cancels near its root, so its round-off is relative to alpha |s| + (1 - alpha) softplus(s),
-    not to |sigma(s)|: the margin uses that magnitude."""
-    def widened(s: Tensor, sign: float) -> Tensor:
-        sp = softplus(s)
-        return alpha * s + (1.0 - alpha) * sp + sign * ((alpha * s.abs() + (1.0 - alpha) * sp) * REL + TINY)
-    return outward(widened(a.lo, -1.0), widened(a.hi, 1.0))
-
-
-def activation_slope(a: Interval, alpha: float) -> Interval:
-    """Enclosure of sigma' over a: [sigma'(lo), sigma'(hi)], clipped to [alpha, 1]."""
-    r = _monotone_inc(lambda s: leaky_softplus_slope(s, alpha), a)
-    return Interval(torch.clamp(r.lo, min=alpha), torch.clamp(r.hi, max=1.0))
-
-
-# The activation's derivatives over the pieces [t_i, t_(i+1)] of a non-decreasing grid t, as
-# the affine linearisation (affine.linearise) takes them: raw bounds from the logistic
-# function's values s = sigmoid(t) at the grid points, each within a stated margin of an
-# enclosure. sigmoid is increasing and torch's is within s REL of the true value.
-
-
-def slope_margin(alpha: float) -> float:
-    """|(alpha + (1 - alpha) s) - sigma'(t)| for the computed s: (1 - alpha) s REL plus two roundings."""
-    return (1.0 - alpha) * REL + 4 * UNIT
-
-
-def slope_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """sigma' = alpha + (1 - alpha) s is increasing: its values at the ends of each piece."""
-    sl = alpha + (1.0 - alpha) * s
-    return sl[..., :-1], sl[..., 1:]
-
-
-def curvature_margin(alpha: float) -> float:
-    """|s - sigmoid(t)| <= REL s and q(s) = s (1 - s) is 1-Lipschitz on [0, 1]; plus the
-    roundings of s (1 - s) and of the factor 1 - alpha."""
-    return (1.0 - alpha) * (2 * REL + 4 * UNIT)
-
-
-def _q_range(slo: Tensor, shi: Tensor) -> tuple[Tensor, Tensor]:
-    # q(s) = s (1 - s) is concave with its peak 1/4 at s = 1/2: over [slo, shi] its minimum
-    # is at an end, its maximum at the end nearer 1/2 or at 1/2 itself.
-    qlo, qhi = slo * (1.0 - slo), shi * (1.0 - shi)
-    inside = (slo <= 0.5) & (shi >= 0.5)
-    return torch.minimum(qlo, qhi), torch.where(inside, 0.25, torch.maximum(qlo, qhi))
-
-
-def curvature_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Bounds of sigma'' = (1 - alpha) q(s), q(s) = s (1 - s), over each piece."""
-    q_lo, q_hi = _q_range(s[..., :-1], s[..., 1:])
-    return (1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi
-
-
-def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Enclosures of sigma' over the pieces of the grid t (the raw bounds widened by their margin)."""
-    lo, hi = slope_pieces_raw(torch.sigmoid(t), alpha)
-    m = slope_margin(alpha)
-    return lo - m, hi + m
-
-
-def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Enclosures of sigma'' over the pieces of the grid t."""
-    lo, hi = curvature_pieces_raw(torch.sigmoid(t), alpha)
-    m = curvature_margin(alpha)
-    return (lo - m).clamp(min=0.0), hi + m
-
-
 # ----------------------------------------------------------------- matrix products
 
 
@@ -393,21 +307,6 @@ def matmul(A: Interval, B: Interval) -> Interval:
     k = A.lo.shape[-1]
     err = gamma(k) * (a.mag * b.mag).sum(-2)
     return outward(lo.sum(-2) - err, hi.sum(-2) + err)
-
-
-def func3_paper(A: Interval, B: Interval) -> Interval:
-    """The paper's Func3 exactly as printed (for tests and the errata note only).
-
-    Its 'else' branch takes min{w- p+, w+ p-} and max{w+ p+, w- p-}, which is wrong
-    when, e.g., w in [-2, -1] and p in [1, 3]: the true maximum -1 = w+ p- is missed.
-    """
-    wl, wu = A.lo.unsqueeze(-1), A.hi.unsqueeze(-1)
-    pl, pu = B.lo.unsqueeze(-3), B.hi.unsqueeze(-3)
-    both_pos = (wl >= 0) & (pl >= 0)
-    both_neg = (wu <= 0) & (pu <= 0)
-    lo = torch.where(both_pos, wl * pl, torch.where(both_neg, wu * pu, torch.minimum(wl * pu, wu * pl)))
-    hi = torch.where(both_pos, wu * pu, torch.where(both_neg, wl * pl, torch.maximum(wu * pu, wl * pl)))
-    return Interval(lo.sum(-2), hi.sum(-2))
 
 
 def sym(A: Interval) -> Interval:

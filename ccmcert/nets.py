@@ -21,7 +21,7 @@ import math
 import torch
 from torch import nn
 
-from .interval import leaky_softplus, leaky_softplus_slope
+from .activation import leaky_softplus, leaky_softplus_slope
 
 DTYPE = torch.float64
 

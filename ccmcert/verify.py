@@ -30,7 +30,7 @@ import torch
 from . import __version__, equilibrium
 from .artifact import Certificate, unpack_bits
 from .bounds import closed_loop_residual
-from .certify import (CERTIFIED, FALSIFIED, UNKNOWN, Proof, Report, confirmed_lower, falsify,
+from .certify import (FALSIFIED, UNKNOWN, Proof, Report, confirmed_lower, falsify,
                       recheck_leaves, record_grid_points, region_search, theorem2, theorem2_numbers)
 from .region import region_of_attraction
 

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ccmcert import affine as af
-from ccmcert import interval as iv
+from ccmcert import activation as act
 from ccmcert.bounds import _jacobian_natural, controller_jacobian_affine, controller_jacobian_box
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
@@ -121,13 +121,13 @@ def test_univariate_activation_and_slope(bx, alpha, pieces, gain):
     a2 = af.mul(a, a)  # a non-trivial form: x^2 (its range is known exactly)
     for form, vals in ((a, x), (a2, x * x)):
         P = form.interval()
-        s = apply_univariate(form, P, lambda t: iv.leaky_softplus(t, alpha),
-                                lambda t: iv.activation_slope_pieces(t, alpha), 1.0, pieces)
-        d = apply_univariate(form, P, lambda t: iv.leaky_softplus_slope(t, alpha),
-                                lambda t: iv.activation_curvature_pieces(t, alpha), 0.25, pieces)
+        s = apply_univariate(form, P, lambda t: act.leaky_softplus(t, alpha),
+                                lambda t: act.activation_slope_pieces(t, alpha), 1.0, pieces)
+        d = apply_univariate(form, P, lambda t: act.leaky_softplus_slope(t, alpha),
+                                lambda t: act.activation_curvature_pieces(t, alpha), 0.25, pieces)
         eps = noise_of(box, x)
-        assert_inside(s, iv.leaky_softplus(vals, alpha), eps)
-        assert_inside(d, iv.leaky_softplus_slope(vals, alpha), eps)
+        assert_inside(s, act.leaky_softplus(vals, alpha), eps)
+        assert_inside(d, act.leaky_softplus_slope(vals, alpha), eps)
 
 
 @pytest.mark.parametrize("pieces", [1, 2, 4])
@@ -141,8 +141,8 @@ def test_univariate_dense_sweep(pieces, alpha):
     box = Interval(c - r, c + r)
     x = c[:, None] + r[:, None] * torch.linspace(-1, 1, 4001, dtype=F64)[None, :, None]
     a = af.from_box(box)
-    for phi, dphi, mag in ((iv.leaky_softplus, iv.activation_slope_pieces, 1.0),
-                           (iv.leaky_softplus_slope, iv.activation_curvature_pieces, 0.25)):
+    for phi, dphi, mag in ((act.leaky_softplus, act.activation_slope_pieces, 1.0),
+                           (act.leaky_softplus_slope, act.activation_curvature_pieces, 0.25)):
         out = apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), mag, pieces)
         vals = phi(x, alpha)
         assert_inside(out, vals, noise_of(box, x))
@@ -162,8 +162,8 @@ def test_univariate_error_is_second_order():
     errs = []
     for r in (0.1, 0.01, 0.001):
         a = af.from_box(Interval(c - r, c + r))
-        s = apply_univariate(a, a.interval(), lambda t: iv.leaky_softplus(t, 0.3),
-                                lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
+        s = apply_univariate(a, a.interval(), lambda t: act.leaky_softplus(t, 0.3),
+                                lambda t: act.activation_slope_pieces(t, 0.3), 1.0)
         errs.append(float(s.e))
     assert errs[1] < 0.02 * errs[0] and errs[2] < 0.02 * errs[1], errs
 
@@ -173,7 +173,7 @@ def test_non_finite_inputs_fail_closed():
     a = af.linear(torch.tensor([[1.0, 2.0]], dtype=F64), af.from_box(box))
     r = a.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
-    s = apply_univariate(a, r, lambda t: iv.leaky_softplus(t, 0.3), lambda t: iv.activation_slope_pieces(t, 0.3), 1.0)
+    s = apply_univariate(a, r, lambda t: act.leaky_softplus(t, 0.3), lambda t: act.activation_slope_pieces(t, 0.3), 1.0)
     r = s.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
 

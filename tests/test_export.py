@@ -34,7 +34,7 @@ from ccmcert.cli import app
 from ccmcert.errors import ExportCheckError, ExportError, NotCertifiedError
 from ccmcert.export import (RANDOM_POINTS, TOLERANCE, check_against, check_points, export_controller,
                             leaf_centres)
-from ccmcert.interval import leaky_softplus
+from ccmcert.activation import leaky_softplus
 from ccmcert.nets import Controller
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -21,6 +21,7 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from ccmcert import activation as act
 from ccmcert import interval as iv
 from ccmcert.interval import Interval
 
@@ -576,29 +577,29 @@ def exact_slope(s: float, alpha: float) -> float:
 @SETTINGS
 @given(scalar_intervals(-60.0, 60.0, specials=(0.0, 20.0, 19.99, 20.01)), fractions01(), fin(0.05, 0.95))
 def test_activation_exact_sigma(pairs, ts, alpha):
-    check_unary(lambda a: iv.activation(a, alpha), pairs, ts, lambda s: exact_sigma(s, alpha), "sigma")
+    check_unary(lambda a: act.activation(a, alpha), pairs, ts, lambda s: exact_sigma(s, alpha), "sigma")
 
 
 @SETTINGS
 @given(scalar_intervals(-60.0, 60.0), fractions01(), fin(0.05, 0.95))
 def test_activation_encloses_implemented_sigma(pairs, ts, alpha):
     # the function the controller evaluates (nets.Controller uses interval.leaky_softplus)
-    check_unary(lambda a: iv.activation(a, alpha), pairs, ts,
-                lambda s: float(iv.leaky_softplus(T(s), alpha)), "leaky_softplus")
+    check_unary(lambda a: act.activation(a, alpha), pairs, ts,
+                lambda s: float(act.leaky_softplus(T(s), alpha)), "leaky_softplus")
 
 
 @pytest.mark.parametrize("s", [20.5, 25.0, 30.0])
 def test_activation_exact_sigma_above_softplus_threshold(s):
     # torch.nn.functional.softplus returns s itself for s > 20 (its threshold): 2e-9 off sigma
     alpha = 0.3
-    r = iv.activation(Interval(T([s]), T([s])), alpha)
+    r = act.activation(Interval(T([s]), T([s])), alpha)
     assert_encloses(r, 0, exact_sigma(s, alpha), "sigma")
 
 
 @SETTINGS
 @given(scalar_intervals(-60.0, 60.0), fractions01(), fin(0.05, 0.95))
 def test_activation_slope(pairs, ts, alpha):
-    r = check_unary(lambda a: iv.activation_slope(a, alpha), pairs, ts, lambda s: exact_slope(s, alpha), "sigma'")
+    r = check_unary(lambda a: act.activation_slope(a, alpha), pairs, ts, lambda s: exact_slope(s, alpha), "sigma'")
     assert bool((r.lo >= alpha).all()) and bool((r.hi <= 1.0).all())
 
 
@@ -621,7 +622,7 @@ def test_activation_encloses_sigma_at_its_root(alpha):
         else:
             hi = mid
     pts = [lo, hi] + [float(np.nextafter(lo, -np.inf)), float(np.nextafter(hi, np.inf))]
-    r = iv.activation(Interval(T(pts), T(pts)), alpha)
+    r = act.activation(Interval(T(pts), T(pts)), alpha)
     for i, p in enumerate(pts):
         v = sig(p)
         assert L(float(r.lo[i])) <= v <= L(float(r.hi[i])), (p, float(v), float(r.lo[i]), float(r.hi[i]))
@@ -636,7 +637,7 @@ def exact_curvature(s: float, alpha: float) -> float:
 @given(st.lists(fin(-40.0, 40.0), min_size=2, max_size=9), fractions01(), fin(0.0, 0.95))
 def test_activation_pieces_enclose_each_piece(grid, ts, alpha):
     t = T(sorted(grid))
-    for rule, exact in ((iv.activation_slope_pieces, exact_slope), (iv.activation_curvature_pieces, exact_curvature)):
+    for rule, exact in ((act.activation_slope_pieces, exact_slope), (act.activation_curvature_pieces, exact_curvature)):
         lo, hi = rule(t, alpha)
         assert lo.shape == (len(grid) - 1,)
         for i in range(len(grid) - 1):
@@ -818,11 +819,26 @@ def test_matmul_func3_batched(data, seed):
                 assert_matrix_encloses(r[b], exact_matmul(X, Y), f"A B[{b}]")
 
 
+def func3_paper(A: Interval, B: Interval) -> Interval:
+    """The paper's Func3 exactly as printed (for tests and the errata note only).
+
+    Its 'else' branch takes min{w- p+, w+ p-} and max{w+ p+, w- p-}, which is wrong
+    when, e.g., w in [-2, -1] and p in [1, 3]: the true maximum -1 = w+ p- is missed.
+    """
+    wl, wu = A.lo.unsqueeze(-1), A.hi.unsqueeze(-1)
+    pl, pu = B.lo.unsqueeze(-3), B.hi.unsqueeze(-3)
+    both_pos = (wl >= 0) & (pl >= 0)
+    both_neg = (wu <= 0) & (pu <= 0)
+    lo = torch.where(both_pos, wl * pl, torch.where(both_neg, wu * pu, torch.minimum(wl * pu, wu * pl)))
+    hi = torch.where(both_pos, wu * pu, torch.where(both_neg, wl * pl, torch.maximum(wu * pu, wl * pl)))
+    return Interval(lo.sum(-2), hi.sum(-2))
+
+
 def test_func3_paper_is_unsound_in_the_else_branch():
     # THEORY.md section 3: w in [-2, -1], p in [1, 3]; the product w p ranges over [-6, -1].
     A = Interval(T([[-2.0]]), T([[-1.0]]))
     B = Interval(T([[1.0]]), T([[3.0]]))
-    paper = iv.func3_paper(A, B)
+    paper = func3_paper(A, B)
     true_product = (-1.0) * 1.0  # w+ p-, attained
     assert float(paper.hi[0, 0]) == -2.0
     assert not (float(paper.lo[0, 0]) <= true_product <= float(paper.hi[0, 0]))  # the paper excludes it
