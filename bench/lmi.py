@@ -42,7 +42,7 @@ def design(spec, samples, rho: float, y_max: float = GAIN_BOUNDS[0]) -> sy.LmiRe
 def check(spec, r: sy.LmiResult, rho: float):
     loop = linear_closed_loop(spec, r.K, r.M, rho)
     c = spec.certificate
-    return region_search(loop, loop.dynamics.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT)
+    return region_search(loop, loop.plant.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT)
 
 
 def certified_design(spec, samples, rho: float) -> tuple[sy.LmiResult, object | None, float]:

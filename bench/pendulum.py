@@ -16,13 +16,14 @@ torch.set_num_threads(1)  # as the CLI does: many small batched ops
 
 from _common import ROOT, machine, run_cli, table, write_json
 from ccmcert.artifact import load_certificate
-from ccmcert.bounds import controller_jacobian_box, q_upper_bound
+from ccmcert.bounds import q_upper_bound
+from ccmcert.enclosures import controller_jacobian_box
 from ccmcert.interval import Interval
 
 
 def stage_times(cert, B: int = 1024, reps: int = 5) -> dict:
     loop = cert.loop()
-    dyn, n = loop.dynamics, cert.system.n
+    dyn, n = loop.plant, cert.system.n
     dom = cert.domain
     gen = torch.Generator().manual_seed(0)
     c = dom[:, 0] + torch.rand(B, n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
@@ -30,7 +31,7 @@ def stage_times(cert, B: int = 1024, reps: int = 5) -> dict:
     box = Interval(c - w, c + w)
     out = {}
     with torch.no_grad():
-        for name, fn in [("df/dx enclosure", lambda: (dyn.jacobian_interval(box), dyn.jacobian_affine(box))),
+        for name, fn in [("df/dx enclosure", lambda: (dyn.jacobian_box(box), dyn.jacobian_affine(box))),
                          ("du/dx enclosure", lambda: controller_jacobian_box(loop.controller, box)),
                          ("whole test", lambda: q_upper_bound(loop, box))]:
             fn()

@@ -61,7 +61,7 @@ def sampling_sweep(boxes: int = 200, per_box: int = 100) -> dict:
     points, violations = 0, 0
     for path in sorted((ROOT / "systems").glob("*.yaml")):
         spec = load_system(path)
-        dyn, n = spec.dynamics, spec.n
+        dyn, n = spec.plant, spec.n
         dom = dyn.domain.clamp(-10.0, 10.0)
         loop, _ = build_loop(spec)
         for width in (0.0, 0.01, 0.1):
@@ -71,7 +71,7 @@ def sampling_sweep(boxes: int = 200, per_box: int = 100) -> dict:
             x = (box.lo[:, None] + torch.rand(boxes, per_box, n, generator=gen, dtype=torch.float64)
                  * (box.hi - box.lo)[:, None]).reshape(-1, n)
             with torch.no_grad():
-                f_box, J_box = dyn.f_interval(box), dyn.jacobian_interval(box)
+                f_box, J_box = dyn.f_box(box), dyn.jacobian_box(box)
                 f, J = dyn.f(x).reshape(boxes, per_box, n), dyn.jacobian(x).reshape(boxes, per_box, n, n)
                 violations += int(((f < f_box.lo[:, None]) | (f > f_box.hi[:, None])).sum())
                 violations += int(((J < J_box.lo[:, None]) | (J > J_box.hi[:, None])).sum())

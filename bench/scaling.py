@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from _common import machine, table, write_json
-from ccmcert.bounds import algorithm1, controller_jacobian_affine, controller_jacobian_box
+from ccmcert.enclosures import algorithm1, controller_jacobian_affine, controller_jacobian_box
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
 

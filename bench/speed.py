@@ -37,9 +37,10 @@ import time
 import numpy as np
 import torch
 
-import ccmcert.bounds as bounds_mod
+from ccmcert.definiteness import ROHN_MAX_N
 from _common import ROOT, machine, table, write_json
-from ccmcert.bounds import controller_jacobian_box, q_upper_bound
+from ccmcert.bounds import q_upper_bound
+from ccmcert.enclosures import controller_jacobian_box
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
 from ccmcert.spec import load_system
@@ -94,15 +95,10 @@ def boxes_for(spec, B: int, gen: torch.Generator) -> Interval:
 
 def rohn_share(loop, box: Interval) -> float:
     """Share of boxes on which q_upper_bound runs Rohn's vertex test (the majorant test misses)."""
-    if loop.dynamics.n > bounds_mod.ROHN_MAX_N:
+    if loop.plant.n > ROHN_MAX_N:
         return 0.0
-    saved = bounds_mod.ROHN_MAX_N
-    try:
-        bounds_mod.ROHN_MAX_N = -1  # the majorant only, for counting
-        ub = q_upper_bound(loop, box)
-    finally:
-        bounds_mod.ROHN_MAX_N = saved
-    return float(((ub > -loop.delta) & torch.isfinite(ub)).double().mean())
+    ub = q_upper_bound(loop, box, rohn_above=float("inf"))  # the majorant only, for counting
+    return float(((ub > 0.0) & torch.isfinite(ub)).double().mean())  # as q_upper_bound's default rohn_above
 
 
 def main() -> None:

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from _common import ROOT, machine, table, write_json
-from ccmcert.bounds import algorithm1, controller_jacobian_box
+from ccmcert.enclosures import algorithm1, controller_jacobian_box
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
 from ccmcert.spec import load_system

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from .errors import ArtifactError, CcmcertError, shown
-from .nets import Controller, make_metric
+from .metrics import make_metric
+from .nets import Controller
 from .spec import MAX_LAYERS, MAX_WIDTH, SystemSpec, loads_system
 
 FORMAT = "ccmcert-certificate"
@@ -204,8 +205,8 @@ class Certificate:
         return str(self.record["verdict"].get("verdict"))
 
     def loop(self):
-        from .bounds import ClosedLoop
-        return ClosedLoop(self.system.dynamics, self.controller, self.metric, self.rho)
+        from .loop import ClosedLoop
+        return ClosedLoop(self.system.plant, self.controller, self.metric, self.rho)
 
 
 def _tensor(rec: dict, key: str, shape: tuple, path: str) -> torch.Tensor:
@@ -341,8 +342,8 @@ def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float,
     rec = {
         "format": FORMAT, "schema_version": SCHEMA_VERSION, "system_yaml": spec.source, "system_name": spec.name,
         "method": spec.certificate.method, "rho": float(loop.rho), "delta": float(spec.certificate.delta),
-        "domain": loop.dynamics.domain.clone(), "x_star": loop.dynamics.x_star.clone(),
-        "u_star": loop.dynamics.u_star.clone(),
+        "domain": loop.plant.domain.clone(), "x_star": loop.plant.x_star.clone(),
+        "u_star": loop.plant.u_star.clone(),
         "controller": {"config": loop.controller.config(),
                        "state": {k: v.detach().clone() for k, v in loop.controller.state_dict().items()}},
         "metric": {"config": loop.metric.config(),

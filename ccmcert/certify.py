@@ -17,8 +17,9 @@ import numpy as np
 import torch
 
 from . import interval as iv
-from .bounds import (ClosedLoop, algorithm1, bytes_per_box, lambda_max_lower, neural_metric_box, q_enclosure_at,
-                     q_upper_bound)
+from .bounds import bytes_per_box, lambda_max_lower, q_enclosure_at, q_upper_bound
+from .enclosures import algorithm1
+from .loop import ClosedLoop
 from .errors import ConfigError
 from .gridbound import grid_bound
 from ._rounding import UNIT
@@ -35,7 +36,7 @@ def plan_batch(loop: ClosedLoop, max_boxes: int, max_memory: int | None = None) 
     boxes of a level (at most `max_boxes`, three copies while splitting, plus one margin
     each) take their share first, the batch's working memory the rest. Refuses up front,
     with what to change, when even one box does not fit."""
-    n = loop.dynamics.n
+    n = loop.plant.n
     max_memory = max_memory or DEFAULT_MAX_MEMORY
     store = max_boxes * (3 * 2 * n * 8 + 16)
     per_box = bytes_per_box(loop)
@@ -109,7 +110,7 @@ def split(boxes: torch.Tensor, dims: torch.Tensor) -> torch.Tensor:
 
 
 def choose_splits(loop: ClosedLoop, boxes: torch.Tensor, scale: torch.Tensor, batch: int,
-                  rule: str = "best") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  rule: str = "best", rohn_above: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The side to bisect for each failing box, its children and their bounds.
 
     `best` tries every side and keeps the one whose worse child has the smaller bound
@@ -122,11 +123,11 @@ def choose_splits(loop: ClosedLoop, boxes: torch.Tensor, scale: torch.Tensor, ba
     widest = width.argmax(dim=1)  # lowest index on ties
     if rule == "widest" or n == 1:
         kids = split(boxes, widest)
-        return widest, kids, _bounds_chunked(loop, kids, batch)
+        return widest, kids, _bounds_chunked(loop, kids, batch, rohn_above)
     scores, kid_ubs = [], []
     for k in range(n):
         dims = torch.full((N,), k, dtype=torch.long)
-        ub = _bounds_chunked(loop, split(boxes, dims), batch).reshape(N, 2)
+        ub = _bounds_chunked(loop, split(boxes, dims), batch, rohn_above).reshape(N, 2)
         # a side of zero width cannot be split; prefer the widest side on equal scores
         score = torch.where(boxes[:, k, 1] > boxes[:, k, 0], ub.max(dim=1).values, torch.full((N,), math.inf, dtype=DTYPE))
         scores.append(score)
@@ -145,11 +146,11 @@ def _as_interval(boxes: torch.Tensor) -> Interval:
     return Interval(boxes[:, :, 0], boxes[:, :, 1])
 
 
-def _bounds_chunked(loop: ClosedLoop, boxes: torch.Tensor, batch: int) -> torch.Tensor:
+def _bounds_chunked(loop: ClosedLoop, boxes: torch.Tensor, batch: int, rohn_above: float = 0.0) -> torch.Tensor:
     out = []
     with torch.no_grad():
         for s in range(0, boxes.shape[0], batch):
-            out.append(q_upper_bound(loop, _as_interval(boxes[s:s + batch])))
+            out.append(q_upper_bound(loop, _as_interval(boxes[s:s + batch]), rohn_above=rohn_above))
     return torch.cat(out) if out else torch.zeros(0, dtype=DTYPE)
 
 
@@ -182,7 +183,6 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
     batch = min(batch or MAX_BATCH, plan_batch(loop, max_boxes, max_memory))
     t0 = time.time()
     scale = (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
-    loop.delta = delta
     level = domain[None].clone()
     bits: list[np.ndarray] = []
     margins: list[np.ndarray] = []
@@ -192,7 +192,7 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
     level_ub = None
     dims_all: list[np.ndarray] = []
     while level.shape[0]:
-        ub = _bounds_chunked(loop, level, batch) if level_ub is None else level_ub
+        ub = _bounds_chunked(loop, level, batch, -delta) if level_ub is None else level_ub
         examined += level.shape[0]
         ok = ub <= -delta
         fail = ~ok
@@ -227,7 +227,7 @@ def region_search(loop: ClosedLoop, domain: torch.Tensor, delta: float, max_boxe
                             failing[order], delta, t0)
         bits.append(fail.to(torch.uint8).numpy())
         if failing.shape[0]:
-            dims, level, level_ub = choose_splits(loop, failing, scale, batch, split_rule)
+            dims, level, level_ub = choose_splits(loop, failing, scale, batch, split_rule, -delta)
             dims_all.append(dims.to(torch.uint8).numpy())
         else:
             level = failing
@@ -295,13 +295,12 @@ def recheck_leaves(loop: ClosedLoop, domain: torch.Tensor, proof: Proof, delta: 
     progress = progress or NullProgress()
     t0 = time.time()
     batch = min(batch or MAX_BATCH, plan_batch(loop, int(proof.bits.shape[0]), max_memory))
-    loop.delta = delta
     got: list[torch.Tensor] = []
     worst, worst_box, failed = -math.inf, None, 0
     progress.start(float(proof.n_leaves), "re-checking leaves")
     try:
         for leaves in decode_leaves(proof.bits, proof.dims, domain, max_nodes):
-            ub = _bounds_chunked(loop, leaves, batch)
+            ub = _bounds_chunked(loop, leaves, batch, -delta)
             got.append(ub)
             bad = ub > -delta
             failed += int(bad.sum())
@@ -411,27 +410,23 @@ def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 2
                      max_points: int = RECORD_GRID_POINTS["thm2"]) -> dict:
     """The quantities of Theorem 2 (docs/theory.md, section 4): Algorithm 1's bounds of du/dx,
     element-wise bounds [L, U] of Y = M g du/dx + Mdot / 2 over X, and c1, c2."""
-    dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
+    dyn, ctrl, metric = loop.plant, loop.controller, loop.metric
     with torch.no_grad():
         du = algorithm1(ctrl)
         gdu = iv.matmul_point(dyn.g, du)
         whole = Interval(domain[None, :, 0], domain[None, :, 1])
-        if metric.constant:
-            M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0]
-            Y = iv.matmul_point(M, gdu)
-        else:
-            Mb, mdot = neural_metric_box(metric, whole, dyn.f_interval(whole), dyn.g, ctrl)
-            theta = iv.matmul(Interval(Mb.lo[0], Mb.hi[0]), gdu)
-            Y = iv.add(theta, iv.scale(0.5, Interval(mdot.lo[0], mdot.hi[0])))
+        me = metric.enclose(whole, loop.flow_box(whole))
+        Y = me.plus_mdot(me.times(gdu), 0.5)
         gb = grid_bound(dyn, metric, loop.rho, domain, resolution, max_points=max_points)
-    return {"L": Y.lo, "U": Y.hi, "du_L": du.lo, "du_U": du.hi, "c1": gb.c1, "c2": gb.c2, "grid_bound": gb}
+    n = dyn.n
+    return {"L": Y.lo.reshape(n, n), "U": Y.hi.reshape(n, n), "du_L": du.lo, "du_U": du.hi, "c1": gb.c1, "c2": gb.c2, "grid_bound": gb}
 
 
 def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numbers: dict | None = None) -> Report:
     """The corrected Theorem 2: Q < 0 on X if for every row i
     2 U_ii + sum_{j != i} max(|L_ij + L_ji|, |U_ij + U_ji|) + c1 + c2 < 0."""
     t0 = time.time()
-    n, m = loop.dynamics.n, loop.dynamics.m
+    n, m = loop.plant.n, loop.plant.m
     nums = numbers or theorem2_numbers(loop, domain, resolution)
     L, U, c1, c2, gb = nums["L"], nums["U"], nums["c1"], nums["c2"], nums["grid_bound"]
     sL, sU = L + L.T, U + U.T

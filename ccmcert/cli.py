@@ -375,7 +375,7 @@ def grid_bound_cmd(
     Two sound bounds: gridding with Lipschitz constants (Proposition 1) and interval
     enclosure over cells; prints both, the grid, the covering radius and the constants."""
     from .gridbound import grid_bound
-    from .nets import IdentityMetric
+    from .metrics import IdentityMetric
 
     try:
         if resolution < 2:
@@ -387,9 +387,9 @@ def grid_bound_cmd(
             spec, metric, domain, r = cert.system, cert.metric, cert.domain, cert.rho
         else:
             spec = _load_spec(source, None, None)
-            metric, domain, r = IdentityMetric(spec.n), spec.dynamics.domain, spec.certificate.rho
+            metric, domain, r = IdentityMetric(spec.n), spec.plant.domain, spec.certificate.rho
         r = rho if rho is not None else r
-        rep = grid_bound(spec.dynamics, metric, r, domain, resolution)
+        rep = grid_bound(spec.plant, metric, r, domain, resolution)
     except CcmcertError as exc:
         _fail(exc)
     if as_json:

@@ -138,7 +138,7 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     lo, hi = lo - pad, hi + pad
     g0, g1 = np.meshgrid(np.linspace(lo[0], hi[0], 31), np.linspace(lo[1], hi[1], 31))
     grid = torch.tensor(np.stack([g0.ravel(), g1.ravel()], 1), dtype=DTYPE)
-    dyn = cert.system.dynamics
+    dyn = cert.system.plant
     with torch.no_grad():
         v = (dyn.f(grid) + cert.controller(grid) @ dyn.g.T).numpy()
     ax.streamplot(g0, g1, v[:, 0].reshape(g0.shape), v[:, 1].reshape(g0.shape), color="0.75", density=1.1,

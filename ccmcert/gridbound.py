@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass
 import torch
 
 from . import interval as iv
-from .bounds import neural_metric_box
 from ._rounding import UNIT
 from .interval import Interval
 
@@ -54,13 +53,10 @@ def _active_dims(dyn, domain: torch.Tensor, metric) -> list[bool]:
     is not smooth (|.| or sign: d2f/dx2 misses its jumps) every coordinate counts."""
     if not dyn.smooth:
         return [True] * dyn.n
-    H = dyn.hessian_interval(Interval(domain[None, :, 0], domain[None, :, 1]))
+    H = dyn.hessian_box(Interval(domain[None, :, 0], domain[None, :, 1]))
     mag = H.mag[0]  # [i, j, k]
     active = [(bool((mag[:, :, k] > 0).any())) for k in range(dyn.n)]
-    if not metric.constant:
-        kern = metric.kernel
-        active = [a or bool((kern[k] != 0).any()) for k, a in enumerate(active)]
-    return active
+    return [a or v for a, v in zip(active, metric.varies_along().tolist())]
 
 
 def _axis_counts(domain: torch.Tensor, active: list[bool], resolution: int, max_points: int) -> list[int]:
@@ -107,21 +103,6 @@ def _points(domain: torch.Tensor, counts: list[int]) -> tuple[list[torch.Tensor]
     return axes, half
 
 
-def _metric_bounds(metric, domain: torch.Tensor, dyn) -> tuple[Interval, float]:
-    """Enclosure of M over X and an upper bound of sup lambda_max(M)."""
-    n = dyn.n
-    if metric.constant:
-        M = metric(domain[None, :, 0].clamp(-1e300, 1e300))[0].detach()
-        lam = float(torch.linalg.eigvalsh(M)[-1]) * (1 + 16 * n * UNIT) + 1e-300
-        return Interval(M, M), lam
-    box = Interval(domain[None, :, 0], domain[None, :, 1])
-    with torch.no_grad():
-        M, _ = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g)  # M only
-    M = M[0]
-    lam = float((M.hi.diagonal() + (M.mag.sum(-1) - M.mag.diagonal())).max())
-    return M, lam
-
-
 def _sym_lambda_upper(S: Interval) -> torch.Tensor:
     """Upper bound of lambda_max over a symmetric interval matrix: lambda_max(mid) + ||rad||_inf."""
     mid, rad = S.mid, S.rad
@@ -133,8 +114,7 @@ def _sym_lambda_upper(S: Interval) -> torch.Tensor:
     return torch.where(torch.isnan(out), torch.full_like(out, math.inf), out)
 
 
-def _c2_over_boxes(dyn, metric, M_box: Interval, lows: torch.Tensor, highs: torch.Tensor,
-                   batch: int) -> tuple[float, list | None]:
+def _c2_over_boxes(dyn, metric, lows: torch.Tensor, highs: torch.Tensor, batch: int) -> tuple[float, list | None]:
     """max over the boxes [lows, highs] of an upper bound of lambda_max(Sym[M df/dx]), by
     interval arithmetic (outward rounded, so degenerate boxes give sound point values even where
     the products cancel), and the box where it is attained."""
@@ -142,12 +122,7 @@ def _c2_over_boxes(dyn, metric, M_box: Interval, lows: torch.Tensor, highs: torc
     with torch.no_grad():
         for s in range(0, lows.shape[0], batch):
             box = Interval(lows[s:s + batch], highs[s:s + batch])
-            df = dyn.jacobian_interval(box)
-            if metric.constant:
-                MD = iv.matmul_point(M_box.lo, df)
-            else:
-                Mb, _ = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g)  # M only
-                MD = iv.matmul(Mb, df)
+            MD = metric.enclose(box).times(dyn.jacobian_box(box))
             ub = _sym_lambda_upper(iv.sym(MD))
             i = int(ub.argmax())
             if float(ub[i]) > best:
@@ -164,13 +139,13 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     batch = batch or max(1, min(65536, 2**22 // (n * n)))
     active = _active_dims(dyn, domain, metric)
     counts = _axis_counts(domain, active, resolution, max_points)
-    M_box, lam_M = _metric_bounds(metric, domain, dyn)
+    lam_M = metric.eig_bounds(domain, dyn)[1]
     c1 = 2.0 * rho * lam_M * (1 + 4 * UNIT)
 
     edges = _cells(domain, counts)
     lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
     highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
-    c2_int, _ = _c2_over_boxes(dyn, metric, M_box, lows, highs, batch)
+    c2_int, _ = _c2_over_boxes(dyn, metric, lows, highs, batch)
 
     # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric, smooth
     # df/dx (a jump of |.| or sign has zero second derivative in CasADi's graph). The grid
@@ -180,13 +155,13 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     axes, half = _points(domain, counts)
     rep = dict(c2_grid=None, covering_radius=None, lipschitz_h=None, grid_max=None, grid_argmax=None, S_df=None)
     lips = [0.0] * n
-    if metric.constant and dyn.smooth and bool(torch.isfinite(domain).all()):
+    if metric.fixed() is not None and dyn.smooth and bool(torch.isfinite(domain).all()):
         whole = Interval(domain[None, :, 0], domain[None, :, 1])
-        H = dyn.hessian_interval(whole).mag[0]  # [i, j, k]
+        H = dyn.hessian_box(whole).mag[0]  # [i, j, k]
         lips = [2.0 * lam_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]
-        S_df = float(dyn.jacobian_interval(whole).mag[0].square().sum().sqrt())
+        S_df = float(dyn.jacobian_box(whole).mag[0].square().sum().sqrt())
         pts = torch.cartesian_prod(*axes).reshape(-1, n)
-        best, arg = _c2_over_boxes(dyn, metric, M_box, pts, pts, batch)
+        best, arg = _c2_over_boxes(dyn, metric, pts, pts, batch)
         slack = sum(L * h for L, h in zip(lips, half) if L > 0)
         bound = best + slack
         rep.update(c2_grid=bound * (1 + 8 * UNIT) + 1e-300 if bound > 0 else bound * (1 - 8 * UNIT) + 1e-300,

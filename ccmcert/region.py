@@ -24,7 +24,7 @@ import torch
 from . import equilibrium
 from . import interval as iv
 from ._rounding import UNIT, gamma
-from .bounds import ClosedLoop, metric_eig_bounds
+from .loop import ClosedLoop
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
@@ -68,7 +68,7 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     """The certified region (module docstring) for a closed loop certified on `domain`, whose
     residual at x* is at most `residual`; None if the equilibrium offset leaves no region."""
     with torch.no_grad():
-        m_lo, m_hi = metric_eig_bounds(loop.metric, domain, loop.dynamics)
+        m_lo, m_hi = loop.metric.eig_bounds(domain, loop.plant)
     if not (m_lo > 0 and math.isfinite(m_hi)):
         return None
     offset = equilibrium.offset_bound(residual, m_lo, m_hi, loop.rho)
@@ -79,9 +79,9 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     out = {"m_lower": m_lo, "m_upper": m_hi, "overshoot": kappa, "rate": loop.rho,
            "ball_radius": radius, "x_star": x_star.tolist(),
            "equilibrium_residual": residual, "equilibrium_offset": offset}
-    if loop.metric.constant:
-        M = loop.metric(x_star[None])[0].detach()
-        ell = _ellipsoid(M, dist, residual, loop.rho)
+    M = loop.metric.fixed()
+    if M is not None:  # a metric that does not depend on x: its sub-level ellipsoids
+        ell = _ellipsoid(M.detach(), dist, residual, loop.rho)
         if ell is not None:
             out["ellipsoid"] = ell
     if not radius > 0:

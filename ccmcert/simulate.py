@@ -146,7 +146,7 @@ class SimulationResult:
 
 def lqr_gain(cert) -> np.ndarray:
     """K of the plain LQR u = u* - K (x - x*) for the linearization at x* (unshifted)."""
-    spec, dyn = cert.system, cert.system.dynamics
+    spec, dyn = cert.system, cert.system.plant
     n, m = spec.n, spec.m
     A = dyn.jacobian(dyn.x_star[None])[0].numpy()
     B = spec.g
@@ -180,7 +180,7 @@ def _anchored(ctrl, probe: torch.Tensor):
 
 
 def _controllers(cert, compare: str, probe: torch.Tensor) -> tuple[dict, list | None]:
-    dyn = cert.system.dynamics
+    dyn = cert.system.plant
     x_star, u_star = dyn.x_star, dyn.u_star
     ctrls = {"nn": _anchored(cert.controller, probe)}
     gain = None
@@ -251,7 +251,7 @@ def _nice_step(h: float) -> float:
 
 def default_step(cert, ctrls: dict) -> float:
     """0.1 / (largest |eigenvalue| of the linearized closed loops at x*), as 1-2-5, <= 0.01."""
-    dyn = cert.system.dynamics
+    dyn = cert.system.plant
     xs = dyn.x_star[None].clone().requires_grad_(True)
     A = dyn.jacobian(dyn.x_star[None])[0]
     lam = 1.0
@@ -313,7 +313,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         raise ConfigError(f"--from {source!r}: allowed: {', '.join(SOURCES)}")
     if compare not in COMPARE:
         raise ConfigError(f"--compare {compare!r}: allowed: {', '.join(COMPARE)}")
-    spec, dyn = cert.system, cert.system.dynamics
+    spec, dyn = cert.system, cert.system.plant
     nx = spec.n
     given = [torch.tensor(p, dtype=DTYPE) for p in (x0 or [])]
     if any(p.shape != (nx,) for p in given):
@@ -377,8 +377,8 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     hh = torch.cat([torch.full((B, 1), h, dtype=DTYPE), torch.full((B, 1), 2 * h, dtype=DTYPE)])
 
     metric_M = None
-    if roa and cert.metric.constant:
-        metric_M = cert.metric(x_star[None])[0].detach()
+    if roa and cert.metric.fixed() is not None:
+        metric_M = cert.metric.fixed().detach()
 
     def mnorm(d):
         return torch.einsum("bi,ij,bj->b", d, metric_M, d).clamp(min=0).sqrt()

@@ -309,9 +309,9 @@ class SystemSpec:
         return ca.jacobian(self.f, self.x)
 
     @cached_property
-    def dynamics(self):
-        from .dynamics import Dynamics  # compiled lazily: parsing alone never builds evaluators
-        return Dynamics(self)
+    def plant(self):
+        from .plant import Plant  # compiled lazily: parsing alone never builds evaluators
+        return Plant(self)
 
     @property
     def bounded(self) -> bool:

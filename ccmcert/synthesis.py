@@ -111,7 +111,7 @@ def _unique_rows(x: np.ndarray) -> np.ndarray:
 def jacobians_at(spec, x: np.ndarray) -> np.ndarray:
     """df/dx at the states x (G, n): (G, n, n) float64."""
     xt = torch.as_tensor(np.asarray(x, dtype=np.float64).reshape(-1, spec.n))
-    return spec.dynamics.jacobian(xt).detach().numpy().astype(np.float64)
+    return spec.plant.jacobian(xt).detach().numpy().astype(np.float64)
 
 
 def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int = 6) -> np.ndarray | None:
@@ -125,7 +125,7 @@ def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int =
     domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
     _bounded(spec, domain, jacobian_dependencies(spec))
     box = torch.as_tensor(domain, dtype=torch.float64)
-    enc = spec.dynamics.jacobian_interval(Interval(box[None, :, 0], box[None, :, 1]))
+    enc = spec.plant.jacobian_box(Interval(box[None, :, 0], box[None, :, 1]))
     lo, hi = enc.lo[0].numpy().astype(np.float64), enc.hi[0].numpy().astype(np.float64)
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         return None

@@ -22,13 +22,16 @@ import scipy.linalg
 import torch
 
 from . import interval as iv
-from .bounds import ClosedLoop, algorithm1, q_upper_bound
+from .bounds import q_upper_bound
+from .enclosures import algorithm1
+from .loop import ClosedLoop
 from .certify import (FALSIFIED, NullProgress, Report, falsify, plan_batch, region_search,
                       sample_domain, theorem2)
 from .gridbound import grid_bound
 from .errors import ConfigError
 from .interval import Interval
-from .nets import Controller, make_metric
+from .metrics import make_metric
+from .nets import Controller
 
 DTYPE = torch.float64
 
@@ -57,7 +60,7 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, shift: float
 def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
     """The untrained closed loop: controller (LQR-prestabilized by default) and metric,
     warm-started from the Riccati solution of the linearization (docs/theory.md, section 8)."""
-    dyn = spec.dynamics
+    dyn = spec.plant
     cc, cert = spec.controller, spec.certificate
     n, m = spec.n, spec.m
     A = dyn.jacobian(dyn.x_star[None])[0].numpy()
@@ -104,8 +107,8 @@ def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch
     loss = hinge.mean() + hinge.max()
     stats = {"sampled_max": float(lam.detach().max()), "sampled_ok": float((lam.detach() < 0).double().mean())}
     if not loop.controller.anchor:  # the paper's l1: without the anchor, training must hold x*
-        xs = loop.dynamics.x_star[None]
-        l1 = (loop.dynamics.f(xs) + loop.controller(xs) @ loop.dynamics.g.T).norm()
+        xs = loop.plant.x_star[None]
+        l1 = (loop.plant.f(xs) + loop.controller(xs) @ loop.plant.g.T).norm()
         loss = loss + l1
         stats["equilibrium_residual"] = float(l1.detach())
     if hard_boxes is not None and hard_boxes.shape[0]:
@@ -117,7 +120,7 @@ def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch
 
 
 def thm2_loss(loop: ClosedLoop, c12: float, margin: float, nu: float) -> tuple[torch.Tensor, dict]:
-    dyn, ctrl, metric = loop.dynamics, loop.controller, loop.metric
+    dyn, ctrl, metric = loop.plant, loop.controller, loop.metric
     du = algorithm1(ctrl)
     M = metric(dyn.x_star[None])[0]
     theta = iv.matmul_point(M @ dyn.g, du)
@@ -145,7 +148,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     loop, K = build_loop(spec, seed)
     if cert.method == "box":
         plan_batch(loop, cert.max_boxes, max_memory)  # refuse up front, before training
-    dyn = loop.dynamics
+    dyn = loop.plant
     domain = dyn.domain
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -284,15 +287,14 @@ def record_from_training(spec, result: TrainResult, seed: int):
     import copy
 
     from .artifact import build_record, certificate_from_record, check_record, plain, verdict_record
-    from .bounds import closed_loop_residual
     from .certify import record_grid_points, theorem2_numbers
     from .region import region_of_attraction
     from .verify import verify_certificate
 
     loop, report = result.loop, result.report
-    dyn = loop.dynamics
+    dyn = loop.plant
     nums = theorem2_numbers(loop, dyn.domain, max_points=record_grid_points(spec.certificate.method, spec.n))
-    roa = region_of_attraction(loop, dyn.domain, dyn.x_star, closed_loop_residual(loop)) if report.certified else None
+    roa = region_of_attraction(loop, dyn.domain, dyn.x_star, loop.residual()) if report.certified else None
     training = {"rounds": result.rounds, "seconds": result.seconds, "history": result.history,
                 "lqr_gain": result.lqr_gain,
                 "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}

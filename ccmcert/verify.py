@@ -29,7 +29,6 @@ import torch
 
 from . import __version__, equilibrium
 from .artifact import Certificate, unpack_bits
-from .bounds import closed_loop_residual
 from .certify import (FALSIFIED, UNKNOWN, Proof, Report, confirmed_lower, falsify,
                       recheck_leaves, record_grid_points, region_search, theorem2, theorem2_numbers)
 from .region import region_of_attraction
@@ -139,7 +138,7 @@ def _check_falsifier(st: _State) -> tuple:
     o = st.options
     if o.falsify_n <= 0:
         return SKIPPED, "no falsifier samples asked for (--falsify N)", None
-    fals = falsify(st.loop, st.cert.domain, st.loop.dynamics.x_star, o.falsify_n, seed=o.seed)
+    fals = falsify(st.loop, st.cert.domain, st.loop.plant.x_star, o.falsify_n, seed=o.seed)
     st.falsifier = fals
     if fals["counterexample"]:
         return (FAILED, f"{fals['samples']} samples: counterexample confirmed",
@@ -148,10 +147,10 @@ def _check_falsifier(st: _State) -> tuple:
 
 
 def _check_equilibrium(st: _State) -> tuple:
-    st.residual = r = closed_loop_residual(st.loop)
+    st.residual = r = st.loop.residual()
     if equilibrium.negligible(r):
         return PASSED, f"|f(x*) + g u(x*)| <= {r:.3g}", None
-    scale = float(st.loop.dynamics.f(st.loop.dynamics.x_star[None]).abs().max())
+    scale = float(st.loop.plant.f(st.loop.plant.x_star[None]).abs().max())
     why = equilibrium.not_an_equilibrium(r, scale, "|f(x*) + g u(x*)| for the certificate's controller")
     return FAILED, why, Report(UNKNOWN, st.cert.method, st.cert.rho,
                                f"the controller does not hold the equilibrium: {why}; contraction gives at best "
@@ -231,7 +230,7 @@ def _check_proof(st: _State) -> tuple:
 
 def _check_region(st: _State) -> tuple:
     cert = st.cert
-    roa = region_of_attraction(st.loop, cert.domain, st.loop.dynamics.x_star, st.residual)
+    roa = region_of_attraction(st.loop, cert.domain, st.loop.plant.x_star, st.residual)
     st.roa = roa
     if roa is None:
         return FAILED, "no region fits", Report(

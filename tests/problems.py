@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ccmcert.bounds import ClosedLoop
-from ccmcert.nets import ConstantMetric, Controller, IdentityMetric
+from ccmcert.loop import ClosedLoop
+from ccmcert.metrics import ConstantMetric, IdentityMetric
+from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
 
 
@@ -26,7 +27,7 @@ def linear_yaml(A: np.ndarray, B: np.ndarray, half_width: float = 1.0, rho: floa
 def linear_loop(A, B, K, rho: float, M: np.ndarray | None = None, hidden=(8,)) -> tuple:
     """Closed loop xdot = (A - B K) x with the NN bypassed (W_o = 0): du/dx = -K exactly."""
     spec = loads_system(linear_yaml(np.asarray(A, float), np.asarray(B, float), rho=rho))
-    dyn = spec.dynamics
+    dyn = spec.plant
     n, m = spec.n, spec.m
     ctrl = Controller(n, m, hidden, 0.3, dyn.x_star, dyn.u_star, torch.tensor(K, dtype=torch.float64))
     with torch.no_grad():
@@ -56,7 +57,7 @@ def linear_closed_loop(spec, K, M, rho: float) -> ClosedLoop:
     """The closed loop of u = u* - K (x - x*) and the constant metric M on `spec`, the
     network bypassed (W_o = 0, so du/dx = -K exactly). The one place where the tests and
     bench/lmi.py build ccmcert's closed-loop classes for an LMI design."""
-    dyn = spec.dynamics
+    dyn = spec.plant
     ctrl = Controller(spec.n, spec.m, (2,), 0.3, dyn.x_star, dyn.u_star, torch.tensor(K, dtype=torch.float64))
     with torch.no_grad():
         ctrl.W_o.zero_()

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from ccmcert import affine as af
 from ccmcert import activation as act
-from ccmcert.bounds import _jacobian_natural, controller_jacobian_affine, controller_jacobian_box
+from ccmcert.enclosures import controller_jacobian_affine, controller_jacobian_box, jacobian_natural
 from ccmcert.interval import Interval
 from ccmcert.nets import Controller
 
@@ -207,7 +207,7 @@ def test_controller_jacobian_affine_encloses(n, m, hidden, alpha, gain, half):
         J = ctrl.jacobian(x.reshape(-1, n)).reshape(12, -1, m, n)
         assert_inside(controller_jacobian_affine(ctrl, box), J, noise_of(box, x))
         both = controller_jacobian_box(ctrl, box)
-        nat, _ = _jacobian_natural(ctrl, box)
+        nat, _ = jacobian_natural(ctrl, box)
     assert bool(((both.lo[:, None] <= J) & (J <= both.hi[:, None])).all())
     assert bool((both.lo >= nat.lo).all() and (both.hi <= nat.hi).all()), "the intersection is never looser"
 
@@ -224,7 +224,7 @@ def test_affine_is_far_tighter_than_intervals_on_small_boxes(hidden):
         J = ctrl.jacobian(x.reshape(-1, 4)).reshape(16, -1, 2, 4)
         true = (J.max(1).values - J.min(1).values).clamp(min=1e-300)
         aff = controller_jacobian_affine(ctrl, box).interval()
-        nat, _ = _jacobian_natural(ctrl, box)
+        nat, _ = jacobian_natural(ctrl, box)
     ratio_aff = float(((aff.hi - aff.lo) / true).median())
     ratio_nat = float(((nat.hi - nat.lo) / true).median())
     assert ratio_aff < 1.5, ratio_aff

@@ -13,10 +13,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from ccmcert.bounds import (ClosedLoop, algorithm1, controller_jacobian_box, controller_value_box, kernel_residual,
-                            neural_metric_box, q_upper_bound)
+from ccmcert.bounds import q_upper_bound
+from ccmcert.enclosures import algorithm1, controller_jacobian_box, controller_value_box
+from ccmcert.loop import ClosedLoop
+from ccmcert.metrics import FlowBox
 from ccmcert.interval import Interval
-from ccmcert.nets import ConstantMetric, Controller, IdentityMetric, NeuralMetric
+from ccmcert.metrics import ConstantMetric, IdentityMetric, NeuralMetric
+from ccmcert.nets import Controller
 from ccmcert.spec import load_system
 
 F64 = torch.float64
@@ -30,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_controller(spec, seed, hidden=(12, 10), alpha=0.3, scale=None, anchor=True):
-    dyn = spec.dynamics
+    dyn = spec.plant
     g = torch.Generator().manual_seed(seed)
     K = torch.randn(spec.m, spec.n, generator=g, dtype=F64) * 3
     s = float(torch.rand(1, generator=g, dtype=F64)) * 3 + 0.5 if scale is None else scale
@@ -47,7 +50,7 @@ def random_metric(spec, kind, seed):
     M0 = A @ A.T + 0.2 * torch.eye(n, dtype=F64)
     if kind == "constant":
         return ConstantMetric(n, 0.01, M0)
-    metric = NeuralMetric(n, spec.dynamics.kernel, spec.dynamics.x_star, hidden=8, eps=0.01, M0=M0, seed=seed)
+    metric = NeuralMetric(n, spec.plant.kernel, spec.plant.x_star, hidden=8, eps=0.01, M0=M0, seed=seed)
     with torch.no_grad():
         metric.W2.data.normal_(0, 0.5, generator=g)
         metric.b1.data.normal_(0, 0.5, generator=g)
@@ -220,12 +223,13 @@ def test_controller_jacobian_box_shrinks_with_the_box():
 @pytest.mark.parametrize("name", ["pendulum", "manchester3d"])
 def test_neural_metric_box_encloses_M_and_Mdot(name, rel):
     spec = SPECS[name]
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = random_metric(spec, "neural", 5)
     box = random_boxes(spec, 16, rel, seed=21)
     with torch.no_grad():
         ctrl = random_controller(spec, 5)
-        M_box, mdot_box = neural_metric_box(metric, box, dyn.f_interval(box), dyn.g, ctrl)
+        me = metric.enclose(box, FlowBox(dyn.f_box(box), dyn.g, lambda: controller_value_box(ctrl, box)))
+        M_box, mdot_box = me.M, me.mdot
         assert M_box.lo.shape == mdot_box.lo.shape == (16, spec.n, spec.n)
         P = points_in(box, 30, seed=22)
         X = P.reshape(-1, spec.n)
@@ -254,7 +258,7 @@ def test_q_upper_bound_is_sound(name, kind, seed):
     ctrl = random_controller(spec, seed)
     metric = random_metric(spec, kind, seed)
     rho = [0.1, 0.5][seed]
-    loop = ClosedLoop(spec.dynamics, ctrl, metric, rho)
+    loop = ClosedLoop(spec.plant, ctrl, metric, rho)
     for i, rel in enumerate((0.5, 0.1, 0.01, 1e-4, 0.0)):
         box = random_boxes(spec, 12, rel, seed=100 * seed + i)
         with torch.no_grad():
@@ -276,12 +280,12 @@ def test_q_upper_bound_sound_with_rohn_and_in_training_mode(name, kind):
     ctrl = random_controller(spec, 3)
     metric = random_metric(spec, kind, 3)
     box = random_boxes(spec, 16, 0.05, seed=9)
-    worst = worst_lambda(ClosedLoop(spec.dynamics, ctrl, metric, 0.2), box, seed=9)
+    worst = worst_lambda(ClosedLoop(spec.plant, ctrl, metric, 0.2), box, seed=9)
     slack = 1e-9 * (1 + worst.abs())
     with torch.no_grad():
-        cheap = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2, delta=-1e30), box)  # no Rohn
-        rohn = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2, delta=1e30), box)   # Rohn everywhere
-    train = q_upper_bound(ClosedLoop(spec.dynamics, ctrl, metric, 0.2), box, train=True)
+        cheap = q_upper_bound(ClosedLoop(spec.plant, ctrl, metric, 0.2), box, rohn_above=float("inf"))  # no Rohn
+        rohn = q_upper_bound(ClosedLoop(spec.plant, ctrl, metric, 0.2), box, rohn_above=-float("inf"))  # Rohn everywhere
+    train = q_upper_bound(ClosedLoop(spec.plant, ctrl, metric, 0.2), box, train=True)
     for ub in (cheap, rohn, train.detach()):
         assert bool((ub >= worst - slack).all())
     assert bool((rohn <= cheap + 1e-9 * (1 + cheap.abs())).all())  # Rohn's test only tightens
@@ -295,7 +299,7 @@ def test_q_upper_bound_gap_shrinks_with_the_box(name, kind):
     spec = SPECS[name]
     ctrl = random_controller(spec, 4)
     metric = random_metric(spec, kind, 4)
-    loop = ClosedLoop(spec.dynamics, ctrl, metric, 0.3)
+    loop = ClosedLoop(spec.plant, ctrl, metric, 0.3)
     d = domain_of(spec)
     g = torch.Generator().manual_seed(4)
     c = d[:, 0] + (0.25 + 0.5 * torch.rand(3, spec.n, generator=g, dtype=F64)) * (d[:, 1] - d[:, 0])
@@ -321,7 +325,7 @@ def test_q_upper_bound_gap_shrinks_with_the_box(name, kind):
 def test_jacobian_affine_contract(name, rel):
     # df/dx(x) = c + G eps + d with |d| <= e at every sampled x, eps = (x - mid) / rad
     spec = SPECS[name]
-    dyn = spec.dynamics
+    dyn = spec.plant
     box = random_boxes(spec, 10, rel, seed=5)
     with torch.no_grad():
         form = dyn.jacobian_affine(box)
@@ -336,14 +340,14 @@ def test_jacobian_affine_contract(name, rel):
 
 def test_no_mean_value_form_where_df_dx_jumps():
     spec = SPECS["kink"]
-    assert spec.dynamics.jacobian_affine(random_boxes(spec, 4, 0.1, seed=1)) is None
+    assert spec.plant.jacobian_affine(random_boxes(spec, 4, 0.1, seed=1)) is None
 
 
 @pytest.mark.parametrize("name,kind", [("pendulum", "constant"), ("manchester3d", "constant"),
                                        ("quadrotor10", "constant"), ("pendulum", "neural")])
 def test_affine_forms_tighten_the_bound_on_small_boxes(name, kind):
     spec = SPECS[name]
-    loop = ClosedLoop(spec.dynamics, random_controller(spec, 6), random_metric(spec, kind, 6), 0.2)
+    loop = ClosedLoop(spec.plant, random_controller(spec, 6), random_metric(spec, kind, 6), 0.2)
     box = random_boxes(spec, 24, 0.02, seed=7)
     with torch.no_grad():
         with_aff = q_upper_bound(loop, box)
@@ -365,10 +369,11 @@ def test_affine_forms_never_lose_a_box(name, kind):
     for rel in (1.0, 0.5, 0.1, 0.01):
         box = random_boxes(spec, 24, rel, seed=int(100 * rel))
         with torch.no_grad():
-            for delta in (-1e30, 1e30):  # Rohn never, Rohn on every box
-                loop = ClosedLoop(spec.dynamics, ctrl, metric, 0.1, delta=delta)
-                a, i = q_upper_bound(loop, box), q_upper_bound(loop, box, affine=False)
-                if delta < 0:
+            loop = ClosedLoop(spec.plant, ctrl, metric, 0.1)
+            for above in (float("inf"), -float("inf")):  # Rohn never, Rohn on every box
+                a = q_upper_bound(loop, box, rohn_above=above)
+                i = q_upper_bound(loop, box, affine=False, rohn_above=above)
+                if above > 0:
                     assert bool((a <= i).all()), (rel, (a - i).max())
                 else:
                     assert bool((a <= -1e-6)[i <= -1e-6].all())
@@ -395,19 +400,19 @@ def test_kernel_is_exact_where_g_has_zero_rows_and_mdot_accounts_otherwise():
     for name in ("pendulum", "pvtol", "quadrotor10", "manchester3d"):
         spec = SPECS[name]
         metric = random_metric(spec, "neural", 1)
-        assert float(kernel_residual(metric, spec.dynamics.g).max()) == 0.0, name
+        assert float(metric.kernel_residual(spec.plant.g).max()) == 0.0, name
     from ccmcert.spec import loads_system
     spec = loads_system("name: tilted\nstates: [x1, x2]\ninputs: [u]\nf:\n  - x2 + sin(x1)\n  - -x1 - x2\n"
                         "g:\n  - [1]\n  - [3]\nequilibrium:\n  x: [0, 0]\n"
                         "domain:\n  x1: [-1, 1]\n  x2: [-1, 1]\ncertificate: {metric: neural}\n")
     metric = random_metric(spec, "neural", 2)
-    res = kernel_residual(metric, spec.dynamics.g)
+    res = metric.kernel_residual(spec.plant.g)
     assert float(res.max()) > 0.0
     box = random_boxes(spec, 8, 0.1, seed=1)
     with torch.no_grad():
-        _, blind = neural_metric_box(metric, box, spec.dynamics.f_interval(box), spec.dynamics.g)
+        blind = metric.enclose(box, FlowBox(spec.plant.f_box(box), spec.plant.g)).mdot
     assert bool(torch.isinf(blind.lo).all() and torch.isinf(blind.hi).all())
-    loop = ClosedLoop(spec.dynamics, random_controller(spec, 2), metric, 0.1)
+    loop = ClosedLoop(spec.plant, random_controller(spec, 2), metric, 0.1)
     with torch.no_grad():
         ub = q_upper_bound(loop, box)
     assert bool(torch.isfinite(ub).all())
@@ -417,7 +422,7 @@ def test_kernel_is_exact_where_g_has_zero_rows_and_mdot_accounts_otherwise():
 def test_q_matrix_is_the_definition():
     # Q(x) = Mdot + Sym[M A] + 2 rho M with A = df/dx + g du/dx, for the neural metric
     spec = SPECS["manchester3d"]
-    dyn = spec.dynamics
+    dyn = spec.plant
     ctrl = random_controller(spec, 2)
     metric = random_metric(spec, "neural", 2)
     loop = ClosedLoop(dyn, ctrl, metric, 0.25)

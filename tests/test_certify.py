@@ -7,8 +7,8 @@ import torch
 
 from ccmcert.certify import (CERTIFIED, FALSIFIED, decode_leaves, falsify, recheck_leaves, region_search,
                              split, theorem2)
-from ccmcert.nets import IdentityMetric
-from ccmcert.bounds import ClosedLoop
+from ccmcert.metrics import IdentityMetric
+from ccmcert.loop import ClosedLoop
 from ccmcert.spec import load_system
 
 from problems import linear_loop, threshold_rho
@@ -30,7 +30,7 @@ def test_linear_threshold_is_respected(case):
     for factor, must_certify in ((0.95, True), (1.02, False), (1.5, False)):
         rho = factor * rstar
         spec, loop = linear_loop(A, B, K, rho, M)
-        rep = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12)
+        rep = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12)
         if must_certify:
             assert rep.verdict == CERTIFIED, rep.reason
             assert rep.proof.n_leaves >= 1
@@ -46,11 +46,11 @@ def test_identity_metric_never_certifies_the_pendulum():
     spec = load_system("systems/pendulum.yaml")
     from ccmcert.train import build_loop
     loop, _ = build_loop(spec)
-    loop = ClosedLoop(loop.dynamics, loop.controller, IdentityMetric(2), 0.5)
-    rep = region_search(loop, loop.dynamics.domain, 1e-6, 5000, 10)
+    loop = ClosedLoop(loop.plant, loop.controller, IdentityMetric(2), 0.5)
+    rep = region_search(loop, loop.plant.domain, 1e-6, 5000, 10)
     assert rep.verdict == FALSIFIED
     assert rep.counterexample_lambda > 0
-    f = falsify(loop, loop.dynamics.domain, loop.dynamics.x_star, 500)
+    f = falsify(loop, loop.plant.domain, loop.plant.x_star, 500)
     assert f["counterexample"] and f["worst_lambda"] >= 1.0 - 1e-9  # e_1^T Q e_1 = 2 rho = 1
 
 
@@ -88,23 +88,23 @@ def test_best_split_skips_sides_the_bound_ignores():
     never that side when the bound does not depend on it, and re-checking works."""
     A, B, K, M = CASES[0]
     spec, loop = linear_loop(A, B, K, 0.9 * threshold_rho(A, B, K, M), M)
-    best = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, split_rule="best")
-    widest = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, split_rule="widest")
+    best = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12, split_rule="best")
+    widest = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12, split_rule="widest")
     assert best.certified and widest.certified
     assert best.proof.n_leaves <= widest.proof.n_leaves
-    assert recheck_leaves(loop, loop.dynamics.domain, best.proof, 1e-9).certified
+    assert recheck_leaves(loop, loop.plant.domain, best.proof, 1e-9).certified
 
 
 def test_recheck_rejects_a_proof_for_a_weakened_controller():
     A, B, K, M = CASES[0]
     rstar = threshold_rho(A, B, K, M)
     spec, loop = linear_loop(A, B, K, 0.9 * rstar, M)
-    rep = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12)
+    rep = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12)
     assert rep.certified
-    assert recheck_leaves(loop, loop.dynamics.domain, rep.proof, 1e-9).certified
+    assert recheck_leaves(loop, loop.plant.domain, rep.proof, 1e-9).certified
     with torch.no_grad():
         loop.controller.K.mul_(0.2)
-    again = recheck_leaves(loop, loop.dynamics.domain, rep.proof, 1e-9)
+    again = recheck_leaves(loop, loop.plant.domain, rep.proof, 1e-9)
     assert not again.certified
 
 
@@ -112,7 +112,7 @@ def test_theorem2_structural_limit_is_explained():
     spec = load_system("systems/pendulum.yaml")
     from ccmcert.train import build_loop
     loop, _ = build_loop(spec)
-    rep = theorem2(loop, loop.dynamics.domain)
+    rep = theorem2(loop, loop.plant.domain)
     assert rep.verdict != CERTIFIED
     assert rep.evidence.get("structural_limit") is True
     assert "under-actuated" in rep.reason
@@ -124,10 +124,10 @@ def test_theorem2_certifies_fully_actuated_linear_system_with_margin():
     rstar = threshold_rho(A, B, K)
     # With du/dx = -k I, Weyl's split and Gershgorin lose nothing: Theorem 2 is exact here.
     spec, loop = linear_loop(A, B, K, 0.99 * rstar)
-    rep = theorem2(loop, loop.dynamics.domain)
+    rep = theorem2(loop, loop.plant.domain)
     assert rep.certified, rep.reason
     spec, loop = linear_loop(A, B, K, 1.01 * rstar)
-    assert not theorem2(loop, loop.dynamics.domain).certified
+    assert not theorem2(loop, loop.plant.domain).certified
 
 
 def test_memory_limit_batches_or_refuses():
@@ -140,8 +140,8 @@ def test_memory_limit_batches_or_refuses():
     small = plan_batch(loop, 1000, (256 << 20) + (1 << 20))
     assert 1 <= small < plan_batch(loop, 1000, 4 << 30)
     # the same verdict and proof in small batches
-    a = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12)
-    b = region_search(loop, loop.dynamics.domain, 1e-9, 20_000, 12, max_memory=(256 << 20) + (8 << 20))
+    a = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12)
+    b = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12, max_memory=(256 << 20) + (8 << 20))
     assert a.certified and b.certified
     assert np.array_equal(a.proof.bits, b.proof.bits)
     np.testing.assert_array_equal(a.proof.margins, b.proof.margins)

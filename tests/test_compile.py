@@ -255,7 +255,7 @@ def _hessian_casadi(h_fns, X):
 
 def test_system_dynamics_against_casadi(system):
     spec, f_fn, j_fn, h_fns = system
-    dyn = spec.dynamics
+    dyn = spec.plant
     n = spec.n
     rng = np.random.default_rng(7)
     X = sample_in(_spec_domain(spec), 50, rng)
@@ -278,7 +278,7 @@ def test_system_dynamics_against_casadi(system):
 @pytest.mark.parametrize("rel", [0.1, 0.01, 0.0])
 def test_system_interval_enclosures(system, rel):
     spec, f_fn, j_fn, h_fns = system
-    dyn = spec.dynamics
+    dyn = spec.plant
     n = spec.n
     rng = np.random.default_rng(11 + int(rel * 1000))
     blo, bhi = random_boxes(_spec_domain(spec), 20, rng, rel)
@@ -286,13 +286,13 @@ def test_system_interval_enclosures(system, rel):
     P = points_in_boxes(blo, bhi, 6, rng)
     flat = P.reshape(-1, n)
 
-    rf = dyn.f_interval(box)
+    rf = dyn.f_box(box)
     assert rf.lo.shape == (20, n)
     assert_encloses(rf, casadi_eval(f_fn, flat)[:, :, 0].reshape(20, 6, n), P, f"{spec.name} f")
-    rj = dyn.jacobian_interval(box)
+    rj = dyn.jacobian_box(box)
     assert rj.lo.shape == (20, n, n)
     assert_encloses(rj, casadi_eval(j_fn, flat).reshape(20, 6, n, n), P, f"{spec.name} df/dx")
-    rh = dyn.hessian_interval(box)
+    rh = dyn.hessian_box(box)
     assert rh.lo.shape == (20, n, n, n)
     assert_encloses(rh, _hessian_casadi(h_fns, flat).reshape(20, 6, n, n, n), P, f"{spec.name} d2f/dx2")
     if rel == 0.0:  # a point box: the enclosure is tight around the value
@@ -335,7 +335,7 @@ def test_every_parser_function_compiles_with_derivatives():
     from ccmcert.spec import loads_system
 
     spec = loads_system(ALL_FUNCTIONS_SYSTEM)
-    dyn = spec.dynamics
+    dyn = spec.plant
     x = spec.x
     f_fn = ca.Function("f", [x], [ca.densify(spec.f)])
     j_fn = ca.Function("J", [x], [ca.densify(ca.jacobian(spec.f, x))])
@@ -351,6 +351,6 @@ def test_every_parser_function_compiles_with_derivatives():
     box = Interval(torch.tensor(blo, dtype=F64), torch.tensor(bhi, dtype=F64))
     P = points_in_boxes(blo, bhi, 6, rng)
     flat = P.reshape(-1, 2)
-    assert_encloses(dyn.f_interval(box), casadi_eval(f_fn, flat)[:, :, 0].reshape(16, 6, 2), P, "f")
-    assert_encloses(dyn.jacobian_interval(box), casadi_eval(j_fn, flat).reshape(16, 6, 2, 2), P, "df/dx")
-    assert_encloses(dyn.hessian_interval(box), _hessian_casadi(h_fns, flat).reshape(16, 6, 2, 2, 2), P, "d2f/dx2")
+    assert_encloses(dyn.f_box(box), casadi_eval(f_fn, flat)[:, :, 0].reshape(16, 6, 2), P, "f")
+    assert_encloses(dyn.jacobian_box(box), casadi_eval(j_fn, flat).reshape(16, 6, 2, 2), P, "df/dx")
+    assert_encloses(dyn.hessian_box(box), _hessian_casadi(h_fns, flat).reshape(16, 6, 2, 2, 2), P, "d2f/dx2")

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from ccmcert.cli import app
 from ccmcert.gridbound import grid_bound
-from ccmcert.nets import ConstantMetric, IdentityMetric
+from ccmcert.metrics import ConstantMetric, IdentityMetric
 from ccmcert.spec import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ def test_pendulum_widened_c2_is_sound_and_tight(tmp_path):
 @pytest.mark.parametrize("name", ["pendulum", "inverted_pendulum", "manchester3d"])
 def test_c2_bounds_dense_samples(name):
     spec = load_system(ROOT / f"systems/{name}.yaml")
-    dyn = spec.dynamics
+    dyn = spec.plant
     gen = torch.Generator().manual_seed(0)
     P = torch.randn(spec.n, spec.n, generator=gen, dtype=torch.float64)
     for metric in (IdentityMetric(spec.n), ConstantMetric(spec.n, 0.1, P @ P.T + torch.eye(spec.n, dtype=torch.float64))):
@@ -50,9 +50,9 @@ def test_non_smooth_dynamics_get_no_lipschitz_grid():
     # df/dx = [[0, 1], [3 sign(x1 - 0.3), -1]]: CasADi's d2f/dx2 is zero, so a grid with
     # "Lipschitz constant 0" would report the value at one point. Only cells may count.
     spec = load_system(ROOT / "tests/systems/kink.yaml")
-    assert not spec.dynamics.smooth
-    assert load_system(ROOT / "systems/pendulum.yaml").dynamics.smooth
-    rep = grid_bound(spec.dynamics, IdentityMetric(2), 0.1, resolution=41)
+    assert not spec.plant.smooth
+    assert load_system(ROOT / "systems/pendulum.yaml").plant.smooth
+    rep = grid_bound(spec.plant, IdentityMetric(2), 0.1, resolution=41)
     assert rep.c2_grid is None
     S = torch.tensor([[0.0, 4.0], [4.0, -2.0]], dtype=torch.float64)  # Sym(df/dx) for x1 > 0.3
     assert rep.c2 >= float(torch.linalg.eigvalsh(S)[-1])

@@ -9,7 +9,8 @@ import pytest
 import torch
 from torch.func import jacrev, vmap
 
-from ccmcert.nets import ConstantMetric, Controller, IdentityMetric, NeuralMetric, make_metric
+from ccmcert.metrics import ConstantMetric, IdentityMetric, NeuralMetric, make_metric
+from ccmcert.nets import Controller
 from ccmcert.spec import load_system
 
 F64 = torch.float64
@@ -85,7 +86,7 @@ def test_anchor_holds_the_equilibrium_exactly(seed):
     assert float((u - ctrl.u_star).abs().max()) <= 1e-12
     # also for real systems: f(x*) + g u(x*) = 0
     for spec in SPECS.values():
-        dyn = spec.dynamics
+        dyn = spec.plant
         c = random_controller(spec.n, spec.m, seed=seed, anchor=True, x_star=dyn.x_star, u_star=dyn.u_star)
         xs = dyn.x_star[None]
         assert float((c(xs)[0] - dyn.u_star).abs().max()) <= 1e-12
@@ -117,7 +118,7 @@ def test_controller_slopes_are_restricted():
 
 
 def neural_metric(spec, seed, hidden=8, eps=0.01, w2=0.5):
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = NeuralMetric(spec.n, dyn.kernel, dyn.x_star, hidden=hidden, eps=eps, seed=seed)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -153,7 +154,7 @@ def test_neural_metric_positive_definite(name, seed):
 @pytest.mark.parametrize("name", NEURAL_SYSTEMS)
 def test_neural_metric_does_not_vary_along_g(name, seed):
     spec = SPECS[name]
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = neural_metric(spec, seed)
     X = sample_domain(spec, 30, seed)
     n = spec.n
@@ -172,7 +173,7 @@ def test_neural_metric_does_not_vary_along_g(name, seed):
 @pytest.mark.parametrize("name", NEURAL_SYSTEMS)
 def test_neural_metric_mdot_is_the_directional_derivative(name, seed):
     spec = SPECS[name]
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = neural_metric(spec, seed)
     X = sample_domain(spec, 30, seed + 100)
     g = torch.Generator().manual_seed(seed)
@@ -190,7 +191,7 @@ def test_neural_metric_mdot_is_the_directional_derivative(name, seed):
 def test_neural_metric_jvp_along_trajectory():
     # Mdot(x) = d/dt M(x(t)) along xdot = f(x) + g u: a central difference in time
     spec = SPECS["manchester3d"]
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = neural_metric(spec, 4)
     x = torch.tensor([[0.4, -0.3, 0.8]], dtype=F64)
     u = torch.tensor([[1.7]], dtype=F64)
@@ -202,7 +203,7 @@ def test_neural_metric_jvp_along_trajectory():
 
 def test_neural_metric_with_zero_W2_is_constant():
     spec = SPECS["manchester3d"]
-    dyn = spec.dynamics
+    dyn = spec.plant
     metric = NeuralMetric(spec.n, dyn.kernel, dyn.x_star, hidden=8, eps=0.01, seed=0)
     X = sample_domain(spec, 10, 0)
     M = metric(X)
@@ -219,7 +220,7 @@ def test_constant_and_identity_metrics():
     torch.testing.assert_close(cm.matrix(), M0, rtol=1e-12, atol=1e-12)  # M0 - eps I is SPD: reproduced
     X = torch.randn(5, n, dtype=F64)
     torch.testing.assert_close(cm(X), M0.expand(5, n, n), rtol=1e-12, atol=1e-12)
-    assert cm.constant and float(torch.linalg.eigvalsh(cm.matrix().detach())[0]) > 0.01 / 2
+    assert cm.fixed() is not None and float(torch.linalg.eigvalsh(cm.matrix().detach())[0]) > 0.01 / 2
     assert float(cm.mdot(X, X).detach().abs().max()) == 0.0
     im = IdentityMetric(n)
     torch.testing.assert_close(im(X), torch.eye(n, dtype=F64).expand(5, n, n))
@@ -230,7 +231,7 @@ def test_constant_and_identity_metrics():
 
 def test_make_metric():
     spec = SPECS["pendulum"]
-    dyn = spec.dynamics
+    dyn = spec.plant
     for kind, cls in (("identity", IdentityMetric), ("constant", ConstantMetric), ("neural", NeuralMetric)):
         m = make_metric(kind, 2, 0.01, dyn.kernel, dyn.x_star)
         assert isinstance(m, cls) and m.kind == kind

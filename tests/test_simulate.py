@@ -105,7 +105,7 @@ def test_figure_and_csv(cert, run, tmp_path):
 
 def test_divergence_is_stopped_and_shown(cert, tmp_path):
     # A destabilizing controller in place of the certified one: positive velocity feedback.
-    u_star = cert.system.dynamics.u_star
+    u_star = cert.system.plant.u_star
     bad = dataclasses.replace(cert, controller=lambda x: u_star + 5.0 * x[:, 1:2])
     res = simulate(bad, x0=[[0.8, 0.1]], n=0, t_final=0.5, compare="open-loop")
     tr = res.trajectories[0]

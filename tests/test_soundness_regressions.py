@@ -21,12 +21,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert.bounds import ClosedLoop, q_enclosure_at, lambda_max_lower
+from ccmcert.bounds import lambda_max_lower, q_enclosure_at
+from ccmcert.loop import ClosedLoop
 from ccmcert.certify import CERTIFIED, FALSIFIED, falsify, region_search, theorem2
 from ccmcert.cli import app
 from ccmcert.errors import SpecError
 from ccmcert.gridbound import grid_bound
-from ccmcert.nets import ConstantMetric, Controller, IdentityMetric
+from ccmcert.metrics import ConstantMetric, IdentityMetric
+from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,7 +80,7 @@ def lambda_max_above(S, c: Fraction) -> bool:
 def exact_q(loop: ClosedLoop, x: torch.Tensor):
     """Q(x) = Sym[M (df/dx + g du/dx)] + 2 rho M for a constant metric and a linear controller
     (W_o = 0, du/dx = -K), in rationals from the float data the verifier uses."""
-    dyn, ctrl = loop.dynamics, loop.controller
+    dyn, ctrl = loop.plant, loop.controller
     M = fr(loop.metric(x[None])[0].detach())
     A = fr(dyn.jacobian(x[None])[0])
     gK = mat_mul(fr(dyn.g), fr(ctrl.K))
@@ -101,7 +103,7 @@ def skew_system(a: float, d: float, s: float, method: str) -> str:
 
 def skew_loop(text: str, k: float, metric: str):
     spec = loads_system(text)
-    dyn = spec.dynamics
+    dyn = spec.plant
     ctrl = Controller(2, 2, (4,), 0.3, dyn.x_star, dyn.u_star, k * torch.eye(2, dtype=F64))
     with torch.no_grad():
         ctrl.W_o.zero_()
@@ -127,19 +129,19 @@ def test_every_method_agrees_with_the_exact_answer_on_skew_systems(a, d, s, metr
         spec, loop = skew_loop(skew_system(a, d, s, "box"), k, metric)
         Q = exact_q(loop, x0)
         positive, negative = lambda_max_above(Q, Fraction(0)), not lambda_max_above(Q, Fraction(-1e-6))
-        dom = spec.dynamics.domain
+        dom = spec.plant.domain
         rep = region_search(loop, dom, 1e-6, 2000, 8)
         assert not (rep.verdict == CERTIFIED and not negative), (rep.reason, Q)
         assert not (rep.verdict == FALSIFIED and not positive), (rep.reason, Q)
         t2 = theorem2(loop, dom)
         assert not (t2.verdict == CERTIFIED and lambda_max_above(Q, Fraction(0))), (t2.reason, Q)
         # c2 >= lambda_max(Sym[M df/dx]) exactly
-        rep_c = grid_bound(spec.dynamics, loop.metric, 0.1, dom, resolution=5)
-        S = exact_q(ClosedLoop(spec.dynamics, _zero(loop.controller), loop.metric, 0.0), x0)
+        rep_c = grid_bound(spec.plant, loop.metric, 0.1, dom, resolution=5)
+        S = exact_q(ClosedLoop(spec.plant, _zero(loop.controller), loop.metric, 0.0), x0)
         assert not lambda_max_above(S, Fraction(rep_c.c2)), (rep_c.c2, S)
         if rep_c.c2_grid is not None:
             assert not lambda_max_above(S, Fraction(rep_c.c2_grid))
-        f = falsify(loop, dom, spec.dynamics.x_star, 200, ascent_steps=5)
+        f = falsify(loop, dom, spec.plant.x_star, 200, ascent_steps=5)
         assert not (f["counterexample"] and not positive)
 
 
@@ -154,8 +156,8 @@ def test_skew3_grid_c2_is_sound():
     """Defect 1: c2 by the grid was -6.06 for this file (the true value with M = 1.01 I is +2.02)."""
     spec = loads_system(SKEW3)
     metric = ConstantMetric(2, 0.0, 1.01 * torch.eye(2, dtype=F64))
-    rep = grid_bound(spec.dynamics, metric, 0.1)
-    loop = ClosedLoop(spec.dynamics, _zero(Controller(2, 2, (4,), 0.3, spec.dynamics.x_star, spec.dynamics.u_star)),
+    rep = grid_bound(spec.plant, metric, 0.1)
+    loop = ClosedLoop(spec.plant, _zero(Controller(2, 2, (4,), 0.3, spec.plant.x_star, spec.plant.u_star)),
                       metric, 0.0)
     S = exact_q(loop, torch.zeros(2, dtype=F64))
     assert lambda_max_above(S, Fraction(2))  # the exact sup is about 2.02 > 0
@@ -167,7 +169,7 @@ def test_skew3_theorem2_is_not_certified():
     """Defect 1: the claim with a gain k < c2 / (2 c) is false; Theorem 2 must not certify it."""
     spec, loop = skew_loop(SKEW3, 0.5, "scalar")
     assert lambda_max_above(exact_q(loop, torch.zeros(2, dtype=F64)), Fraction(0))
-    assert theorem2(loop, spec.dynamics.domain).verdict != CERTIFIED
+    assert theorem2(loop, spec.plant.domain).verdict != CERTIFIED
 
 
 def test_point_enclosure_of_q_contains_the_exact_value():
@@ -279,11 +281,11 @@ def _chain(n: int) -> str:
 def test_grid_respects_its_budget_for_any_dimension(n):
     spec = loads_system(_chain(n))
     t0 = time.time()
-    rep = grid_bound(spec.dynamics, IdentityMetric(n), 0.1, max_points=5000)
+    rep = grid_bound(spec.plant, IdentityMetric(n), 0.1, max_points=5000)
     assert math.prod(rep.grid_shape) <= 5000
     assert time.time() - t0 < 30
-    x = spec.dynamics.domain[:, 0] + torch.rand(2000, n, dtype=F64) * 2.0
-    S = spec.dynamics.jacobian(x)
+    x = spec.plant.domain[:, 0] + torch.rand(2000, n, dtype=F64) * 2.0
+    S = spec.plant.jacobian(x)
     lam = torch.linalg.eigvalsh(S + S.transpose(1, 2))[:, -1]
     assert float(lam.max()) <= rep.c2
 

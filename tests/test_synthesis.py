@@ -27,7 +27,7 @@ B_UNC = np.array([[0.0], [1.0]])
 
 def _certify(spec, K, M, rho):
     loop = linear_closed_loop(spec, K, M, rho)
-    return region_search(loop, loop.dynamics.domain, 1e-6, 50_000, 20)
+    return region_search(loop, loop.plant.domain, 1e-6, 50_000, 20)
 
 
 def test_threshold_of_an_uncontrollable_mode():
