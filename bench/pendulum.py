@@ -55,7 +55,8 @@ def main() -> None:
         rc_h, t_help, _ = run_cli("--help")
         cert = load_certificate(cert_path)
         st = stage_times(cert)
-        leaves = int(cert.record["proof"]["margins"].numel()) if cert.record["proof"] else 0
+        proof = cert.record.proof_forest()
+        leaves = proof.n_leaves if proof is not None else 0
     rows = [
         {"figure": "train systems/pendulum.yaml (wall, s)", "value": f"{t_train:.1f}", "target": "< 180", "exit": rc_t},
         {"figure": "verify p.pt, leaf re-check (wall incl. start-up, s)", "value": f"{t_verify:.2f}", "target": "< 5", "exit": rc_v},

@@ -250,7 +250,7 @@ def train(
     if as_json:
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
                      "checks": [dataclasses.asdict(c) for c in final.checks],
-                     "c1": rec["c1"], "c2": rec["c2"], "eta": rec["eta"], "seconds": result.seconds,
+                     "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, "seconds": result.seconds,
                      "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history})
     else:
         out.print(_verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))

@@ -24,8 +24,10 @@ import numpy as np
 import torch
 
 from . import __version__
-from .artifact import Certificate, unpack_bits
-from .certify import CERTIFIED, decode_leaves
+from .artifact import Certificate
+from .proof import leaves
+from .report import CERTIFIED
+from .search import MAX_NODES
 from .codegen import BUILD, EXPORT_FORMAT, Weights, controller_weights, evaluate, read_metadata, require_onnx
 from .errors import ArtifactError, ConfigError, ExportCheckError, ExportError, NotCertifiedError, shown
 
@@ -36,7 +38,6 @@ EXPORT_VERSION = 1
 TOLERANCE = 1e-12         # |exported - certified| <= TOLERANCE (1 + |certified|), per component
 RANDOM_POINTS = 10_000
 MAX_CORNER_DIM = 12       # the 2^n corners of X are checked up to this many states
-MAX_NODES = 50_000_000    # as certify.recheck_leaves
 CHUNK = 1 << 16
 # Metadata fields that must equal what a fresh export of the same certificate file would hold.
 CHECKED_FIELDS = ("format", "version", "export_format", "certified", "verdict", "certificate_sha256", "system",
@@ -106,19 +107,15 @@ class CheckResult:
 def leaf_centres(cert: Certificate) -> np.ndarray:
     """The centres of the proof's leaf boxes, (L, n) float64; (0, n) when the file holds no proof."""
     n = cert.system.n
-    pr = cert.record.get("proof")
-    if pr is None:
-        return np.zeros((0, n))
     try:
-        bits = unpack_bits(pr["bits"], int(pr["n_bits"]))
-        dims = pr["dims"].numpy().astype(np.uint8)
-        levels = list(decode_leaves(bits, dims, cert.domain, MAX_NODES))
-    except KeyError as exc:
-        raise ArtifactError(cert.path, f"field proof is malformed: it has no {exc} entry") from None
-    except (TypeError, ValueError, AttributeError) as exc:
+        proof = cert.record.proof_forest()
+        if proof is None:
+            return np.zeros((0, n))
+        levels = [boxes for _, boxes in leaves(proof, cert.domain, MAX_NODES)]
+    except ValueError as exc:
         raise ArtifactError(cert.path, f"field proof is malformed: {exc}") from None
-    leaves = torch.cat(levels) if levels else torch.zeros(0, n, 2, dtype=DTYPE)
-    return (0.5 * (leaves[..., 0] + leaves[..., 1])).numpy()
+    boxes = torch.cat(levels) if levels else torch.zeros(0, n, 2, dtype=DTYPE)
+    return (0.5 * (boxes[..., 0] + boxes[..., 1])).numpy()
 
 
 def check_points(cert: Certificate, n_random: int = RANDOM_POINTS, seed: int = 0) -> tuple[np.ndarray, int]:

@@ -32,7 +32,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from .certify import NullProgress
+from .report import NullProgress
 from .region import in_region
 from .errors import ConfigError
 
@@ -209,7 +209,7 @@ def sample_starts(cert, N: int, source: str, seed: int) -> tuple[torch.Tensor, s
     gen = torch.Generator().manual_seed(seed)
     dom, xs = cert.domain, cert.x_star
     n = xs.shape[0]
-    roa = cert.record.get("roa")
+    roa = cert.record.roa
     warnings = []
     if source == "roa" and roa is None:
         warnings.append(f"the certificate is not certified (verdict {cert.verdict}): it has no certified region, "
@@ -332,7 +332,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     X0 = torch.cat(starts)
     N = X0.shape[0]
 
-    roa = cert.record.get("roa")
+    roa = cert.record.roa
     rate = float(roa["rate"]) if roa else None
     kappa = float(roa["overshoot"]) if roa else None
     # the certified bound about x* allows for the closed loop's equilibrium offset (docs/theory.md, section 6)

@@ -25,8 +25,11 @@ from . import interval as iv
 from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
-from .certify import (FALSIFIED, NullProgress, Report, falsify, plan_batch, region_search,
-                      sample_domain, theorem2)
+from .falsify import falsify, sample_domain
+from .obligations import Contraction
+from .report import FALSIFIED, NullProgress, Report
+from .search import plan_batch, region_search
+from .theorem2 import theorem2
 from .gridbound import grid_bound
 from .errors import ConfigError
 from .interval import Interval
@@ -147,7 +150,7 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     gen = torch.Generator().manual_seed(seed)
     loop, K = build_loop(spec, seed)
     if cert.method == "box":
-        plan_batch(loop, cert.max_boxes, max_memory)  # refuse up front, before training
+        plan_batch([Contraction(loop, cert.delta)], spec.n, cert.max_boxes, max_memory)  # refuse up front
     dyn = loop.plant
     domain = dyn.domain
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
@@ -286,8 +289,9 @@ def record_from_training(spec, result: TrainResult, seed: int):
     (record, VerifyResult)."""
     import copy
 
-    from .artifact import build_record, certificate_from_record, check_record, plain, verdict_record
-    from .certify import record_grid_points, theorem2_numbers
+    from .artifact import build_record, certificate_from_record, verdict_record
+    from .record import CertificateRecord, plain
+    from .theorem2 import record_grid_points, theorem2_numbers
     from .region import region_of_attraction
     from .verify import verify_certificate
 
@@ -301,7 +305,6 @@ def record_from_training(spec, result: TrainResult, seed: int):
     rec = build_record(spec, loop, report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
                        training=training)
-    final = verify_certificate(certificate_from_record(check_record(copy.deepcopy(rec), spec.path), spec.path))
-    rec["verdict"] = verdict_record(final.report)
-    rec["roa"] = plain(final.report.roa)
-    return rec, final
+    checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
+    final = verify_certificate(certificate_from_record(checked, spec.path))
+    return rec.replace(verdict=verdict_record(final.report), roa=plain(final.report.roa)), final

@@ -28,10 +28,13 @@ import numpy as np
 import torch
 
 from . import __version__, equilibrium
-from .artifact import Certificate, unpack_bits
-from .certify import (FALSIFIED, UNKNOWN, Proof, Report, confirmed_lower, falsify,
-                      recheck_leaves, record_grid_points, region_search, theorem2, theorem2_numbers)
+from .artifact import Certificate
+from .falsify import confirmed_lower, falsify
+from .obligations import Contraction
 from .region import region_of_attraction
+from .report import FALSIFIED, UNKNOWN, Report
+from .search import recheck, region_search
+from .theorem2 import record_grid_points, theorem2, theorem2_numbers
 
 DTYPE = torch.float64
 PASSED, FAILED, SKIPPED = "passed", "failed", "skipped"
@@ -115,8 +118,7 @@ def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Repo
 
 
 def _check_counterexample(st: _State) -> tuple:
-    v = st.cert.record["verdict"]
-    x = v.get("counterexample")
+    x = st.cert.record.verdict.get("counterexample")
     if x is None:
         return SKIPPED, "the file records no counterexample", None
     try:
@@ -160,16 +162,15 @@ def _check_equilibrium(st: _State) -> tuple:
 
 def _check_numbers(st: _State) -> tuple:
     cert, rec, spec = st.cert, st.cert.record, st.cert.system
+    recorded = {"L": rec.L, "U": rec.U, "du_L": rec.du_L, "du_U": rec.du_U, "c1": rec.c1, "c2": rec.c2, "eta": rec.eta}
     tol = st.options.tolerance
     nums = theorem2_numbers(st.loop, cert.domain, max_points=record_grid_points(cert.method, spec.n))
     st.numbers = {"c1": nums["c1"], "c2": nums["c2"], "eta": -(nums["c1"] + nums["c2"]),
                   "L": nums["L"].tolist(), "U": nums["U"].tolist(), "du_L": nums["du_L"].tolist(),
                   "du_U": nums["du_U"].tolist(), "_theorem2": nums}
-    for key in ("L", "U", "du_L", "du_U", "c1", "c2", "eta"):
-        if key in rec:
-            got = rec[key].tolist() if torch.is_tensor(rec[key]) else rec[key]
-            if not _close(st.numbers[key], got, tol):
-                st.disagreements.append(key)
+    for key, value in recorded.items():
+        if value is not None and not _close(st.numbers[key], value.tolist() if torch.is_tensor(value) else value, tol):
+            st.disagreements.append(key)
     if not np.array_equal(cert.domain.numpy(), spec.domain):
         st.disagreements.append("domain (differs from the embedded system file's domain)")
     if cert.rho != spec.certificate.rho and cert.method == spec.certificate.method:
@@ -187,25 +188,20 @@ def _altered(st: _State) -> Report:
 
 def _stored_proof(st: _State) -> Report:
     cert, rec = st.cert, st.cert.record
-    pr = rec["proof"]
-    if pr is None:
-        made = (rec.get("training") or {}).get("search") or {}
+    if rec.proof is None:
+        made = (rec.training or {}).get("search") or {}
         last = f" (training's last search: {made.get('verdict')}: {made.get('reason')})" if made.get("reason") else ""
         return Report(UNKNOWN, "box", cert.rho, f"the file holds no proof (no certified partition of X){last}; "
                       "`ccmcert verify --search` searches for one")
     try:
-        bits = unpack_bits(pr["bits"], int(pr["n_bits"]))
-        margins = pr["margins"].numpy().astype(np.float64)
-        dims = pr["dims"].numpy().astype(np.uint8)
-    except KeyError as exc:
-        return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: it has no {exc} entry")
-    except (TypeError, ValueError, AttributeError) as exc:
+        proof = rec.proof_forest()
+    except ValueError as exc:
         return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
     o = st.options
-    report = recheck_leaves(st.loop, cert.domain, Proof(bits, margins, dims), cert.delta, tolerance=o.tolerance,
-                            progress=o.progress, max_memory=o.max_memory)
+    report = recheck([Contraction(st.loop, cert.delta)], cert.domain, proof, cert.rho, tolerance=o.tolerance,
+                     progress=o.progress, max_memory=o.max_memory)
     ev = report.evidence or {}
-    made_by = str(rec.get("versions", {}).get("ccmcert", "?"))
+    made_by = str(rec.versions.get("ccmcert", "?"))
     if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
             and made_by != __version__:
         report = dataclasses.replace(report, reason=report.reason + (
@@ -237,7 +233,7 @@ def _check_region(st: _State) -> tuple:
             UNKNOWN, cert.method, cert.rho, "Q < 0 holds on X, but no region of attraction fits in X: the "
             f"closed loop's equilibrium may lie up to {equilibrium.offset_bound(st.residual, 1.0, 1.0, cert.rho):.3g} "
             "(times the metric's overshoot) from x*, beyond the distance to X's boundary")
-    rec_roa = cert.record.get("roa")
+    rec_roa = cert.record.roa
     if rec_roa is None or not _close(roa["ball_radius"], rec_roa.get("ball_radius", math.nan), 1e-6):
         st.disagreements.append("roa")
         return FAILED, "the recorded region disagrees", _altered(st)
@@ -269,5 +265,5 @@ def verify_certificate(cert: Certificate, options: Options | None = None, **kw) 
     if decided is None:
         decided = dataclasses.replace(st.proof_report, roa=st.roa)
     numbers = {k: v for k, v in st.numbers.items() if not k.startswith("_")}
-    return VerifyResult(decided, str(cert.record["verdict"].get("verdict")), tuple(checks),
+    return VerifyResult(decided, cert.record.verdict_name, tuple(checks),
                         tuple(st.disagreements), numbers, st.falsifier, st.residual, time.time() - t0)

@@ -5,8 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from ccmcert.certify import (CERTIFIED, FALSIFIED, decode_leaves, falsify, recheck_leaves, region_search,
-                             split, theorem2)
+from ccmcert.falsify import falsify
+from ccmcert.obligations import Contraction
+from ccmcert.proof import decode, split
+from ccmcert.report import CERTIFIED, FALSIFIED
+from ccmcert.search import plan_batch, recheck, region_search
+from ccmcert.theorem2 import theorem2
 from ccmcert.metrics import IdentityMetric
 from ccmcert.loop import ClosedLoop
 from ccmcert.spec import load_system
@@ -72,7 +76,7 @@ def test_split_tree_roundtrip_partitions_domain():
             break
     bits, dims = np.concatenate(bits), np.concatenate(dims)
     assert dims.size >= 3
-    got = torch.cat(list(decode_leaves(bits, dims, dom, 10**6)))
+    got = torch.cat(list(decode(bits, dims, dom, 10**6)))
     want = torch.cat(leaves)
     assert torch.equal(got, want)
     vol = ((got[:, :, 1] - got[:, :, 0]).prod(1)).sum()
@@ -80,7 +84,11 @@ def test_split_tree_roundtrip_partitions_domain():
     for bad_bits, bad_dims in ((bits[:-1], dims), (np.concatenate([bits, [0]]), dims), (bits, dims[:-1]),
                                (bits, np.concatenate([dims, [0]])), (bits, np.concatenate([[3], dims[1:]]).astype(np.uint8))):
         with pytest.raises(ValueError):
-            list(decode_leaves(bad_bits, bad_dims, dom, 10**6))
+            list(decode(bad_bits, bad_dims, dom, 10**6))
+
+
+def recheck_leaves(loop, proof, delta):
+    return recheck([Contraction(loop, delta)], loop.plant.domain, proof, loop.rho)
 
 
 def test_best_split_skips_sides_the_bound_ignores():
@@ -92,7 +100,7 @@ def test_best_split_skips_sides_the_bound_ignores():
     widest = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12, split_rule="widest")
     assert best.certified and widest.certified
     assert best.proof.n_leaves <= widest.proof.n_leaves
-    assert recheck_leaves(loop, loop.plant.domain, best.proof, 1e-9).certified
+    assert recheck_leaves(loop, best.proof, 1e-9).certified
 
 
 def test_recheck_rejects_a_proof_for_a_weakened_controller():
@@ -101,10 +109,10 @@ def test_recheck_rejects_a_proof_for_a_weakened_controller():
     spec, loop = linear_loop(A, B, K, 0.9 * rstar, M)
     rep = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12)
     assert rep.certified
-    assert recheck_leaves(loop, loop.plant.domain, rep.proof, 1e-9).certified
+    assert recheck_leaves(loop, rep.proof, 1e-9).certified
     with torch.no_grad():
         loop.controller.K.mul_(0.2)
-    again = recheck_leaves(loop, loop.plant.domain, rep.proof, 1e-9)
+    again = recheck_leaves(loop, rep.proof, 1e-9)
     assert not again.certified
 
 
@@ -131,17 +139,16 @@ def test_theorem2_certifies_fully_actuated_linear_system_with_margin():
 
 
 def test_memory_limit_batches_or_refuses():
-    from ccmcert.certify import plan_batch
     from ccmcert.errors import ConfigError
     A, B, K, M = CASES[0]
     spec, loop = linear_loop(A, B, K, 0.9 * threshold_rho(A, B, K, M), M)
     with pytest.raises(ConfigError, match="--max-memory"):
-        plan_batch(loop, 10_000_000, 300 << 20)
-    small = plan_batch(loop, 1000, (256 << 20) + (1 << 20))
-    assert 1 <= small < plan_batch(loop, 1000, 4 << 30)
+        plan_batch([Contraction(loop, 1e-9)], loop.plant.n, 10_000_000, 300 << 20)
+    small = plan_batch([Contraction(loop, 1e-9)], loop.plant.n, 1000, (256 << 20) + (1 << 20))
+    assert 1 <= small < plan_batch([Contraction(loop, 1e-9)], loop.plant.n, 1000, 4 << 30)
     # the same verdict and proof in small batches
     a = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12)
     b = region_search(loop, loop.plant.domain, 1e-9, 20_000, 12, max_memory=(256 << 20) + (8 << 20))
     assert a.certified and b.certified
-    assert np.array_equal(a.proof.bits, b.proof.bits)
-    np.testing.assert_array_equal(a.proof.margins, b.proof.margins)
+    assert np.array_equal(a.proof.trees[0].bits, b.proof.trees[0].bits)
+    np.testing.assert_array_equal(a.proof.margins("contraction"), b.proof.margins("contraction"))

@@ -161,7 +161,8 @@ def test_proof_from_another_build_is_not_certified_and_says_why(pendulum_cert, t
     # but the recorded numbers disagree, so the verdict is UNKNOWN and the message names both builds
     rec = torch.load(pendulum_cert, weights_only=True)
     rec["versions"]["ccmcert"] = "0.0.1"
-    rec["proof"]["margins"] = rec["proof"]["margins"] - 0.25
+    m = rec["proof"]["trees"][0]["margins"]
+    m["contraction"] = m["contraction"] - 0.25
     old = tmp_path / "old.pt"
     torch.save(rec, old)
     r = run("verify", old, "--json")

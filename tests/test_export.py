@@ -178,7 +178,7 @@ def test_leaf_centres_are_the_centres_of_the_proof_leaves(pendulum):
     cert = load_certificate(pendulum[0])
     centres = leaf_centres(cert)
     dom = cert.domain.numpy()
-    assert centres.shape == (cert.record["verdict"]["evidence"]["leaves"], cert.system.n)
+    assert centres.shape == (cert.record.verdict["evidence"]["leaves"], cert.system.n)
     assert np.all((centres > dom[:, 0]) & (centres < dom[:, 1]))
     assert len({tuple(c) for c in centres}) == len(centres)
 

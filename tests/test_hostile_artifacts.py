@@ -57,7 +57,7 @@ def good(tmp_path_factory):
     v = runner.invoke(app, ["verify", str(out), "--json"])
     assert v.exit_code == 0 and json.loads(v.stdout)["verdict"] == "CERTIFIED", v.output[-3000:]
     rec = torch.load(out, map_location="cpu", weights_only=True)
-    assert rec["proof"] is not None and rec["proof"]["n_bits"] >= 3
+    assert rec["proof"] is not None and rec["proof"]["trees"][0]["n_bits"] >= 3
     return out, rec
 
 
@@ -353,8 +353,17 @@ def _set(key, value):
     return lambda r: r.__setitem__(key, value(r) if callable(value) else value)
 
 
+def _tree(r):
+    return r["proof"]["trees"][0]
+
+
 def _proof(key, value):
-    return lambda r: r["proof"].__setitem__(key, value(r["proof"]))
+    """A field of the proof's one tree."""
+    return lambda r: _tree(r).__setitem__(key, value(_tree(r)))
+
+
+def _margins(value):
+    return lambda r: _tree(r)["margins"].__setitem__("contraction", value(_tree(r)["margins"]["contraction"]))
 
 
 # name: (mutation, extra verify args, disagreement that must be named, reason substring)
@@ -389,11 +398,18 @@ MUTATIONS = {
     "du_U_changed": (_set("du_U", lambda r: r["du_U"] * 0.5), (), "du_U", None),
     "roa_radius_inflated": (lambda r: r["roa"].__setitem__("ball_radius", 10.0), (), "roa", None),
     "roa_removed": (_set("roa", None), (), "roa", None),
-    "margins_all_shifted": (_proof("margins", lambda p: p["margins"] - 0.5), (), None, "proof.margins"),
-    "margin_one_leaf": (_proof("margins", lambda p: torch.cat([p["margins"][:1] - 100.0, p["margins"][1:]])),
-                        (), None, "proof.margins"),
-    "margins_truncated": (_proof("margins", lambda p: p["margins"][:-1]), (), None, "leaf margins"),
-    "margins_nan": (_proof("margins", lambda p: torch.full_like(p["margins"], math.nan)), (), None, "proof.margins"),
+    "margins_all_shifted": (_margins(lambda m: m - 0.5), (), None, "proof.margins"),
+    "margin_one_leaf": (_margins(lambda m: torch.cat([m[:1] - 100.0, m[1:]])), (), None, "proof.margins"),
+    "margins_truncated": (_margins(lambda m: m[:-1]), (), None, "proof.margins"),
+    "margins_nan": (_margins(lambda m: torch.full_like(m, math.nan)), (), None, "proof.margins"),
+    "margins_of_another_obligation": (lambda r: _tree(r).__setitem__("margins", {"invariance": _tree(r)["margins"]["contraction"]}),
+                                      (), None, "contraction"),
+    "proof_top_claims_two_roots": (lambda r: r["proof"]["top"].update(bits=torch.tensor([128, 0], dtype=torch.uint8), n_bits=3,
+                                                                      dims=torch.tensor([0], dtype=torch.uint8)),
+                                   (), None, "roots"),
+    "proof_second_tree_for_one_root": (lambda r: r["proof"]["trees"].append(r["proof"]["trees"][0]), (), None, "roots"),
+    "proof_trees_not_a_list": (lambda r: r["proof"].__setitem__("trees", {"0": _tree(r)}), (), None, "malformed"),
+    "proof_top_missing": (lambda r: r["proof"].pop("top"), (), None, "malformed"),
     "proof_bits_empty": (_proof("bits", lambda p: p["bits"][:0]), (), None, "malformed"),
     "proof_n_bits_truncated": (_proof("n_bits", lambda p: p["n_bits"] - 2), (), None, "malformed"),
     "proof_bits_not_a_tensor": (_proof("bits", lambda p: p["bits"].tolist()), (), None, "malformed"),
@@ -423,11 +439,11 @@ def test_metric_eps_negative_is_refused(good, tmp_path):
 
 def test_every_single_proof_bit_flip_is_caught(good, tmp_path):
     """Flip each meaningful bit of the split tree in turn (padding bits carry nothing)."""
-    n_bits = int(good[1]["proof"]["n_bits"])
+    n_bits = int(good[1]["proof"]["trees"][0]["n_bits"])
     for i in range(n_bits):
         def flip(r, i=i):
-            b = r["proof"]["bits"].clone()
+            b = _tree(r)["bits"].clone()
             b[i // 8] ^= 0x80 >> (i % 8)
-            r["proof"]["bits"] = b
+            _tree(r)["bits"] = b
         path = write(tmp_path, mutated(good, flip), name=f"flip{i}.pt")
         assert_not_certified(path)

@@ -48,10 +48,9 @@ def run(cert):
 def _tampered(cert_path: Path, tmp_path: Path, **roa_changes) -> Path:
     rec = artifact.read_record(cert_path)
     if roa_changes.pop("uncertified", False):
-        rec["roa"] = None
-        rec["verdict"] = {**rec["verdict"], "verdict": "UNKNOWN"}
+        rec = rec.replace(roa=None, verdict={**rec.verdict, "verdict": "UNKNOWN"})
     else:
-        rec["roa"] = {**rec["roa"], **roa_changes}
+        rec = rec.replace(roa={**rec.roa, **roa_changes})
     out = tmp_path / "tampered.pt"
     artifact.save(rec, out)
     return out

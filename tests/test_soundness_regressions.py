@@ -23,7 +23,10 @@ from typer.testing import CliRunner
 
 from ccmcert.bounds import lambda_max_lower, q_enclosure_at
 from ccmcert.loop import ClosedLoop
-from ccmcert.certify import CERTIFIED, FALSIFIED, falsify, region_search, theorem2
+from ccmcert.falsify import falsify
+from ccmcert.report import CERTIFIED, FALSIFIED
+from ccmcert.search import region_search
+from ccmcert.theorem2 import theorem2
 from ccmcert.cli import app
 from ccmcert.errors import SpecError
 from ccmcert.gridbound import grid_bound

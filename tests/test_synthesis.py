@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from ccmcert import synthesis as sy
-from ccmcert.certify import CERTIFIED, region_search
+from ccmcert.report import CERTIFIED
+from ccmcert.search import region_search
 from ccmcert.errors import ConfigError
 from ccmcert.spec import load_system, loads_system
 

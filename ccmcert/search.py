@@ -1,0 +1,315 @@
+"""Branch and bound over sub-boxes of the domain (docs/theory.md, section 5.3), and the
+re-check of a stored proof (section 5.4).
+
+The search asks a list of obligations (ccmcert.obligations) for a bound on every box of a
+level, through an evaluator: a box whose every bound reaches its threshold is a leaf; at the
+centres of the others each obligation may refute the claim (a proven counterexample:
+FALSIFIED); the rest are bisected along the side whose worse child scores best, until none is
+left (CERTIFIED, with the proof) or a budget is spent (UNKNOWN, with the open boxes).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .errors import ConfigError
+from .loop import ClosedLoop
+from .obligations import Contraction, InProcess, Obligation
+from .proof import Proof, Tree, leaves, single_root, split
+from .report import CERTIFIED, FALSIFIED, UNKNOWN, NullProgress, Report
+
+DTYPE = torch.float64
+Tensor = torch.Tensor
+DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
+MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (measured 1.3-1.9x slower per box at 8192)
+REFUTE_BATCH = 65536
+MAX_NODES = 50_000_000  # nodes a stored proof may have
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How far a search may go."""
+
+    max_boxes: int
+    max_depth: int
+    time_limit: float | None = None
+    max_memory: int | None = None
+    keep_failed: int = 4096     # open boxes returned to the learner on UNKNOWN
+    split_rule: str = "best"    # best | widest
+
+
+def plan_batch(obligations: Sequence[Obligation], n: int, max_boxes: int, max_memory: int | None = None) -> int:
+    """Boxes per torch call such that the search fits in `max_memory` bytes: the stored
+    boxes of a level (at most `max_boxes`, three copies while splitting, plus one margin
+    each) take their share first, the batch's working memory the rest. Refuses up front,
+    with what to change, when even one box does not fit."""
+    max_memory = max_memory or DEFAULT_MAX_MEMORY
+    store = max_boxes * (3 * 2 * n * 8 + 16)
+    per_box = sum(ob.bytes_per_box() for ob in obligations)
+    free = max_memory - store - (256 << 20)  # interpreter, torch and the model itself
+    if free < per_box:
+        raise ConfigError(f"the verifier needs about {(store + per_box + (256 << 20)) >> 20} MiB for "
+                          f"certificate.max_boxes = {max_boxes} boxes of a {n}-state system, over the limit of "
+                          f"{max_memory >> 20} MiB: raise --max-memory or lower certificate.max_boxes")
+    return int(max(1, min(MAX_BATCH, free // per_box)))
+
+
+def _scores(obligations: Sequence[Obligation], b: Tensor) -> Tensor:
+    """(N, K) bounds -> (N,) the score the split choice minimises: the single obligation's bound,
+    or the largest excess over its threshold among several."""
+    if b.shape[1] == 1:
+        return b[:, 0]
+    th = torch.tensor([ob.threshold for ob in obligations], dtype=DTYPE)
+    return (b - th).max(dim=1).values
+
+
+def _passes(obligations: Sequence[Obligation], b: Tensor) -> Tensor:
+    ok = torch.ones(b.shape[0], dtype=torch.bool)
+    for k, ob in enumerate(obligations):
+        ok &= b[:, k] <= ob.threshold
+    return ok
+
+
+def choose_splits(obligations, evaluator, boxes: Tensor, scale: Tensor, rule: str = "best") -> tuple:
+    """The side to bisect for each failing box, its children and their bounds (N, K).
+
+    `best` tries every side and keeps the one whose worse child has the smaller score
+    (ties to the widest scaled side): it costs n bound evaluations per box instead of
+    one, and stops the search from splitting coordinates the bound does not depend on.
+    `widest` bisects the widest scaled side. Either way the chosen sides are recorded in
+    the proof, so the re-check does not depend on the rule."""
+    N, n = boxes.shape[0], boxes.shape[1]
+    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
+    widest = width.argmax(dim=1)  # lowest index on ties
+    if rule == "widest" or n == 1:
+        kids = split(boxes, widest)
+        return widest, kids, evaluator.bounds(obligations, kids)
+    scores, kid_bounds = [], []
+    for k in range(n):
+        dims = torch.full((N,), k, dtype=torch.long)
+        b = evaluator.bounds(obligations, split(boxes, dims))  # (2N, K)
+        s = _scores(obligations, b).reshape(N, 2)
+        # a side of zero width cannot be split; prefer the widest side on equal scores
+        scores.append(torch.where(boxes[:, k, 1] > boxes[:, k, 0], s.max(dim=1).values,
+                                  torch.full((N,), math.inf, dtype=DTYPE)))
+        kid_bounds.append(b.reshape(N, 2, -1))
+    S = torch.stack(scores, dim=1)  # (N, n)
+    S = torch.where(torch.isnan(S), torch.full_like(S, math.inf), S)
+    best = S.min(dim=1, keepdim=True).values
+    tie = S <= best  # sides achieving the best score
+    dims = torch.where(tie, width, torch.full_like(width, -1.0)).argmax(dim=1)
+    dims = torch.where(torch.isinf(best[:, 0]), widest, dims)
+    chosen = torch.stack(kid_bounds, dim=1)[torch.arange(N), dims]  # (N, 2, K)
+    return dims, split(boxes, dims), chosen.reshape(2 * N, -1)
+
+
+def _volume(boxes: Tensor, scale: Tensor) -> float:
+    return float(((boxes[:, :, 1] - boxes[:, :, 0]) / scale).prod(dim=1).sum())
+
+
+def _refute(obligations: Sequence[Obligation], x: Tensor) -> tuple[int, int, float] | None:
+    """(obligation, point index, lower bound) of the strongest proven violation at the points x, if any."""
+    best = None
+    for k, ob in enumerate(obligations):
+        for s in range(0, x.shape[0], REFUTE_BATCH):
+            low = ob.refute(x[s:s + REFUTE_BATCH])
+            excess = low - ob.refuted_above
+            if bool((excess > 0).any()):
+                j = int(excess.argmax())
+                if best is None or float(low[j]) > best[2]:
+                    best = (k, s + j, float(low[j]))
+    return best
+
+
+@dataclass
+class _Search:
+    """The state of one search (private to `search`)."""
+
+    obligations: Sequence[Obligation]
+    domain: Tensor
+    budget: Budget
+    evaluator: object
+    rho: float
+    t0: float = field(default_factory=time.time)
+    examined: int = 0
+    depth: int = 0
+    certified: float = 0.0
+    worst_box: list | None = None
+    worst_bound: float = -math.inf
+    bits: list = field(default_factory=list)
+    dims: list = field(default_factory=list)
+    margins: list = field(default_factory=list)
+
+    @property
+    def scale(self) -> Tensor:
+        return (self.domain[:, 1] - self.domain[:, 0]).clamp(min=1e-300)
+
+    def report(self, verdict, reason: str, **kw) -> Report:
+        return Report(verdict, "box", self.rho, reason, seconds=time.time() - self.t0, **kw)
+
+    def falsified(self, k: int, x: Tensor, low: float) -> Report:
+        ob = self.obligations[k]
+        reason, value = ob.violation(x, low)
+        return self.report(FALSIFIED, reason,
+                           evidence={"boxes": self.examined, "depth": self.depth, "lambda_lower": low,
+                                     "obligation": ob.name},
+                           counterexample=x.tolist(), counterexample_lambda=value)
+
+    def out_of_budget(self, failing: Tensor, scores: Tensor, why: str) -> Report:
+        order = torch.argsort(scores, descending=True)[:self.budget.keep_failed]
+        open_boxes = failing[order]
+        return self.report(UNKNOWN, f"{why} was reached with boxes still open: {100 * self.certified:.2f}% of X "
+                           f"certified, the worst open box has lambda_max(Q) <= {self.worst_bound:.4g}. Try more "
+                           "training (train.rounds or --time-limit), a smaller rho, a smaller domain, or a larger "
+                           "certificate.max_boxes.",
+                           evidence={"boxes": self.examined, "depth": self.depth, "certified_fraction": self.certified,
+                                     "worst_box": self.worst_box, "worst_bound": self.worst_bound,
+                                     "open_boxes": int(open_boxes.shape[0]), "delta": _delta(self.obligations)},
+                           open_boxes=open_boxes)
+
+    def proof(self) -> Proof:
+        margins = np.concatenate(self.margins) if self.margins else np.zeros((0, len(self.obligations)))
+        tree = Tree(np.concatenate(self.bits), np.concatenate(self.dims) if self.dims else np.zeros(0, dtype=np.uint8),
+                    {ob.name: margins[:, k].copy() for k, ob in enumerate(self.obligations)})
+        return single_root(tree)
+
+
+def _delta(obligations) -> float | None:
+    return next((ob.delta for ob in obligations if isinstance(ob, Contraction)), None)
+
+
+def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str | None:
+    b = st.budget
+    if (b.time_limit is not None and time.time() - st.t0 > b.time_limit) or should_stop():
+        return "the time limit (or an interruption)"
+    if st.examined + 2 * failing > b.max_boxes:
+        return f"the box budget ({b.max_boxes})"
+    if st.depth >= b.max_depth:
+        return f"the depth limit ({b.max_depth})"
+    return None
+
+
+def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rho: float, evaluator=None,
+           progress=None, should_stop: Callable[[], bool] = lambda: False) -> Report:
+    """Branch and bound over sub-boxes of `domain` (n, 2) (module docstring), within
+    `budget.max_memory` bytes (see `plan_batch`)."""
+    progress = progress or NullProgress()
+    if evaluator is None:
+        evaluator = InProcess(plan_batch(obligations, domain.shape[0], budget.max_boxes, budget.max_memory))
+    st = _Search(obligations, domain, budget, evaluator, rho)
+    level, level_b = domain[None].clone(), None
+    progress.start(1.0, "verifying")
+    try:
+        while level.shape[0]:
+            b = evaluator.bounds(obligations, level) if level_b is None else level_b
+            st.examined += level.shape[0]
+            ok = _passes(obligations, b)
+            st.certified += _volume(level[ok], st.scale)
+            st.margins.append(b[ok].numpy())
+            failing, scores = level[~ok], _scores(obligations, b[~ok])
+            if failing.shape[0]:
+                i = int(scores.argmax())
+                st.worst_box, st.worst_bound = failing[i].tolist(), float(scores[i])
+                found = _refute(obligations, failing.mean(dim=2))
+                if found is not None:
+                    return st.falsified(found[0], failing[found[1]].mean(dim=1), found[2])
+            progress.update(st.certified, boxes=st.examined, depth=st.depth, pending=int(failing.shape[0]))
+            why = _why_stop(st, failing.shape[0], should_stop) if failing.shape[0] else None
+            if why is not None:
+                return st.out_of_budget(failing, scores, why)
+            st.bits.append((~ok).to(torch.uint8).numpy())
+            if failing.shape[0]:
+                dims, level, level_b = choose_splits(obligations, evaluator, failing, st.scale, budget.split_rule)
+                st.dims.append(dims.to(torch.uint8).numpy())
+            else:
+                level = failing
+            st.depth += 1
+    finally:
+        progress.stop()
+    proof = st.proof()
+    worst = float(proof.margins(obligations[0].name).max())
+    return st.report(CERTIFIED, f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= "
+                     f"-{_delta(obligations):g}", proof=proof,
+                     evidence={"boxes": st.examined, "leaves": proof.n_leaves, "depth": st.depth,
+                               "delta": _delta(obligations), "worst_leaf_bound": worst, "certified_fraction": 1.0})
+
+
+def region_search(loop: ClosedLoop, domain: Tensor, delta: float, max_boxes: int, max_depth: int,
+                  progress=None, time_limit: float | None = None, keep_failed: int = 4096,
+                  should_stop: Callable[[], bool] = lambda: False, max_memory: int | None = None,
+                  split_rule: str = "best", evaluator=None) -> Report:
+    """The contraction claim alone: `search` with the one obligation Q <= -delta I."""
+    budget = Budget(max_boxes, max_depth, time_limit, max_memory, keep_failed, split_rule)
+    return search([Contraction(loop, delta)], domain, budget, loop.rho, evaluator, progress, should_stop)
+
+
+# ------------------------------------------------------------------ re-check
+
+
+def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho: float, tolerance: float = 1e-9,
+            evaluator=None, progress=None, max_memory: int | None = None, max_nodes: int = MAX_NODES) -> Report:
+    """Re-check a stored proof without searching: decode the leaves (which partition X by
+    construction), recompute every obligation's bound on each, require its threshold, and
+    compare with the recorded margins."""
+    progress = progress or NullProgress()
+    t0 = time.time()
+    if evaluator is None:
+        evaluator = InProcess(plan_batch(obligations, domain.shape[0], proof.n_nodes, max_memory))
+    got, worst, worst_box, failed = [], -math.inf, None, 0
+    progress.start(float(proof.n_leaves), "re-checking leaves")
+    try:
+        for _, boxes in leaves(proof, domain, max_nodes):
+            b = evaluator.bounds(obligations, boxes)
+            got.append(b)
+            failed += int((~_passes(obligations, b)).sum())
+            s = _scores(obligations, b)
+            if s.numel() and float(s.max()) > worst:
+                i = int(s.argmax())
+                worst, worst_box = float(s[i]), boxes[i].tolist()
+            progress.update(float(sum(t.shape[0] for t in got)))
+    except (ValueError, KeyError) as exc:
+        return Report(UNKNOWN, "box", rho, f"the stored proof is malformed: {exc}", seconds=time.time() - t0)
+    finally:
+        progress.stop()
+    new = torch.cat(got).numpy() if got else np.zeros((0, len(obligations)))
+    return _recheck_verdict(obligations, proof, new, failed, worst, worst_box, rho, tolerance, t0)
+
+
+def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, worst: float, worst_box, rho: float,
+                     tolerance: float, t0: float) -> Report:
+    delta = _delta(obligations)
+    ev = {"leaves": int(new.shape[0]), "nodes": proof.n_nodes, "roots": len(proof.trees), "delta": delta,
+          "worst_leaf_bound": worst, "failed_leaves": failed}
+
+    def unknown(reason: str) -> Report:
+        return Report(UNKNOWN, "box", rho, reason, evidence=ev, seconds=time.time() - t0)
+
+    if new.shape[0] != proof.n_leaves:
+        return unknown(f"the proof records {proof.n_leaves} leaves but its trees have {new.shape[0]}")
+    if failed:
+        return unknown(f"{failed} of {new.shape[0]} leaves fail lambda_max(Q) <= -{delta:g} on re-check "
+                       f"(worst {worst:.4g} on box {worst_box}); `verify --search` looks again")
+    diff = np.zeros(0)
+    for k, ob in enumerate(obligations):
+        try:
+            rec = proof.margins(ob.name)
+        except KeyError:
+            return unknown(f"field proof.margins has no bounds of the obligation {ob.name}")
+        if rec.shape != new[:, k].shape:
+            return unknown(f"field proof.margins of {ob.name} has {rec.shape[0]} entries for {new.shape[0]} leaves")
+        diff = np.concatenate([diff, np.abs(new[:, k] - rec)])
+        mismatch = ~(np.abs(new[:, k] - rec) <= tolerance * (1.0 + np.abs(new[:, k])))  # NaN counts as a mismatch
+        if mismatch.any():
+            ev["max_margin_disagreement"] = float(np.nanmax(diff)) if np.isfinite(diff).any() else math.inf
+            return unknown(f"field proof.margins disagrees with the recomputation on {int(mismatch.sum())} leaves "
+                           f"(max difference {float(np.abs(new[:, k] - rec).max()):.3g}): the file was altered or "
+                           "made by another build")
+    ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
+    return Report(CERTIFIED, "box", rho, f"all {new.shape[0]} stored leaves re-checked: lambda_max(Q) <= -{delta:g} "
+                  "on each, and they partition X", evidence=ev, proof=proof, seconds=time.time() - t0)
