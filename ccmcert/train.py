@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
-import numpy as np
-import scipy.linalg
 import torch
 
 from . import interval as iv
+from . import lqr
 from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
@@ -51,45 +51,20 @@ class TrainResult:
     lqr_gain: list | None = None
 
 
-def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, shift: float = 0.0):
-    """LQR gain K and Riccati solution X for (A + shift I, B): the closed loop A - B K then
-    has every eigenvalue's real part below -shift (prescribed degree of stability)."""
-    As = A + shift * np.eye(A.shape[0])
-    X = scipy.linalg.solve_continuous_are(As, B, Q, R)
-    K = np.linalg.solve(R, B.T @ X)
-    return K, X
-
-
 def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
     """The untrained closed loop: controller (LQR-prestabilized by default) and metric,
     warm-started from the Riccati solution of the linearization (docs/theory.md, section 8)."""
-    dyn = spec.plant
+    plant = spec.plant
     cc, cert = spec.controller, spec.certificate
-    n, m = spec.n, spec.m
-    A = dyn.jacobian(dyn.x_star[None])[0].numpy()
-    B = spec.g
-    K = None
-    M0 = None
+    K = M0 = None
     if cc.prestabilize == "lqr":
-        Qw = np.asarray(cc.lqr.get("Q", np.eye(n)), dtype=float)  # validated by spec._lqr_weights
-        Rw = np.asarray(cc.lqr.get("R", np.eye(m)), dtype=float)
-        # Prescribed degree of stability 1.5 rho; if the linearization cannot reach it, a
-        # weaker one, and failing that no prestabilization: training and the verifier then
-        # say what holds (an uncontrollable mode slower than rho makes the claim false at x*).
-        for shift in (1.5 * cert.rho, 1.05 * cert.rho, 0.0):
-            try:
-                K_np, X = lqr(A, B, Qw, Rw, shift=shift)
-            except (np.linalg.LinAlgError, ValueError):
-                continue
-            if np.all(np.isfinite(K_np)) and np.all(np.isfinite(X)):
-                K = torch.tensor(K_np, dtype=DTYPE)
-                M0 = torch.tensor(X / np.linalg.eigvalsh(X)[-1], dtype=DTYPE)
-                break
-    ctrl = Controller(n, m, cc.hidden, cc.alpha, dyn.x_star, dyn.u_star, K, cc.scale, cc.anchor, seed)
-    if cert.metric == "identity":
-        M0 = None
-    metric = make_metric(cert.metric, n, cert.eps, dyn.kernel, dyn.x_star, M0, seed=seed)
-    return ClosedLoop(dyn, ctrl, metric, cert.rho), (K.tolist() if K is not None else None)
+        found = lqr.prestabilizing(spec, cert.rho)
+        if found is not None:
+            K, M0 = found
+    ctrl = Controller(spec.n, spec.m, cc.hidden, cc.alpha, plant.x_star, plant.u_star, K, cc.scale, cc.anchor, seed)
+    metric = make_metric(cert.metric, spec.n, cert.eps, plant.kernel, plant.x_star,
+                         None if cert.metric == "identity" else M0, seed=seed)
+    return ClosedLoop(plant, ctrl, metric, cert.rho), (K.tolist() if K is not None else None)
 
 
 def _m_scale(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
@@ -137,6 +112,168 @@ def thm2_loss(loop: ClosedLoop, c12: float, margin: float, nu: float) -> tuple[t
     return l1 + nu * l2, {"rows_max": float(rows.detach().max()), "rows_ok": int((rows < 0).sum())}
 
 
+@dataclass
+class _Session:
+    """One training run's state: the loop, the optimizer, the boxes to train on, the clock."""
+
+    spec: object
+    loop: ClosedLoop
+    K: list | None
+    opt: torch.optim.Optimizer
+    gen: torch.Generator
+    seed: int
+    time_limit: float
+    max_memory: int | None
+    should_stop: Callable[[], bool]
+    t0: float = 0.0
+    start_round: int = 0
+    history: list = field(default_factory=list)
+    hard: torch.Tensor | None = None
+
+    def elapsed(self) -> float:
+        return time.time() - self.t0
+
+    def out_of_time(self) -> bool:
+        return self.elapsed() > self.time_limit
+
+    def state(self, rnd: int) -> dict:
+        return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
+                "optimizer": self.opt.state_dict(), "round": rnd, "elapsed": self.elapsed(),
+                "hard_boxes": self.hard, "history": self.history, "seed": self.seed}
+
+    def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
+        return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.K)
+
+
+def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume) -> _Session:
+    """A fresh run, or one resumed from a checkpoint of the same system file."""
+    cfg = spec.train
+    torch.manual_seed(seed)
+    loop, K = build_loop(spec, seed)
+    params = list(loop.controller.parameters()) + list(loop.metric.parameters())
+    s = _Session(spec, loop, K, torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
+                 cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop,
+                 hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
+    elapsed0 = 0.0
+    if resume is not None:
+        if resume.get("system_yaml", spec.source) != spec.source:
+            raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
+                              "delete it or train without --resume")
+        loop.controller.load_state_dict(resume["controller"])
+        loop.metric.load_state_dict(resume["metric"])
+        s.opt.load_state_dict(resume["optimizer"])
+        s.start_round, elapsed0 = int(resume["round"]), float(resume["elapsed"])
+        s.hard = resume.get("hard_boxes", s.hard)
+        s.history = list(resume.get("history", []))
+    s.t0 = time.time() - elapsed0
+    return s
+
+
+class _BoxMethod:
+    """Training for the region certificate: sampled and interval hinges, a verifier run per round."""
+
+    def __init__(self, s: _Session):
+        cert = s.spec.certificate
+        plan_batch([Contraction(s.loop, cert.delta)], s.spec.n, cert.max_boxes, s.max_memory)  # refuse up front
+        self.final_done = False  # whether a full-budget search already ran
+
+    def rounds(self, s: _Session) -> int:
+        return s.spec.train.rounds
+
+    def loss(self, s: _Session) -> tuple[torch.Tensor, dict]:
+        cfg, plant, hard = s.spec.train, s.loop.plant, s.hard
+        k_hard = min(cfg.batch // 2, 8 * hard.shape[0])
+        x = sample_domain(plant.domain, plant.x_star, cfg.batch - k_hard, s.gen)
+        if k_hard:
+            x = torch.cat([x, _sample_in(hard, k_hard, s.gen)])
+        hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=s.gen)] if hard.shape[0] else None
+        loss, stats = box_loss(s.loop, x, cfg.margin, hb)
+        return cfg.nu * loss, stats
+
+    def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:
+        """A verifier run when the samples all contract, in the last round, or out of time: early
+        rounds get a small budget (their job is to find the boxes to train on)."""
+        cert, domain = s.spec.certificate, s.loop.plant.domain
+        elapsed = entry["elapsed"]
+        if not (stats["sampled_max"] < 0 or rnd == rounds - 1 or elapsed > s.time_limit):
+            entry["certified_fraction"] = 0.0
+            return None
+        remaining = max(5.0, s.time_limit - elapsed)
+        final = rnd >= rounds - 1 or elapsed > s.time_limit
+        self.final_done = final
+        budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
+        report = region_search(s.loop, domain, cert.delta, budget, cert.max_depth, max_memory=s.max_memory,
+                               should_stop=s.should_stop,
+                               time_limit=remaining if final else min(remaining, max(10.0, 0.25 * s.time_limit)))
+        entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
+        entry["boxes"] = report.evidence.get("boxes")
+        if report.verdict == FALSIFIED:
+            cex = torch.tensor(report.counterexample, dtype=DTYPE)
+            w = 0.02 * (domain[:, 1] - domain[:, 0])
+            s.hard = torch.cat([s.hard, torch.stack([cex - w, cex + w], -1)[None]])[-4096:]
+        elif not report.certified:
+            s.hard = torch.cat([s.hard, report.open_boxes])[-4096:]
+        return report
+
+    def final(self, s: _Session, report: Report | None) -> Report | None:
+        """The full-budget search if none ran yet (None if interrupted during it)."""
+        if report is not None and (report.certified or self.final_done):
+            return report
+        cert = s.spec.certificate
+        report = region_search(s.loop, s.loop.plant.domain, cert.delta, cert.max_boxes, cert.max_depth,
+                               max_memory=s.max_memory, should_stop=s.should_stop,
+                               time_limit=max(10.0, s.time_limit - s.elapsed()))
+        return None if s.should_stop() else report
+
+
+class _Theorem2Method:
+    """Training for the corrected Theorem 2: the summed row hinges with c1 + c2 from the grid."""
+
+    def __init__(self, s: _Session):
+        spec = s.spec
+        with torch.no_grad():
+            gb = grid_bound(s.loop.plant, s.loop.metric, s.loop.rho, s.loop.plant.domain)
+        self.c12 = gb.c1 + gb.c2
+        # the structural limit (docs/theory.md, section 4): no training can make the rows hold
+        self.hopeless = spec.m < spec.n and self.c12 >= 0 and spec.certificate.metric == "identity"
+
+    def rounds(self, s: _Session) -> int:
+        return s.start_round if self.hopeless else s.spec.train.rounds
+
+    def loss(self, s: _Session) -> tuple[torch.Tensor, dict]:
+        cfg = s.spec.train
+        return thm2_loss(s.loop, self.c12, cfg.margin, cfg.nu)
+
+    def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:
+        if s.spec.certificate.metric == "constant":  # c1, c2 follow the trained metric
+            with torch.no_grad():
+                gb = grid_bound(s.loop.plant, s.loop.metric, s.loop.rho, s.loop.plant.domain)
+            self.c12 = gb.c1 + gb.c2
+        report = theorem2(s.loop, s.loop.plant.domain) if stats["rows_ok"] == s.spec.n else None
+        entry["certified_fraction"] = 1.0 if report is not None and report.certified else 0.0
+        return report
+
+    def final(self, s: _Session, report: Report | None) -> Report:
+        return report if report is not None else theorem2(s.loop, s.loop.plant.domain)
+
+
+def _steps(s: _Session, method) -> tuple[torch.Tensor | None, dict, bool]:
+    """One round of gradient steps; returns the last loss, its statistics, and whether stopped."""
+    loss, stats = None, {}
+    for step in range(s.spec.train.steps):
+        if s.should_stop():
+            return loss, stats, True
+        if step and s.out_of_time():
+            break  # out of time: this round's verifier run decides
+        s.opt.zero_grad()
+        loss, stats = method.loss(s)
+        if float(loss.detach()) == 0.0 and step > 0:
+            break  # every hinge inactive: time for the verifier
+        loss.backward()
+        s.opt.step()
+    return loss, stats, False
+
+
 def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
           checkpoint=None, resume: dict | None = None, max_memory: int | None = None) -> TrainResult:
     """Train until the verifier certifies, the rounds or the time run out, or `should_stop()`.
@@ -144,142 +281,49 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     `checkpoint(state: dict)` is called periodically and on interruption with a
     resumable state (tensors and plain data); `resume` is such a state."""
     progress = progress or NullProgress()
-    cfg, cert = spec.train, spec.certificate
-    time_limit = cfg.time_limit if time_limit is None else time_limit
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    loop, K = build_loop(spec, seed)
-    if cert.method == "box":
-        plan_batch([Contraction(loop, cert.delta)], spec.n, cert.max_boxes, max_memory)  # refuse up front
-    dyn = loop.plant
-    domain = dyn.domain
-    params = list(loop.controller.parameters()) + list(loop.metric.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    history: list[dict] = []
-    start_round, elapsed0 = 0, 0.0
-    hard = torch.zeros(0, spec.n, 2, dtype=DTYPE)
-    if resume is not None:
-        if resume.get("system_yaml", spec.source) != spec.source:
-            raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
-                              "delete it or train without --resume")
-        loop.controller.load_state_dict(resume["controller"])
-        loop.metric.load_state_dict(resume["metric"])
-        opt.load_state_dict(resume["optimizer"])
-        start_round, elapsed0 = int(resume["round"]), float(resume["elapsed"])
-        hard = resume.get("hard_boxes", hard)
-        history = list(resume.get("history", []))
-    t0 = time.time() - elapsed0
-    last_ckpt = time.time()
-
-    def state(rnd: int) -> dict:
-        return {"controller": loop.controller.state_dict(), "metric": loop.metric.state_dict(),
-                "optimizer": opt.state_dict(), "round": rnd, "elapsed": time.time() - t0,
-                "hard_boxes": hard, "history": history, "seed": seed}
-
-    c12 = None
-    rounds = cfg.rounds
-    if cert.method == "thm2":
-        with torch.no_grad():
-            gb = grid_bound(dyn, loop.metric, loop.rho, domain)
-        c12 = gb.c1 + gb.c2
-        if spec.m < spec.n and c12 >= 0 and cert.metric == "identity":
-            rounds = start_round  # structural limit (docs/theory.md, section 4): no training can make the rows hold
-
-    report: Report | None = None
-    final_done = False  # whether a full-budget search already ran
-    rnd = start_round
+    s = _session(spec, seed, time_limit, max_memory, should_stop, resume)
+    method = _Theorem2Method(s) if spec.certificate.method == "thm2" else _BoxMethod(s)
+    rounds, report, rnd, last_ckpt = method.rounds(s), None, s.start_round, time.time()
     progress.start(float(rounds), "training")
-    interrupted = False
-    for rnd in range(start_round, rounds):
-        for step in range(cfg.steps):
-            if should_stop():
-                interrupted = True
-                break
-            if step and time.time() - t0 > time_limit:
-                break  # out of time: this round's verifier run decides
-            opt.zero_grad()
-            if cert.method == "thm2":
-                loss, stats = thm2_loss(loop, c12, cfg.margin, cfg.nu)
-            else:
-                k_hard = min(cfg.batch // 2, 8 * hard.shape[0])
-                x = sample_domain(domain, dyn.x_star, cfg.batch - k_hard, gen)
-                if k_hard:
-                    x = torch.cat([x, _sample_in(hard, k_hard, gen)])
-                hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen)] if hard.shape[0] else None
-                loss, stats = box_loss(loop, x, cfg.margin, hb)
-                loss = cfg.nu * loss
-            if float(loss.detach()) == 0.0 and step > 0:
-                break  # every hinge inactive: time for the verifier
-            loss.backward()
-            opt.step()
-        if interrupted:
-            break
-        elapsed = time.time() - t0
-        entry = {"round": rnd + 1, "loss": float(loss.detach()), "elapsed": elapsed, **stats}
-        if cert.method == "thm2":
-            if c12 is not None and cert.metric == "constant":
-                with torch.no_grad():
-                    gb = grid_bound(dyn, loop.metric, loop.rho, domain)
-                c12 = gb.c1 + gb.c2
-            report = theorem2(loop, domain) if stats["rows_ok"] == spec.n else None
-            entry["certified_fraction"] = 1.0 if report is not None and report.certified else 0.0
-        elif stats["sampled_max"] < 0 or rnd == rounds - 1 or elapsed > time_limit:
-            remaining = max(5.0, time_limit - elapsed)
-            # Early rounds get a small budget: their job is to find the boxes to train on.
-            final = rnd >= rounds - 1 or elapsed > time_limit
-            final_done = final
-            budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
-            report = region_search(loop, domain, cert.delta, budget, cert.max_depth,
-                                   max_memory=max_memory, should_stop=should_stop,
-                                   time_limit=remaining if final else min(remaining, max(10.0, 0.25 * time_limit)))
-            entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
-            entry["boxes"] = report.evidence.get("boxes")
-            if report.verdict == FALSIFIED:
-                cex = torch.tensor(report.counterexample, dtype=DTYPE)
-                w = 0.02 * (domain[:, 1] - domain[:, 0])
-                hard = torch.cat([hard, torch.stack([cex - w, cex + w], -1)[None]])[-4096:]
-            elif not report.certified:
-                hard = torch.cat([hard, report.open_boxes])[-4096:]
-        else:
-            entry["certified_fraction"] = 0.0
-            report = None
-        history.append(entry)
+    for rnd in range(s.start_round, rounds):
+        loss, stats, stopped = _steps(s, method)
+        if stopped:
+            progress.stop()
+            return _interrupted(s, checkpoint, rnd)
+        entry = {"round": rnd + 1, "loss": float(loss.detach()), "elapsed": s.elapsed(), **stats}
+        report = method.end_round(s, rnd, rounds, stats, entry)
+        s.history.append(entry)
         progress.update(float(rnd + 1), **entry)
         if should_stop():
-            interrupted, rnd = True, rnd + 1
-            break
-        if checkpoint is not None and time.time() - last_ckpt > cfg.checkpoint_every:
-            checkpoint(state(rnd + 1))
+            progress.stop()
+            return _interrupted(s, checkpoint, rnd + 1)
+        if checkpoint is not None and time.time() - last_ckpt > spec.train.checkpoint_every:
+            checkpoint(s.state(rnd + 1))
             last_ckpt = time.time()
-        if report is not None and report.certified:
-            break
-        if time.time() - t0 > time_limit:
+        if (report is not None and report.certified) or s.out_of_time():
             break
     progress.stop()
-    if interrupted:
-        if checkpoint is not None:
-            checkpoint(state(rnd))
-        return TrainResult(loop, None, None, history, time.time() - t0, rnd, True, K)
+    report = method.final(s, report)
+    if report is None:
+        return _interrupted(s, checkpoint, rnd + 1)
+    return _falsified_or(s, report, rnd + 1)
 
-    # Final verdict: search once more with the full budget if needed, then the falsifier.
-    if report is None or not (report.certified or final_done):
-        if cert.method == "thm2":
-            report = theorem2(loop, domain)
-        else:
-            report = region_search(loop, domain, cert.delta, cert.max_boxes, cert.max_depth,
-                                   max_memory=max_memory, should_stop=should_stop,
-                                   time_limit=max(10.0, time_limit - (time.time() - t0)))
-            if should_stop():
-                if checkpoint is not None:
-                    checkpoint(state(rnd + 1))
-                return TrainResult(loop, None, None, history, time.time() - t0, rnd + 1, True, K)
-    fals = falsify(loop, domain, dyn.x_star, cfg.falsify, seed=seed + 17)
+
+def _interrupted(s: _Session, checkpoint, rnd: int) -> TrainResult:
+    if checkpoint is not None:
+        checkpoint(s.state(rnd))
+    return s.result(None, None, rnd, True)
+
+
+def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
+    """The falsifier's last word on the report (only a confirmed counterexample changes it)."""
+    fals = falsify(s.loop, s.loop.plant.domain, s.loop.plant.x_star, s.spec.train.falsify, seed=s.seed + 17)
     if fals["counterexample"]:
-        report = Report(FALSIFIED, cert.method, loop.rho,
-                        f"the falsifier found lambda_max(Q(x)) = {fals['worst_lambda']:.4g} > 0 at x = {fals['worst_x']}",
-                        evidence=report.evidence, counterexample=fals["worst_x"],
+        report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
+                        f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
+                        f"at x = {fals['worst_x']}", evidence=report.evidence, counterexample=fals["worst_x"],
                         counterexample_lambda=fals["worst_lambda"])
-    return TrainResult(loop, report, fals, history, time.time() - t0, rnd + 1, False, K)
+    return s.result(report, fals, rounds, False)
 
 
 def record_from_training(spec, result: TrainResult, seed: int):
