@@ -16,11 +16,10 @@ from typing import Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.panel import Panel
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from . import artifact
+from . import artifact, render
 from .errors import CcmcertError
 
 app = typer.Typer(
@@ -33,9 +32,6 @@ out = Console()
 err = Console(stderr=True)
 EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT = 0, 1, 2
 _state = {"debug": False}
-
-VERDICT_STYLE = {"CERTIFIED": "bold green", "FALSIFIED": "bold red", "UNKNOWN": "bold yellow"}
-
 
 @app.callback()
 def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
@@ -105,41 +101,6 @@ def _print_json(data) -> None:
             return [clean(x) for x in v]
         return v
     sys.stdout.write(json.dumps(clean(json.loads(json.dumps(data, default=_json_default))), indent=2) + "\n")
-
-
-def _verdict_panel(report, title: str) -> Panel:
-    style = VERDICT_STYLE.get(report.verdict, "bold")
-    body = f"[{style}]{report.verdict}[/]  ({report.method}, rho = {report.rho:g})\n{escape(report.reason)}"
-    if report.counterexample is not None:
-        body += f"\ncounterexample x = {report.counterexample}, lambda_max(Q(x)) = {report.counterexample_lambda:.6g}"
-    return Panel(body, title=escape(title), expand=False)
-
-
-def _roa_table(roa: dict | None) -> Table | None:
-    if not roa:
-        return None
-    t = Table(title="certified region of attraction", show_header=False)
-    t.add_row("ball radius R around x*", f"{roa['ball_radius']:.4g}")
-    ell = roa.get("ellipsoid")
-    if ell and ell.get("semi_axes"):
-        t.add_row("M-ellipsoid (x-x*)'M(x-x*) <= c", f"c = {ell['level']:.4g}, semi-axes {[round(a, 4) for a in ell['semi_axes']]}")
-    t.add_row("overshoot sqrt(m+/m-)", f"{roa['overshoot']:.4g}")
-    t.add_row("rate rho", f"{roa['rate']:g}")
-    return t
-
-
-CHECK_STYLE = {"passed": "green", "failed": "bold red", "skipped": "dim"}
-
-
-def _checks_table(res) -> Table:
-    """verify's checks in order, each with what it found; the first that failed decided."""
-    t = Table(title=f"checks (recorded verdict: {res.recorded_verdict})", title_justify="left")
-    t.add_column("check")
-    t.add_column("result")
-    t.add_column("detail", overflow="fold")
-    for c in res.checks:
-        t.add_row(c.name, f"[{CHECK_STYLE[c.status]}]{c.status}[/]", escape(c.detail))
-    return t
 
 
 def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
@@ -253,8 +214,8 @@ def train(
                      "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, "seconds": result.seconds,
                      "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history})
     else:
-        out.print(_verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
-        t = _roa_table(report.roa)
+        out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
+        t = render.roa_table(report.roa)
         if t is not None:
             out.print(t)
         out.print(f"wrote {output}")
@@ -300,22 +261,14 @@ def verify(
         _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict(),
                      "against": checked.to_dict() if checked is not None else None})
     else:
-        out.print(_verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
-        out.print(_checks_table(res))
+        out.print(render.verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
+        out.print(render.checks_table(res))
         if checked is not None:
-            out.print(escape(f"export {against}: ") + _against_text(checked))
-        rt = _roa_table(rep.roa)
+            out.print(escape(f"export {against}: ") + render.against_text(checked))
+        rt = render.roa_table(rep.roa)
         if rt is not None:
             out.print(rt)
     raise typer.Exit(EXIT_OK if rep.certified and agrees else EXIT_NOT_CERTIFIED)
-
-
-def _against_text(checked) -> str:
-    c = checked.check
-    if checked.agrees:
-        return (f"agrees: max |difference| {c.max_difference:.3g} on {c.points} points "
-                f"(tolerance {c.tolerance:g} relative; {escape(c.evaluated_by)})")
-    return "[bold red]DISAGREES[/]: " + escape("; ".join(checked.problems))
 
 
 @app.command("export")
@@ -395,22 +348,7 @@ def grid_bound_cmd(
     if as_json:
         _print_json({"source": str(source), "metric": getattr(metric, "kind", "identity"), **rep.to_dict()})
         raise typer.Exit(EXIT_OK)
-    t = Table(title=escape(f"{spec.name}: c1 and c2 over the domain (metric: {getattr(metric, 'kind', 'identity')})"))
-    t.add_column("quantity")
-    t.add_column("value", justify="right")
-    t.add_row("c2 (used: the smaller sound bound)", f"{rep.c2:.6g}")
-    t.add_row("c2 by grid + Lipschitz (Prop. 1)", "n/a" if rep.c2_grid is None else f"{rep.c2_grid:.6g}")
-    t.add_row("c2 by interval enclosure", f"{rep.c2_interval:.6g}")
-    t.add_row("c1 = 2 rho sup lambda_max(M)", f"{rep.c1:.6g}  (rho = {rep.rho:g})")
-    t.add_row("eta = -(c1 + c2)", f"{-(rep.c1 + rep.c2):.6g}")
-    t.add_row("grid points per coordinate", str(rep.grid_shape))
-    t.add_row("spacing", str([round(s, 6) for s in rep.spacing]))
-    t.add_row("covering radius tau", "n/a" if rep.covering_radius is None else f"{rep.covering_radius:.6g}")
-    t.add_row("Lipschitz constants L_k", str([round(v, 4) for v in rep.lipschitz]))
-    t.add_row("L_h (Prop. 1)", "n/a" if rep.lipschitz_h is None else f"{rep.lipschitz_h:.6g}")
-    if rep.grid_max is not None:
-        t.add_row("max over grid", f"{rep.grid_max:.6g} at {[round(v, 4) for v in rep.grid_argmax]}")
-    out.print(t)
+    out.print(render.grid_bound_table(spec.name, getattr(metric, 'kind', 'identity'), rep))
     raise typer.Exit(EXIT_OK)
 
 
@@ -465,77 +403,7 @@ def simulate(
                      "csv": None if csv_path is None else str(csv_path), **res.to_dict()})
         raise typer.Exit(code)
 
-    def fmt(v, spec=".3g"):
-        return "-" if v is None else format(v, spec)
-
-    def yes(v, bad_style="red"):
-        return "-" if v is None else ("yes" if v else f"[{bad_style}]no[/]")
-
-    from rich import box
-
-    t = Table(title=f"{res.system}: {len(res.trajectories)} trajectories over T = {res.t_final:.4g} s; "
-                    f"starts: {res.sampled_from}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False,
-              show_edge=False)
-    for col in ("#", "x0", "in X", "in R", "|x(T)-x*|", "rate", "stays", "bound"):
-        t.add_column(col, justify="left" if col == "x0" else "right", no_wrap=col != "x0")
-    if res.baseline:
-        t.add_column(f"{res.compare}", justify="right", no_wrap=True)
-    for i, tr in enumerate(res.trajectories):
-        final = "[red]diverged[/]" if tr.diverged else fmt(tr.final_distance, ".2e")
-        bound = yes(tr.bound_held, "bold red" if tr.started_in_region else "yellow")
-        if tr.bound_ratio is not None:
-            bound += f" {tr.bound_ratio:.2f}"
-        if tr.metric_bound_held is False and tr.started_in_region:
-            bound += " [bold red]M-norm broken[/]"
-        row = [str(tr.index), ", ".join(f"{v:.3g}" for v in tr.x0), yes(tr.started_in_domain, "yellow"),
-               yes(tr.started_in_region, "dim") if res.rate is not None else "-", final, fmt(tr.decay_rate),
-               yes(tr.stayed_in_domain, "bold red" if tr.started_in_region else "yellow"), bound]
-        if res.baseline:
-            b = res.baseline[i]
-            row.append("yes" if b.converged else "[yellow]diverged[/]" if b.diverged
-                       else "[yellow]no[/]")
-        t.add_row(*row, style="bold red" if tr.violates_certificate else None)
-    t.caption = ("in X / in R: the start lies in the domain / in the certified region; stays: the trajectory "
-                 "never leaves X; rate: -slope of log|x-x*| over the tail; bound: the certified bound held at "
-                 "every step, followed by max_t |x(t)-x*| / (sqrt(m+/m-) e^(-rho t) |x0-x*|)"
-                 + (f"; {res.compare}: the baseline from the same start converged" if res.baseline else ""))
-    t.caption_justify = "left"
-    out.print(t)
-    info = Table(show_header=False, box=None)
-    info.add_row("integrator", res.integrator)
-    if res.rate is not None:
-        info.add_row("certified bound", f"|x(t)-x*| <= {res.overshoot:.4g} exp(-{res.rate:g} t) |x(0)-x*| "
-                     f"(tolerance {sim.REL_TOL:g} relative + integration error estimate)")
-    if res.baseline_gain is not None:
-        info.add_row("LQR gain K", str([[round(v, 4) for v in r] for r in res.baseline_gain]))
-    nn_conv = sum(tr.converged for tr in res.trajectories)
-    info.add_row("neural closed loop", f"{nn_conv}/{len(res.trajectories)} converged (|x(T)-x*| <= 1% of |x0-x*|), "
-                 f"max final |x-x*| = {max(tr.final_distance for tr in res.trajectories):.3g}")
-    if res.baseline:
-        div = [b.diverged_at for b in res.baseline if b.diverged]
-        info.add_row(f"baseline {res.compare}", f"{sum(b.converged for b in res.baseline)}/{len(res.baseline)} "
-                     f"converged, {len(div)} diverged" + (f" (the first at t = {min(div):.3g} s)" if div else ""))
-    if output is not None:
-        info.add_row("figure", str(output))
-    if csv_path is not None:
-        info.add_row("csv", f"{csv_path} ({rows} rows)")
-    out.print(info)
-    for w in res.warnings:
-        out.print(f"[yellow]warning:[/] {w}", highlight=False)
-    if res.violations:
-        out.print(Panel(f"[bold red]CERTIFICATE VIOLATED[/]: {len(res.violations)} trajectory(ies) starting in the "
-                        f"certified region break the certified claim: {[tr.index for tr in res.violations]}. "
-                        "The certificate (or the tool) is wrong; please report it.", border_style="red",
-                        expand=False))
-    elif res.rate is not None:
-        inside = sum(tr.started_in_region for tr in res.trajectories)
-        if inside:
-            out.print(f"[green]the certified bound held on all {inside} trajectories that start in the certified "
-                      f"region[/]")
-        else:
-            out.print("no trajectory starts in the certified region: nothing was checked against the certificate")
-    else:
-        out.print(f"[yellow]the certificate is {res.verdict}: it certifies no region, so no bound was checked[/]")
+    render.simulation(out, res, output, csv_path, rows, sim.REL_TOL)
     raise typer.Exit(code)
 
 

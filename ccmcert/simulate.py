@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 import torch
 
 from .report import NullProgress
 from .region import in_region
+from . import lqr
 from .errors import ConfigError
 
 DTYPE = torch.float64
@@ -146,21 +146,10 @@ class SimulationResult:
 
 def lqr_gain(cert) -> np.ndarray:
     """K of the plain LQR u = u* - K (x - x*) for the linearization at x* (unshifted)."""
-    spec, dyn = cert.system, cert.system.plant
-    n, m = spec.n, spec.m
-    A = dyn.jacobian(dyn.x_star[None])[0].numpy()
-    B = spec.g
-
-    def weight(key: str, k: int) -> np.ndarray:
-        v = np.asarray(spec.controller.lqr.get(key, [1.0] * k), dtype=float)
-        return np.diag(v) if v.ndim == 1 else v
-
-    Q, R = weight("Q", n), weight("R", m)
     try:
-        X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        return lqr.plain_gain(cert.system)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ConfigError(f"--compare lqr: the linearization at x* is not stabilizable ({exc})") from None
-    return np.linalg.solve(R, B.T @ X)
 
 
 def _anchored(ctrl, probe: torch.Tensor):
@@ -302,6 +291,245 @@ def parse_point(text: str, n: int) -> list:
     return v
 
 
+@dataclass(frozen=True)
+class _Claim:
+    """What the certificate claims along a trajectory from its region (module docstring), with
+    the equilibrium offset the residual at x* allows (docs/theory.md, section 6.1)."""
+
+    rate: float
+    kappa: float
+    offset: float
+    offset_m: float
+    m_upper: float
+    metric_M: torch.Tensor | None  # the constant metric, for the sharper M-norm claim
+
+    @classmethod
+    def of(cls, cert) -> "_Claim | None":
+        roa = cert.record.roa
+        if not roa:
+            return None
+        rate = float(roa["rate"])
+        M = cert.metric.fixed()
+        return cls(rate, float(roa["overshoot"]), float(roa.get("equilibrium_offset", 0.0)),
+                   math.sqrt(float(roa["m_upper"])) * float(roa.get("equilibrium_residual", 0.0)) / rate,
+                   float(roa["m_upper"]), None if M is None else M.detach())
+
+    def mnorm(self, d: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bi,ij,bj->b", d, self.metric_M, d).clamp(min=0).sqrt()
+
+
+def _initial_states(cert, x0, n, source: str, seed: int) -> tuple[torch.Tensor, str, list]:
+    """The given starts and n sampled ones (20 by default without --x0)."""
+    spec = cert.system
+    given = [torch.tensor(p, dtype=DTYPE) for p in (x0 or [])]
+    if any(p.shape != (spec.n,) for p in given):
+        raise ConfigError(f"every initial state needs {spec.n} entries (one per state: {', '.join(spec.states)})")
+    n_sample = (0 if given else 20) if n is None else n
+    if n_sample < 0 or (n_sample == 0 and not given):
+        raise ConfigError(f"--n {n}: need at least one initial state (give --n >= 1 or --x0)")
+    starts = [torch.stack(given)] if given else []
+    sampled_from, warnings = "given (--x0)" if given else "", []
+    if n_sample:
+        xs_s, desc, warnings = sample_starts(cert, n_sample, source, seed)
+        starts.append(xs_s)
+        sampled_from = f"{sampled_from} + {n_sample} {desc}" if given else f"{n_sample} {desc}"
+    return torch.cat(starts), sampled_from, warnings
+
+
+def _horizon(claim: _Claim | None, cert, t_final: float | None) -> float:
+    """--t-final, by default the time of a certified 100-fold decrease, two digits, in 1..200 s."""
+    if t_final is None:
+        t_final = math.log(100.0 * claim.kappa) / claim.rate if claim else 10.0 / cert.rho
+        unit = 10.0 ** (math.floor(math.log10(t_final)) - 1)  # round up to two significant digits
+        t_final = min(200.0, max(1.0, math.ceil(t_final / unit - 1e-9) * unit))
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ConfigError(f"--t-final {t_final!r}: must be a positive number")
+    return t_final
+
+
+def _time_grid(cert, ctrls: dict, t_final: float, dt: float | None) -> tuple[float, int, float]:
+    """The step h, an even number of steps (step doubling), and T at or just past the asked one."""
+    h = default_step(cert, ctrls) if dt is None else dt
+    if not (math.isfinite(h) and h > 0):
+        raise ConfigError(f"--dt {dt!r}: must be a positive number")
+    steps = 2 * max(1, math.ceil(t_final / (2.0 * h) - 1e-9))
+    if steps > MAX_STEPS:
+        raise ConfigError(f"--t-final {t_final:g} with dt = {h:g} needs {steps} steps (limit {MAX_STEPS}); "
+                          "give a larger --dt or a smaller --t-final")
+    return h, steps, steps * h
+
+
+class _Checks:
+    """Divergence, domain and certified-bound checks of every run along the integration."""
+
+    def __init__(self, Xc: torch.Tensor, x_star: torch.Tensor, dom: torch.Tensor, claim: _Claim | None):
+        B = Xc.shape[0]
+        self.x_star, self.dom, self.claim = x_star, dom, claim
+        self.d0 = (Xc - x_star).norm(dim=1)
+        self.dm0 = claim.mnorm(Xc - x_star) if claim and claim.metric_M is not None else None
+        self.scale_tol = ABS_TOL * (1.0 + float(x_star.norm()))
+        self.alive = torch.ones(B, dtype=torch.bool)
+        self.diverged_at = torch.full((B,), math.nan, dtype=DTYPE)
+        self.left_at = torch.full((B,), math.nan, dtype=DTYPE)
+        self.left_at[~self._inside(Xc)] = 0.0
+        self.viol_at = torch.full((B,), math.nan, dtype=DTYPE)
+        self.mviol = torch.zeros(B, dtype=torch.bool)
+        self.ratio = torch.zeros(B, dtype=DTYPE)
+
+    def _inside(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x >= self.dom[:, 0]) & (x <= self.dom[:, 1])).all(1)
+
+    def __call__(self, x: torch.Tensor, t: float, e: torch.Tensor) -> bool:
+        """Check the states x at time t with error estimate e; True where a run newly diverged."""
+        bad = self.alive & (~torch.isfinite(x).all(1) | (x.norm(dim=1) > DIVERGED_NORM))
+        self.diverged_at[bad] = t
+        self.alive = self.alive & ~bad
+        out = self.alive & ~self._inside(x) & torch.isnan(self.left_at)
+        self.left_at[out] = t
+        if self.claim:
+            self._bound(x, t, torch.where(torch.isfinite(e), e, torch.zeros_like(e)))
+        return bool(bad.any())
+
+    def _bound(self, x: torch.Tensor, t: float, e0: torch.Tensor) -> None:
+        c, alive = self.claim, self.alive
+        d = (x - self.x_star).norm(dim=1)
+        env = c.kappa * math.exp(-c.rate * t) * self.d0 + c.offset
+        over = alive & (d > env * (1 + REL_TOL) + e0 + self.scale_tol) & torch.isnan(self.viol_at)
+        self.viol_at[over] = t
+        r = torch.where(env > 0, d / env.clamp(min=1e-300), torch.zeros_like(d))
+        self.ratio.copy_(torch.where(alive, torch.maximum(self.ratio, r), self.ratio))
+        if c.metric_M is not None:
+            envm = math.exp(-c.rate * t) * self.dm0 + c.offset_m
+            slack = envm * REL_TOL + e0 * math.sqrt(c.m_upper) + self.scale_tol
+            self.mviol.copy_(self.mviol | (alive & (c.mnorm(x - self.x_star) > envm + slack)))
+
+
+@dataclass
+class _Samples:
+    """The stored samples: every `stride` steps, the end, and the last finite state of a run that diverges."""
+
+    stride: int
+    t: list
+    x: list
+    stored: set = field(default_factory=lambda: {0})
+
+    def add(self, k: int, xk: torch.Tensor, tk: float, diverged_at: torch.Tensor) -> None:
+        if k in self.stored:
+            return
+        self.stored.add(k)
+        xk = xk.clone()
+        xk[torch.isfinite(diverged_at) & (diverged_at <= tk)] = math.nan
+        self.t.append(tk)
+        self.x.append(xk)
+
+
+def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int):
+    """xdot for the main runs, and for the main and companion runs stacked."""
+    plant, m = cert.system.plant, cert.system.m
+
+    def rhs_for(idx_groups):
+        def rhs(x):
+            u = torch.empty(x.shape[0], m, dtype=DTYPE)
+            for k, idx in idx_groups:
+                u[idx] = ctrls[names[k]](x[idx])
+            return plant.f(x) + u @ plant.g.T
+        return rhs
+    C = len(names)
+    return rhs_for([(k, groups[k]) for k in range(C)]), rhs_for([(k, torch.cat([groups[k], groups[k] + B])) for k in range(C)])
+
+
+def _integrate(cert, rhs_main, rhs_both, Xc: torch.Tensor, h: float, steps: int, checks: _Checks, progress):
+    """RK4 with step h and its companion with step 2h from the same states (step doubling):
+    returns the samples and the largest error estimate per run (and where it was not finite)."""
+    B = Xc.shape[0]
+    x_star = cert.system.plant.x_star
+    hh = torch.cat([torch.full((B, 1), h, dtype=DTYPE), torch.full((B, 1), 2 * h, dtype=DTYPE)])
+    samples = _Samples(max(1, math.ceil(steps / MAX_SAMPLES)), [0.0], [Xc.clone()])
+    err_max, err_nan = torch.zeros(B, dtype=DTYPE), torch.zeros(B, dtype=torch.bool)
+    x, xc, e_prev = Xc.clone(), Xc.clone(), torch.zeros(B, dtype=DTYPE)
+    progress.start(float(steps), "simulating")
+    with torch.no_grad():
+        for j in range(steps // 2):
+            both = _rk4(rhs_both, torch.cat([x, xc]), hh)
+            x_mid, xc = both[:B], both[B:]
+            x_new = _rk4(rhs_main, x_mid, torch.tensor(h, dtype=DTYPE))
+            e = (x_new - xc).norm(dim=1)
+            err_nan |= checks.alive & ~torch.isfinite(e) & torch.isfinite(x_new).all(1)
+            err_max.copy_(torch.where(checks.alive & torch.isfinite(e), torch.maximum(err_max, e), err_max))
+            t0, t1, t2 = 2 * j * h, (2 * j + 1) * h, (2 * j + 2) * h
+            div_mid = checks(x_mid, t1, torch.maximum(e_prev, e))
+            checks(x_new, t2, e)
+            if div_mid:  # a trajectory that diverges keeps its last finite state among the samples
+                samples.add(2 * j, x, t0, checks.diverged_at)
+            for k, xk, tk, force in ((2 * j + 1, x_mid, t1, div_mid), (2 * j + 2, x_new, t2, False)):
+                if force or k % samples.stride == 0 or k == steps:
+                    samples.add(k, xk, tk, checks.diverged_at)
+            # freeze stopped rows at x* so they stay finite; their samples are NaN
+            dead = ~checks.alive
+            x = torch.where(dead[:, None], x_star, x_new)
+            xc = torch.where(dead[:, None] | ~torch.isfinite(xc).all(1, keepdim=True), x, xc)
+            e_prev = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
+            if j % 50 == 0:
+                progress.update(float(2 * j + 2))
+    progress.stop()
+    return samples, err_max, err_nan
+
+
+def _inputs(XS: torch.Tensor, ctrls: dict, names: list, groups: list, N: int, m: int) -> torch.Tensor:
+    """u along the stored samples (NaN after a divergence)."""
+    U = torch.full((XS.shape[0], XS.shape[1], m), math.nan, dtype=DTYPE)
+    with torch.no_grad():
+        for k, name in enumerate(names):
+            xk = XS[:, groups[k]].reshape(-1, XS.shape[-1])
+            ok = torch.isfinite(xk).all(1)
+            uk = torch.full((xk.shape[0], m), math.nan, dtype=DTYPE)
+            if bool(ok.any()):
+                uk[ok] = ctrls[name](xk[ok])
+            U[:, groups[k]] = uk.reshape(XS.shape[0], N, m)
+    return U
+
+
+def _trajectory(i: int, b: int, name: str, X0, T, XS, U, checks: _Checks, err_max, in_domain, in_region_, claim) -> Trajectory:
+    x_star = checks.x_star
+    floor = 1e-9 * (1.0 + float(x_star.norm()))
+    xb = XS[:, b]
+    dist = np.linalg.norm(xb - x_star.numpy(), axis=1)
+    div = bool(torch.isfinite(checks.diverged_at[b]))
+    dfin = math.inf if div else float(dist[-1])
+    rate_tail, rate_mean = _decay_rates(T, dist, floor)
+    d0, viol, left = float(checks.d0[b]), checks.viol_at[b], checks.left_at[b]
+    certified = claim is not None
+    return Trajectory(
+        index=i, controller=name, x0=X0[i].tolist(), t=T, x=xb, u=U[:, b],
+        started_in_domain=bool(in_domain[i]), started_in_region=bool(in_region_[i]),
+        initial_distance=d0, final_distance=dfin, diverged=div,
+        diverged_at=float(checks.diverged_at[b]) if div else None,
+        stayed_in_domain=not bool(torch.isfinite(left)),
+        left_domain_at=float(left) if bool(torch.isfinite(left)) else None,
+        converged=(not div) and dfin <= CONVERGED_FRACTION * d0 + floor,
+        decay_rate=rate_tail, mean_rate=rate_mean,
+        bound_held=(not div and not bool(torch.isfinite(viol))) if certified else None,
+        bound_ratio=float(checks.ratio[b]) if certified and d0 > 0 else None,
+        bound_violated_at=float(viol) if bool(torch.isfinite(viol)) else None,
+        metric_bound_held=(not bool(checks.mviol[b]) and not div) if certified and claim.metric_M is not None else None,
+        error_estimate=float(err_max[b]))
+
+
+def _integration_warnings(checks: _Checks, err_max, err_nan, in_domain) -> tuple[list, float]:
+    warnings = []
+    if bool(err_nan.any()):
+        warnings.append("the step-2dt companion run diverged where the dt run did not: no error estimate there; "
+                        "try a smaller --dt")
+    finite_rows = ~torch.isfinite(checks.diverged_at)  # a diverging run has no meaningful error estimate
+    worst_err = float(err_max[finite_rows].max()) if bool(finite_rows.any()) else 0.0
+    if worst_err > 1e-4 * (1.0 + float(checks.d0.max())):
+        warnings.append(f"the integration error estimate reaches {worst_err:.3g}: use a smaller --dt")
+    outside = [i for i in range(in_domain.shape[0]) if not bool(in_domain[i])]
+    if outside:
+        warnings.append(f"{len(outside)} initial state(s) lie outside the domain X: {outside}")
+    return warnings, worst_err
+
+
 def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "roa",
              t_final: float | None = None, compare: str = "none", seed: int = 0, dt: float | None = None,
              progress=None) -> SimulationResult:
@@ -313,212 +541,35 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         raise ConfigError(f"--from {source!r}: allowed: {', '.join(SOURCES)}")
     if compare not in COMPARE:
         raise ConfigError(f"--compare {compare!r}: allowed: {', '.join(COMPARE)}")
-    spec, dyn = cert.system, cert.system.plant
-    nx = spec.n
-    given = [torch.tensor(p, dtype=DTYPE) for p in (x0 or [])]
-    if any(p.shape != (nx,) for p in given):
-        raise ConfigError(f"every initial state needs {nx} entries (one per state: {', '.join(spec.states)})")
-    n_sample = (0 if given else 20) if n is None else n
-    if n_sample < 0 or (n_sample == 0 and not given):
-        raise ConfigError(f"--n {n}: need at least one initial state (give --n >= 1 or --x0)")
-    warnings: list[str] = []
-    starts = [torch.stack(given)] if given else []
-    sampled_from = "given (--x0)" if given else ""
-    if n_sample:
-        xs_s, desc, w = sample_starts(cert, n_sample, source, seed)
-        starts.append(xs_s)
-        warnings += w
-        sampled_from = f"{sampled_from} + {n_sample} {desc}" if given else f"{n_sample} {desc}"
-    X0 = torch.cat(starts)
-    N = X0.shape[0]
-
-    roa = cert.record.roa
-    rate = float(roa["rate"]) if roa else None
-    kappa = float(roa["overshoot"]) if roa else None
-    # the certified bound about x* allows for the closed loop's equilibrium offset (docs/theory.md, section 6)
-    offset = float(roa.get("equilibrium_offset", 0.0)) if roa else 0.0
-    offset_m = (math.sqrt(float(roa["m_upper"])) * float(roa.get("equilibrium_residual", 0.0)) / rate) if roa else 0.0
-    if t_final is None:
-        t_final = math.log(100.0 * kappa) / rate if roa else 10.0 / cert.rho
-        unit = 10.0 ** (math.floor(math.log10(t_final)) - 1)  # round up to two significant digits
-        t_final = min(200.0, max(1.0, math.ceil(t_final / unit - 1e-9) * unit))
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ConfigError(f"--t-final {t_final!r}: must be a positive number")
-    ctrls, gain = _controllers(cert, compare, torch.cat([X0, dyn.x_star[None]]))
-    h = default_step(cert, ctrls) if dt is None else dt
-    if not (math.isfinite(h) and h > 0):
-        raise ConfigError(f"--dt {dt!r}: must be a positive number")
-    steps = 2 * max(1, math.ceil(t_final / (2.0 * h) - 1e-9))
-    if steps > MAX_STEPS:
-        raise ConfigError(f"--t-final {t_final:g} with dt = {h:g} needs {steps} steps (limit {MAX_STEPS}); "
-                          "give a larger --dt or a smaller --t-final")
-    t_final = steps * h  # an even number of whole steps (step doubling), at or just past the asked T
-
+    spec, plant = cert.system, cert.system.plant
+    X0, sampled_from, warnings = _initial_states(cert, x0, n, source, seed)
+    N, claim, roa = X0.shape[0], _Claim.of(cert), cert.record.roa
+    t_final = _horizon(claim, cert, t_final)
+    ctrls, gain = _controllers(cert, compare, torch.cat([X0, plant.x_star[None]]))
+    h, steps, t_final = _time_grid(cert, ctrls, t_final, dt)
     names = list(ctrls)
-    C = len(names)
-    x_star = dyn.x_star
-    dom = cert.domain
-    inside0 = ((X0 >= dom[:, 0]) & (X0 <= dom[:, 1])).all(1)
-    in_reg0 = in_region(roa, X0) if roa else torch.zeros(N, dtype=torch.bool)
-    Xc = X0.repeat(C, 1)  # rows: controller-major, then start
-    groups = [torch.arange(k * N, (k + 1) * N) for k in range(C)]
-    B = C * N
-
-    def rhs_for(idx_groups):
-        def rhs(x):
-            u = torch.empty(x.shape[0], spec.m, dtype=DTYPE)
-            for k, idx in idx_groups:
-                u[idx] = ctrls[names[k]](x[idx])
-            return dyn.f(x) + u @ dyn.g.T
-        return rhs
-
-    rhs_main = rhs_for([(k, groups[k]) for k in range(C)])
-    rhs_both = rhs_for([(k, torch.cat([groups[k], groups[k] + B])) for k in range(C)])
-    hh = torch.cat([torch.full((B, 1), h, dtype=DTYPE), torch.full((B, 1), 2 * h, dtype=DTYPE)])
-
-    metric_M = None
-    if roa and cert.metric.fixed() is not None:
-        metric_M = cert.metric.fixed().detach()
-
-    def mnorm(d):
-        return torch.einsum("bi,ij,bj->b", d, metric_M, d).clamp(min=0).sqrt()
-
-    d0 = (Xc - x_star).norm(dim=1)
-    dm0 = mnorm(Xc - x_star) if metric_M is not None else None
-    scale_tol = ABS_TOL * (1.0 + float(x_star.norm()))
-    alive = torch.ones(B, dtype=torch.bool)
-    diverged_at = torch.full((B,), math.nan, dtype=DTYPE)
-    left_at = torch.full((B,), math.nan, dtype=DTYPE)
-    left_at[~((Xc >= dom[:, 0]) & (Xc <= dom[:, 1])).all(1)] = 0.0
-    viol_at = torch.full((B,), math.nan, dtype=DTYPE)
-    mviol = torch.zeros(B, dtype=torch.bool)
-    ratio = torch.zeros(B, dtype=DTYPE)
-    err_max = torch.zeros(B, dtype=DTYPE)
-    err_nan = torch.zeros(B, dtype=torch.bool)
-    stride = max(1, math.ceil(steps / MAX_SAMPLES))
-    t_store = [0.0]
-    x_store = [Xc.clone()]
-
-    def check(x, t, e):
-        """Bound, domain and divergence checks of the main states x at time t, error e."""
-        nonlocal alive
-        bad = alive & (~torch.isfinite(x).all(1) | (x.norm(dim=1) > DIVERGED_NORM))
-        diverged_at[bad] = t
-        alive = alive & ~bad
-        new_div.append(bool(bad.any()))
-        out = alive & ~((x >= dom[:, 0]) & (x <= dom[:, 1])).all(1) & torch.isnan(left_at)
-        left_at[out] = t
-        if roa:
-            d = (x - x_star).norm(dim=1)
-            env = kappa * math.exp(-rate * t) * d0 + offset
-            e0 = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
-            over = alive & (d > env * (1 + REL_TOL) + e0 + scale_tol) & torch.isnan(viol_at)
-            viol_at[over] = t
-            r = torch.where(env > 0, d / env.clamp(min=1e-300), torch.zeros_like(d))
-            ratio.copy_(torch.where(alive, torch.maximum(ratio, r), ratio))
-            if metric_M is not None:
-                envm = math.exp(-rate * t) * dm0 + offset_m
-                slack = envm * REL_TOL + e0 * math.sqrt(float(roa["m_upper"])) + scale_tol
-                mviol.copy_(mviol | (alive & (mnorm(x - x_star) > envm + slack)))
-
-    progress.start(float(steps), "simulating")
-    x = Xc.clone()
-    xc = Xc.clone()  # the companion (step 2h)
-    e_prev = torch.zeros(B, dtype=DTYPE)
-    stored = {0}
-    new_div: list[bool] = []
-
-    def store(k: int, xk: torch.Tensor, tk: float) -> None:
-        if k in stored:
-            return
-        stored.add(k)
-        xk = xk.clone()
-        xk[torch.isfinite(diverged_at) & (diverged_at <= tk)] = math.nan
-        t_store.append(tk)
-        x_store.append(xk)
-
-    with torch.no_grad():
-        for j in range(steps // 2):
-            both = _rk4(rhs_both, torch.cat([x, xc]), hh)
-            x_mid, xc = both[:B], both[B:]
-            x_new = _rk4(rhs_main, x_mid, torch.tensor(h, dtype=DTYPE))
-            e = (x_new - xc).norm(dim=1)
-            err_nan |= alive & ~torch.isfinite(e) & torch.isfinite(x_new).all(1)
-            err_max.copy_(torch.where(alive & torch.isfinite(e), torch.maximum(err_max, e), err_max))
-            t0, t1, t2 = 2 * j * h, (2 * j + 1) * h, (2 * j + 2) * h
-            new_div.clear()
-            check(x_mid, t1, torch.maximum(e_prev, e))
-            check(x_new, t2, e)
-            # a trajectory that diverges keeps its last finite state among the samples
-            if new_div[0]:
-                store(2 * j, x, t0)
-            for k, xk, tk, force in ((2 * j + 1, x_mid, t1, new_div[1]), (2 * j + 2, x_new, t2, False)):
-                if force or k % stride == 0 or k == steps:
-                    store(k, xk, tk)
-            # freeze stopped rows at x* so they stay finite; their samples are NaN
-            dead = ~alive
-            x = torch.where(dead[:, None], x_star, x_new)
-            xc = torch.where(dead[:, None] | ~torch.isfinite(xc).all(1, keepdim=True), x, xc)
-            e_prev = torch.where(torch.isfinite(e), e, torch.zeros_like(e))
-            if j % 50 == 0:
-                progress.update(float(2 * j + 2))
-    progress.stop()
-
-    T = np.array(t_store)
-    XS = torch.stack(x_store)  # (S, B, n)
-    with torch.no_grad():
-        U = torch.full((XS.shape[0], B, spec.m), math.nan, dtype=DTYPE)
-        for k in range(C):
-            xk = XS[:, groups[k]].reshape(-1, nx)
-            ok = torch.isfinite(xk).all(1)
-            uk = torch.full((xk.shape[0], spec.m), math.nan, dtype=DTYPE)
-            if bool(ok.any()):
-                uk[ok] = ctrls[names[k]](xk[ok])
-            U[:, groups[k]] = uk.reshape(XS.shape[0], N, spec.m)
-    XS_np, U_np = XS.numpy(), U.numpy()
-    floor = 1e-9 * (1.0 + float(x_star.norm()))
-    trajs: dict[str, list] = {name: [] for name in names}
-    for k, name in enumerate(names):
-        for i in range(N):
-            b = k * N + i
-            xb = XS_np[:, b]
-            dist = np.linalg.norm(xb - x_star.numpy(), axis=1)
-            div = bool(torch.isfinite(diverged_at[b]))
-            dfin = math.inf if div else float(dist[-1])
-            rate_tail, rate_mean = _decay_rates(T, dist, floor)
-            certified = roa is not None
-            trajs[name].append(Trajectory(
-                index=i, controller=name, x0=X0[i].tolist(), t=T, x=xb, u=U_np[:, b],
-                started_in_domain=bool(inside0[i]), started_in_region=bool(in_reg0[i]),
-                initial_distance=float(d0[b]), final_distance=dfin, diverged=div,
-                diverged_at=float(diverged_at[b]) if div else None,
-                stayed_in_domain=not bool(torch.isfinite(left_at[b])),
-                left_domain_at=float(left_at[b]) if bool(torch.isfinite(left_at[b])) else None,
-                converged=(not div) and dfin <= CONVERGED_FRACTION * float(d0[b]) + floor,
-                decay_rate=rate_tail, mean_rate=rate_mean,
-                bound_held=(not div and not bool(torch.isfinite(viol_at[b]))) if certified else None,
-                bound_ratio=float(ratio[b]) if certified and float(d0[b]) > 0 else None,
-                bound_violated_at=float(viol_at[b]) if bool(torch.isfinite(viol_at[b])) else None,
-                metric_bound_held=(not bool(mviol[b]) and not div) if metric_M is not None else None,
-                error_estimate=float(err_max[b])))
-    if bool(err_nan.any()):
-        warnings.append("the step-2dt companion run diverged where the dt run did not: no error estimate there; "
-                        "try a smaller --dt")
-    finite_rows = ~torch.isfinite(diverged_at)  # a diverging run has no meaningful error estimate
-    worst_err = float(err_max[finite_rows].max()) if bool(finite_rows.any()) else 0.0
-    if worst_err > 1e-4 * (1.0 + float(d0.max())):
-        warnings.append(f"the integration error estimate reaches {worst_err:.3g}: use a smaller --dt")
-    outside = [i for i in range(N) if not bool(inside0[i])]
-    if outside:
-        warnings.append(f"{len(outside)} initial state(s) lie outside the domain X: {outside}")
+    groups = [torch.arange(k * N, (k + 1) * N) for k in range(len(names))]
+    Xc = X0.repeat(len(names), 1)  # rows: controller-major, then start
+    rhs_main, rhs_both = _right_hand_sides(cert, ctrls, names, groups, Xc.shape[0])
+    checks = _Checks(Xc, plant.x_star, cert.domain, claim)
+    samples, err_max, err_nan = _integrate(cert, rhs_main, rhs_both, Xc, h, steps, checks, progress)
+    T, XS = np.array(samples.t), torch.stack(samples.x)  # (S,), (S, B, n)
+    U = _inputs(XS, ctrls, names, groups, N, spec.m).numpy()
+    XS = XS.numpy()
+    in_domain = ((X0 >= cert.domain[:, 0]) & (X0 <= cert.domain[:, 1])).all(1)
+    in_reg = in_region(roa, X0) if roa else torch.zeros(N, dtype=torch.bool)
+    trajs = {name: [_trajectory(i, k * N + i, name, X0, T, XS, U, checks, err_max, in_domain, in_reg, claim)
+                    for i in range(N)] for k, name in enumerate(names)}
+    more, worst_err = _integration_warnings(checks, err_max, err_nan, in_domain)
     integrator = (f"fixed-step RK4, dt = {h:.4g} s, {steps} steps to T = {t_final:g} s; error estimate "
                   f"|x_dt - x_2dt| by step doubling (max {worst_err:.2g} over the runs that did not diverge)")
     return SimulationResult(
-        system=spec.name, states=spec.states, inputs=spec.inputs, x_star=x_star.tolist(),
-        u_star=dyn.u_star.tolist(), domain=dom.tolist(), verdict=cert.verdict, rate=rate, overshoot=kappa,
-        region=roa, sampled_from=sampled_from, t_final=float(t_final), dt=h, steps=steps, integrator=integrator,
-        compare=compare, trajectories=trajs["nn"], baseline=trajs[names[1]] if C > 1 else [],
-        baseline_gain=gain, warnings=warnings, seconds=time.time() - t_start)
+        system=spec.name, states=spec.states, inputs=spec.inputs, x_star=plant.x_star.tolist(),
+        u_star=plant.u_star.tolist(), domain=cert.domain.tolist(), verdict=cert.verdict,
+        rate=claim.rate if claim else None, overshoot=claim.kappa if claim else None, region=roa,
+        sampled_from=sampled_from, t_final=float(t_final), dt=h, steps=steps, integrator=integrator,
+        compare=compare, trajectories=trajs["nn"], baseline=trajs[names[1]] if len(names) > 1 else [],
+        baseline_gain=gain, warnings=warnings + more, seconds=time.time() - t_start)
 
 
 # ---------------------------------------------------------------------- CSV
