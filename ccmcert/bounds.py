@@ -55,6 +55,9 @@ def lambda_max_lower(Q: Interval) -> Tensor:
     finite = torch.isfinite(Q.lo).flatten(1).all(1) & torch.isfinite(Q.hi).flatten(1).all(1)
     mid = torch.where(finite[:, None, None], mid, torch.zeros_like(mid))
     v = torch.linalg.eigh(mid)[1][..., -1]  # (B, n)
+    # Components below 2^-400 are set to 0 (any v gives a lower bound): v_i v_j then never
+    # underflows, and the products w Q that do are covered by TINY.
+    v = torch.where(v.abs() < 2.0**-400, torch.zeros_like(v), v)
     w = v.unsqueeze(-1) * v.unsqueeze(-2)
     terms = torch.where(w >= 0, w * Q.lo, w * Q.hi)
     n = v.shape[-1]

@@ -73,6 +73,11 @@ def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int
     lam_c = _lambda_chunked(loop, cand)
     # the float values rank the candidates; the best few are then bounded soundly from below
     order = torch.argsort(lam_c, descending=True)[:64]
+    order = order[lam_c[order] > 0]  # a float value <= 0 is never a counterexample (a second guard)
+    if order.numel() == 0:
+        j = int(lam_c.argmax())
+        return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_lambda": float(lam_c[j]),
+                "lambda_lower": -math.inf, "counterexample": False}
     low = confirmed_lower(loop, cand[order])
     j = int(order[int(low.argmax())]) if bool((low > 0).any()) else int(order[0])
     lower = float(low.max()) if bool((low > 0).any()) else float(low[0])

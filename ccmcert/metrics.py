@@ -311,9 +311,10 @@ class NeuralMetric(Metric):
             Mb = self.enclose(whole).M
         Mb = Interval(Mb.lo[0], Mb.hi[0])
         rad_off = Mb.mag.sum(-1) - Mb.mag.diagonal()
-        m_hi = float((Mb.hi.diagonal() + rad_off).max()) * (1.0 + gamma(self.n)) + TINY
-        m_lo = float((Mb.lo.diagonal() - rad_off).min())
-        m_lo = m_lo - abs(m_lo) * gamma(self.n) - TINY
+        # the round-off of the disc sums is relative to their terms, not to the (cancelling) result
+        err = gamma(self.n + 1) * (Mb.mag.diagonal() + rad_off) + TINY
+        m_hi = float((Mb.hi.diagonal() + rad_off + err).max())
+        m_lo = float((Mb.lo.diagonal() - rad_off - err).min())
         return max(m_lo, self.eps), m_hi if math.isfinite(m_hi) else math.inf
 
     def varies_along(self):

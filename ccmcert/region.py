@@ -23,7 +23,7 @@ import torch
 
 from . import equilibrium
 from . import interval as iv
-from ._rounding import UNIT, gamma
+from ._rounding import UNIT, eig_slack, gamma
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
@@ -57,7 +57,7 @@ def _ellipsoid(M: Tensor, dist: Tensor, r: float, rho: float) -> dict | None:
     if not bool(torch.isfinite(dist).all()):
         return {"M": M.tolist(), "level": math.inf, "semi_axes": None}
     c = float((dist.square() / inverse_diagonal_upper(M)).min()) * (1.0 - 8 * UNIT)
-    lam_max = float(torch.linalg.eigvalsh(M)[-1]) * (1.0 + 16 * M.shape[0] * UNIT)
+    lam_max = float(torch.linalg.eigvalsh(M)[-1] + eig_slack(M))
     needed = (math.sqrt(lam_max) * r / rho) ** 2 * (1.0 + 8 * UNIT)
     if not (c > 0 and c >= needed):
         return None

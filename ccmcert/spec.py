@@ -8,7 +8,6 @@ error names the file, the key and the bad value (docs/systems.md).
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import keyword
 import math
@@ -25,113 +24,12 @@ import yaml
 from . import equilibrium
 from .compile import CompiledExpr
 from .errors import SpecError, shown
+from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_expr, parse_tree
 from .interval import Interval
 
-# ------------------------------------------------------------------ expressions
-
-FUNCTIONS = {
-    "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp, "log": ca.log,
-    "sqrt": ca.sqrt, "tanh": ca.tanh, "sinh": ca.sinh, "cosh": ca.cosh, "atan": ca.atan,
-}
-CONSTANTS = {"pi": math.pi, "e": math.e}
-MAX_EXPR_CHARS = 20_000
-MAX_EXPONENT = 64  # |c| of a constant power x**c of a state-dependent base
 MAX_LAYERS, MAX_WIDTH = 16, 4096
-_BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
-           ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
-
-
-def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
-    """Parse one expression (a YAML number or string) into CasADi SX.
-
-    Allowed: numbers, the names in `names`, pi, e, + - * / **, unary minus,
-    parentheses and the calls in FUNCTIONS. Anything else is a SpecError.
-    """
-    if isinstance(text, bool) or text is None:
-        raise SpecError(path, key, f"expected a number or an expression, got {shown(text)}")
-    if isinstance(text, (int, float)):
-        try:
-            float(text)
-        except OverflowError:
-            raise SpecError(path, key, f"number {shown(text)} is too large") from None
-        if not math.isfinite(float(text)):
-            raise SpecError(path, key, f"value {shown(text)} is not finite")
-        return ca.SX(float(text))
-    if not isinstance(text, str):
-        raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {shown(text)}")
-    src = text.strip()
-    if not src:
-        raise SpecError(path, key, "empty expression")
-    if len(src) > MAX_EXPR_CHARS:
-        raise SpecError(path, key, f"expression of {len(src)} characters is longer than the limit {MAX_EXPR_CHARS}")
-    try:
-        tree = ast.parse(src, mode="eval")
-    except SyntaxError as exc:
-        raise SpecError(path, key, f"cannot parse expression {shown(src)}: {exc.msg}") from None
-    except (RecursionError, MemoryError, ValueError) as exc:
-        raise SpecError(path, key, f"cannot parse expression {shown(src)}: {type(exc).__name__}") from None
-
-    def finite(v: ca.SX, node: ast.AST) -> ca.SX:
-        # CasADi folds constant sub-expressions: 10**400 or exp(1000) become inf here.
-        if v.is_constant() and not math.isfinite(float(ca.evalf(v))):
-            raise SpecError(path, key, f"{shown(ast.unparse(node))} in {shown(src)} evaluates to "
-                            f"{float(ca.evalf(v))}, out of the range of float64")
-        return v
-
-    def power(base: ca.SX, exponent: ca.SX, node: ast.AST) -> ca.SX:
-        if exponent.is_constant() and not base.is_constant() and abs(float(ca.evalf(exponent))) > MAX_EXPONENT:
-            raise SpecError(path, key, f"exponent {float(ca.evalf(exponent)):g} in {shown(ast.unparse(node))} "
-                            f"is out of range: constant powers of the states are limited to |c| <= {MAX_EXPONENT}")
-        return base**exponent
-
-    def build(node: ast.AST) -> ca.SX:
-        if isinstance(node, ast.Expression):
-            return build(node.body)
-        if isinstance(node, ast.Constant):
-            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-                raise SpecError(path, key, f"constant {shown(node.value)} in {shown(src)} is not a number")
-            try:
-                value = float(node.value)
-            except OverflowError:
-                raise SpecError(path, key, f"number {shown(node.value)} in {shown(src)} is too large") from None
-            if not math.isfinite(value):
-                raise SpecError(path, key, f"number {shown(node.value)} in {shown(src)} is not finite")
-            return ca.SX(value)
-        if isinstance(node, ast.Name):
-            if node.id in names:
-                return names[node.id]
-            if node.id in CONSTANTS:
-                return ca.SX(CONSTANTS[node.id])
-            known = sorted(set(names) | set(CONSTANTS))
-            raise SpecError(path, key, f"unknown symbol {shown(node.id)} in {shown(src)}; known: {', '.join(known)}")
-        if isinstance(node, ast.BinOp):
-            op = _BINOPS.get(type(node.op))
-            if op is None:
-                hint = " (use ** for powers)" if isinstance(node.op, ast.BitXor) else ""
-                raise SpecError(path, key, f"operator {type(node.op).__name__} is not allowed in {shown(src)}{hint}")
-            left, right = build(node.left), build(node.right)
-            value = power(left, right, node) if isinstance(node.op, ast.Pow) else op(left, right)
-            return finite(value, node)
-        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
-            v = build(node.operand)
-            return -v if isinstance(node.op, ast.USub) else v
-        if isinstance(node, ast.Call):
-            fname = node.func.id if isinstance(node.func, ast.Name) else None
-            if fname not in FUNCTIONS:
-                fn_text = fname if fname else ast.unparse(node.func)
-                raise SpecError(path, key, f"function {shown(fn_text)} is not allowed in {shown(src)}; "
-                                f"allowed: {', '.join(FUNCTIONS)}")
-            if node.keywords or len(node.args) != 1:
-                raise SpecError(path, key, f"{fname}() takes exactly one argument in {shown(src)}")
-            return finite(FUNCTIONS[fname](build(node.args[0])), node)
-        if isinstance(node, ast.Attribute):
-            raise SpecError(path, key, f"attribute access {shown(ast.unparse(node))} is not allowed in {shown(src)}")
-        raise SpecError(path, key, f"{type(node).__name__} is not allowed in {shown(src)}")
-
-    try:
-        return build(tree)
-    except RecursionError:
-        raise SpecError(path, key, f"expression {shown(src)} is nested too deeply") from None
+_RESERVED = set(FUNCTIONS) | set(CONSTANTS)
+FAITHFUL_POINTS = 8  # points of the domain at which every entry of f and g is checked (ccmcert.expressions)
 
 
 def _constant(expr: ca.SX, path: str, key: str) -> float:
@@ -325,7 +223,6 @@ class SystemSpec:
 _TOP_KEYS = {"name", "description", "states", "inputs", "parameters", "f", "g", "equilibrium",
              "domain", "certificate", "controller", "train"}
 _REQUIRED = ("name", "states", "inputs", "f", "g", "equilibrium", "domain")
-_RESERVED = set(FUNCTIONS) | set(CONSTANTS)
 
 
 def _names(raw: Any, path: str, key: str) -> tuple[str, ...]:
@@ -356,9 +253,10 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     x = ca.SX.sym("x", n)
     consts = {p: ca.SX(v) for p, v in params.items()}
     names = {**consts, **{s: x[i] for i, s in enumerate(states)}}
-    f = _vector_field(data["f"], names, n, path)
-    g = _input_matrix(data["g"], names, x, n, m, path)
     domain = _domain(data["domain"], states, consts, path)
+    faithful = _Faithful(x, states, params, _sample_points(domain), path)
+    f = _vector_field(data["f"], names, n, path, faithful)
+    g = _input_matrix(data["g"], names, x, n, m, path, faithful)
     x_star, u_star = _equilibrium(data["equilibrium"], f, g, x, domain, consts, path)
     kernel = _left_kernel(g)
     certificate, controller, train = _settings(data, n, m, domain, kernel, path)
@@ -409,22 +307,49 @@ def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> dict[str, 
             raise SpecError(path, key, f"{shown(k)} is not a usable parameter name")
         if isinstance(v, float) and not math.isfinite(v):
             raise SpecError(path, key, f"value {shown(v)} is not finite")
-        val = _constant(parse_expr(v, {p: ca.SX(q) for p, q in params.items()}, path, key), path, key)
+        checked = _Faithful(ca.SX.sym("x", 0), (), dict(params), [[]], path)
+        val = _constant(checked.parse(v, {p: ca.SX(q) for p, q in params.items()}, key), path, key)
         if not math.isfinite(val):
             raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
         params[k] = val
     return params
 
 
-def _vector_field(raw: Any, names: dict, n: int, path: str) -> ca.SX:
+def _sample_points(domain: np.ndarray) -> list:
+    """The domain's centre and seeded random points in it (x* +- 10 on unbounded sides)."""
+    rng = np.random.default_rng(0)
+    lo = np.where(np.isfinite(domain[:, 0]), domain[:, 0], np.where(np.isfinite(domain[:, 1]), domain[:, 1] - 20, -10))
+    hi = np.where(np.isfinite(domain[:, 1]), domain[:, 1], lo + 20)
+    pts = [0.5 * (lo + hi)] + [lo + rng.random(lo.shape) * (hi - lo) for _ in range(FAITHFUL_POINTS - 1)]
+    return pts
+
+
+@dataclass(frozen=True)
+class _Faithful:
+    """Parses an entry and checks that CasADi's folding kept its value (ccmcert.expressions)."""
+
+    x: ca.SX
+    states: tuple
+    params: dict
+    points: list
+    path: str
+
+    def parse(self, text: Any, names: dict, key: str) -> ca.SX:
+        tree = parse_tree(text, self.path, key)
+        expr = build(tree, names, self.path, key, text)
+        check_faithful(tree, expr, self.x, self.states, self.params, self.points, self.path, key, text)
+        return expr
+
+
+def _vector_field(raw: Any, names: dict, n: int, path: str, faithful: _Faithful) -> ca.SX:
     if not isinstance(raw, list):
         raise SpecError(path, "f", f"expected a list of {n} expressions, got {shown(raw)}")
     if len(raw) != n:
         raise SpecError(path, "f", f"has {len(raw)} entries but there are {n} states")
-    return ca.vertcat(*[parse_expr(e, names, path, f"f[{i}]") for i, e in enumerate(raw)])
+    return ca.vertcat(*[faithful.parse(e, names, f"f[{i}]") for i, e in enumerate(raw)])
 
 
-def _input_matrix(raw: Any, names: dict, x: ca.SX, n: int, m: int, path: str) -> np.ndarray:
+def _input_matrix(raw: Any, names: dict, x: ca.SX, n: int, m: int, path: str, faithful: _Faithful) -> np.ndarray:
     """g: n rows of m constant entries, of full column rank."""
     if not isinstance(raw, list) or len(raw) != n:
         raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {shown(raw)}")
@@ -436,7 +361,7 @@ def _input_matrix(raw: Any, names: dict, x: ca.SX, n: int, m: int, path: str) ->
             raise SpecError(path, f"g[{i}]", f"expected {m} entries (one per input), got {shown(row)}")
         for j, e in enumerate(row):
             key = f"g[{i}][{j}]"
-            ex = parse_expr(e, names, path, key)
+            ex = faithful.parse(e, names, key)
             if ca.depends_on(ex, x):
                 raise SpecError(path, key, f"{shown(e)} depends on the state; g must be constant "
                                 f"(state-dependent input matrices are out of scope)")

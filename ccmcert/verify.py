@@ -3,6 +3,8 @@
 Verification is an ordered list of checks (in the manner of sigstore-python's verifier); the
 first that does not pass decides the verdict, and every check says what it found:
 
+0. consistency: the record's domain and rho are its embedded system file's (every later check
+   uses them);
 1. counterexample: a counterexample the file records is re-checked (a sound lower bound of
    lambda_max(Q(x)) > 0 at a point of X): FALSIFIED;
 2. falsifier (with `falsify_n`): sampling and gradient ascent, confirmed the same way: FALSIFIED;
@@ -117,6 +119,18 @@ def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Repo
                   counterexample=x, counterexample_lambda=lam, evidence={"lambda_lower": low})
 
 
+def _check_consistency(st: _State) -> tuple:
+    """The record's domain and rate are the embedded system file's: everything after this uses them."""
+    cert, spec = st.cert, st.cert.system
+    if not np.array_equal(cert.domain.numpy(), spec.domain):
+        st.disagreements.append("domain (differs from the embedded system file's domain)")
+    if cert.rho != spec.certificate.rho and cert.method == spec.certificate.method:
+        st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
+    if st.disagreements:
+        return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
+    return PASSED, "the domain and rho are the embedded system file's", None
+
+
 def _check_counterexample(st: _State) -> tuple:
     x = st.cert.record.verdict.get("counterexample")
     if x is None:
@@ -127,6 +141,7 @@ def _check_counterexample(st: _State) -> tuple:
         return FAILED, "the recorded counterexample is not a point", None
     dom = st.cert.domain
     if xt.shape != (1, dom.shape[0]) or not bool(((xt >= dom[:, 0]) & (xt <= dom[:, 1])).all()):
+        st.disagreements.append("verdict.counterexample (not a point of X)")
         return FAILED, f"the recorded counterexample {x} is not a point of X", None
     low = float(confirmed_lower(st.loop, xt)[0])
     if low > 0:
@@ -171,10 +186,6 @@ def _check_numbers(st: _State) -> tuple:
     for key, value in recorded.items():
         if value is not None and not _close(st.numbers[key], value.tolist() if torch.is_tensor(value) else value, tol):
             st.disagreements.append(key)
-    if not np.array_equal(cert.domain.numpy(), spec.domain):
-        st.disagreements.append("domain (differs from the embedded system file's domain)")
-    if cert.rho != spec.certificate.rho and cert.method == spec.certificate.method:
-        st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
     if st.disagreements:
         return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
     return PASSED, f"c1 = {nums['c1']:.4g}, c2 = {nums['c2']:.4g} and the bounds agree", None
@@ -241,6 +252,7 @@ def _check_region(st: _State) -> tuple:
 
 
 CHECKS: tuple[tuple[str, CheckFn], ...] = (
+    ("consistency", _check_consistency),
     ("counterexample", _check_counterexample),
     ("falsifier", _check_falsifier),
     ("equilibrium", _check_equilibrium),

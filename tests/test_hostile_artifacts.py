@@ -447,3 +447,26 @@ def test_every_single_proof_bit_flip_is_caught(good, tmp_path):
             _tree(r)["bits"] = b
         path = write(tmp_path, mutated(good, flip), name=f"flip{i}.pt")
         assert_not_certified(path)
+
+
+# A counterexample is a proven statement about the claim of the embedded system: an edited
+# domain or rate must not turn into a FALSIFIED at a point or rate the system never claimed.
+def _widen_with_counterexample(r):
+    _enlarge_domain(r)
+    r["verdict"]["counterexample"] = (r["domain"][:, 1] - 1e-3).tolist()
+
+
+def _counterexample_outside(r):
+    r["verdict"]["verdict"] = "FALSIFIED"
+    r["verdict"]["counterexample"] = (r["domain"][:, 1] + 1.0).tolist()
+
+
+@pytest.mark.parametrize("mutation,extra,disagree", [
+    (_widen_with_counterexample, (), "domain"),
+    (_enlarge_domain, ("--falsify", "1000"), "domain"),
+    (_set("rho", 100.0), ("--falsify", "1000"), "rho"),
+    (_counterexample_outside, (), "verdict.counterexample"),
+])
+def test_an_edited_claim_is_never_falsified_or_certified(good, tmp_path, mutation, extra, disagree):
+    data = assert_not_certified(write(tmp_path, mutated(good, mutation)), *extra, disagree=disagree)
+    assert data["verdict"] == "UNKNOWN", data["report"]["reason"]

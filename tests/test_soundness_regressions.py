@@ -30,6 +30,7 @@ from ccmcert.theorem2 import theorem2
 from ccmcert.cli import app
 from ccmcert.errors import SpecError
 from ccmcert.gridbound import grid_bound
+from ccmcert.interval import Interval
 from ccmcert.metrics import ConstantMetric, IdentityMetric
 from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
@@ -298,3 +299,35 @@ def test_train_and_verify_of_a_24_state_system_finish_in_seconds(tmp_path):
     t_code, tj, v_code, vj = _cli_pair(tmp_path, _chain(24), "chain24")
     assert tj["verdict"] == vj["verdict"] == "CERTIFIED"
     assert time.time() - t0 < 60  # 2^24 grid points took hours before
+
+
+# ------------------------------------------ the independent review's findings
+
+
+@pytest.mark.parametrize("expr,params", [
+    ("-x1 + 1e100*(1e308*(1e-200*(1e-200*x1)))", ""),   # folds to -x1: the file's f is (1e8 - 1) x1
+    ("-x1 + 2*(b*(b*(a*(a*x1))))", "parameters: {a: 1e-160, b: 1e160}\n"),  # the 2 becomes 1.99998
+    ("1e-300*((-1e308)*x1*10)", ""),                     # a folded constant overflows
+])
+def test_constants_that_casadi_folds_out_of_range_are_refused(expr, params):
+    """Review finding 1: CasADi rewrote c1*(c2*x) as fl(c1 c2)*x, and the certified f was not the file's."""
+    text = (f"name: t\nstates: [x1]\ninputs: [u]\n{params}f: [\"{expr}\"]\ng: [[1]]\nequilibrium: {{x: [0]}}\n"
+            "domain: {x1: [-1, 1]}\n")
+    with pytest.raises(SpecError, match=r"f\[0\]: .*loses its value when CasADi folds its constants"):
+        loads_system(text)
+
+
+def test_folding_that_keeps_the_value_is_accepted():
+    spec = loads_system("name: t\nstates: [x1]\ninputs: [u]\nf: [\"-x1 + 0.1*(0.3*x1) - 0.03*x1\"]\ng: [[1]]\n"
+                        "equilibrium: {x: [0]}\ndomain: {x1: [-1, 1]}\n")
+    assert spec.n == 1
+
+
+def test_rayleigh_lower_bound_survives_underflow():
+    """Review finding 3: with v_2 ~ 1e-170, v_2^2 underflowed and the bound came out positive
+    (5e-41) for a matrix whose lambda_max is -5e-41."""
+    Q = torch.tensor([[[-1e300, 1e130], [1e130, -1.5e-40]]], dtype=F64)
+    low = float(lambda_max_lower(Interval(Q, Q))[0])
+    E = [[Fraction(float(v)) for v in row] for row in Q[0].tolist()]
+    assert not lambda_max_above(E, Fraction(0))  # exactly negative definite
+    assert low <= 0 and lambda_max_above(E, Fraction(low) - Fraction(1, 10**300))
