@@ -3,8 +3,7 @@
 Public API: `load_system(path)` and `load_certificate(path)`; see docs/artifact.md.
 """
 
-__version__ = "0.2.0"
-
+from ._version import __version__  # noqa: E402
 from .artifact import Certificate, load_certificate  # noqa: E402
 from .errors import ArtifactError, CcmcertError, ConfigError, SpecError, UnsupportedOpError  # noqa: E402
 from .spec import SystemSpec, load_system, loads_system  # noqa: E402

@@ -89,20 +89,6 @@ def curvature_pieces_raw(s: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
     return (1.0 - alpha) * q_lo, (1.0 - alpha) * q_hi
 
 
-def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Enclosures of sigma' over the pieces of the grid t (the raw bounds widened by their margin)."""
-    lo, hi = slope_pieces_raw(torch.sigmoid(t), alpha)
-    m = slope_margin(alpha)
-    return lo - m, hi + m
-
-
-def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-    """Enclosures of sigma'' over the pieces of the grid t."""
-    lo, hi = curvature_pieces_raw(torch.sigmoid(t), alpha)
-    m = curvature_margin(alpha)
-    return (lo - m).clamp(min=0.0), hi + m
-
-
 # ----------------------------------------------- affine forms of sigma and sigma'
 
 

@@ -23,11 +23,10 @@ from .errors import ArtifactError, CcmcertError, shown
 from .metrics import Metric, make_metric
 from .nets import Controller
 from .record import CertificateRecord, encode_proof, plain, versions
-from .spec import MAX_LAYERS, MAX_WIDTH, SystemSpec, loads_system
+from .spec import MAX_LAYERS, MAX_WIDTH, METHODS, SystemSpec, loads_system
 
 MAX_BYTES = 1 << 30  # 1 GiB: larger files are refused before reading
 DTYPE = torch.float64
-METHODS = ("box", "thm2")
 
 
 def save(record: CertificateRecord | dict, path: str | Path) -> None:

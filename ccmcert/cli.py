@@ -4,12 +4,14 @@ code: 0 certified, 1 not certified, 2 bad input or unreadable file."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import re
 import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -104,13 +106,13 @@ def _print_json(data) -> None:
 
 
 def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
-    from .spec import load_system
+    from .spec import METHODS, load_system
 
     spec = load_system(path)
     changes = {}
     if method is not None:
-        if method not in ("box", "thm2"):
-            raise CcmcertError(f"--method {method!r}: allowed: box, thm2")
+        if method not in METHODS:
+            raise CcmcertError(f"--method {method!r}: allowed: {', '.join(METHODS)}")
         changes["method"] = method
     if rho is not None:
         if not (math.isfinite(rho) and rho > 0):
@@ -133,6 +135,29 @@ def _mib(value: int) -> int:
     if value <= 0:
         raise CcmcertError(f"--max-memory {value}: must be a positive number of MiB")
     return int(value) << 20
+
+
+def _resume_state(ckpt: Path) -> dict:
+    if not ckpt.exists():
+        raise CcmcertError(f"{ckpt}: no checkpoint to resume from")
+    try:
+        import torch
+        return torch.load(ckpt, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise CcmcertError(f"{ckpt}: unreadable checkpoint: {exc}") from None
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """Ctrl-C and SIGTERM set a flag (the library stops after its current step) instead of
+    raising; the previous handlers come back afterwards."""
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _checkpoint_path(output: Path) -> Path:
@@ -167,44 +192,27 @@ def train(
         spec = _load_spec(system, method, rho)
         output = output or Path(re.sub(r"[^A-Za-z0-9_.-]", "_", spec.name).lstrip(".") + ".pt")
         ckpt = _checkpoint_path(output)
-        state = None
-        if resume:
-            if not ckpt.exists():
-                raise CcmcertError(f"{ckpt}: no checkpoint to resume from")
-            try:
-                import torch
-                state = torch.load(ckpt, map_location="cpu", weights_only=True)
-            except Exception as exc:  # noqa: BLE001
-                raise CcmcertError(f"{ckpt}: unreadable checkpoint: {exc}") from None
+        state = _resume_state(ckpt) if resume else None
     except CcmcertError as exc:
         _fail(exc)
-
-    stop = {"flag": False}
-
-    def handler(signum, frame):
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def save_ckpt(st: dict) -> None:
         artifact.save({**st, "system_yaml": spec.source}, ckpt)
 
     console = err if as_json else out
-    try:
-        result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
-                           should_stop=lambda: stop["flag"], checkpoint=save_ckpt, resume=state,
-                           max_memory=_mib(max_memory))
-        if result.interrupted:
-            console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
-                          f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
-            raise typer.Exit(EXIT_NOT_CERTIFIED)
-        rec, final = record_from_training(spec, result, seed)
-        artifact.save(rec, output)
-    except CcmcertError as exc:
-        _fail(exc)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+    with _stop_on_signals() as stop:
+        try:
+            result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                               should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
+                               max_memory=_mib(max_memory))
+            if result.interrupted:
+                console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
+                              f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
+                raise typer.Exit(EXIT_NOT_CERTIFIED)
+            rec, final = record_from_training(spec, result, seed)
+            artifact.save(rec, output)
+        except CcmcertError as exc:
+            _fail(exc)
     if ckpt.exists():
         ckpt.unlink()
     report = final.report

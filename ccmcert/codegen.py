@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__
+from ._version import __version__
 from .errors import ConfigError, ExportCheckError, ExportError, shown
 from .activation import leaky_softplus
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__
+from ._version import __version__
 from .artifact import Certificate
 from .proof import leaves
 from .report import CERTIFIED

@@ -37,13 +37,11 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     with the closed-loop vector field, the domain, the certified region and the trajectories."""
     import matplotlib
     from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
 
     path = Path(path)
     if path.suffix.lower() not in FIGURE_SUFFIXES:
         raise ConfigError(f"-o {path}: the figure format comes from the suffix; allowed: {', '.join(FIGURE_SUFFIXES)}")
     n = len(result.states)
-    xs = np.asarray(result.x_star)
     cols = [("neural controller" + (" (certified)" if result.rate is not None else ""), result.trajectories)]
     if result.baseline:
         cols.append((f"baseline: {result.compare}" + (" (unshifted LQR, same starts)" if result.compare == "lqr"
@@ -55,6 +53,18 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     N = len(result.trajectories)
     cmap = matplotlib.colormaps["viridis"]
     colour = [cmap(0.9 * i / max(1, N - 1)) for i in range(N)]
+    _title(fig, cert, result)
+    axes0: list = []
+    for c, (title, trajs) in enumerate(cols):
+        _state_panels(fig, gs, c, title, trajs, result, colour, axes0)
+        _distance_panel(fig.add_subplot(gs[n, c], sharex=axes0[0], sharey=None), trajs, result, colour, c == 0)
+    if phase:
+        _phase_portrait(fig.add_subplot(gs[:, len(cols)]), cert, result, colour)
+    _legend(fig, result)
+    fig.savefig(path, dpi=130)
+
+
+def _title(fig, cert, result: SimulationResult) -> None:
     verdict = result.verdict if result.rate is not None else f"{result.verdict}: no certified region"
     fig.suptitle(f"{result.system}: closed-loop simulation ({verdict}; rho = {cert.rho:g})\n{result.integrator}",
                  fontsize=9)
@@ -62,56 +72,65 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
         fig.text(0.01, 0.99, f"CERTIFICATE VIOLATED from {len(result.violations)} certified start(s): "
                  f"{[tr.index for tr in result.violations]}", color="red", fontsize=10, weight="bold",
                  ha="left", va="top")
-    dom = np.asarray(result.domain)
-    axes0 = []
-    for c, (title, trajs) in enumerate(cols):
-        for i in range(n):
-            ax = fig.add_subplot(gs[i, c], sharex=axes0[0] if axes0 else None)
-            if c == 0:
-                axes0.append(ax)
-            for tr in trajs:
-                ax.plot(tr.t, tr.x[:, i], color=colour[tr.index], lw=1.1,
-                        ls="-" if tr.started_in_region or result.rate is None else (0, (4, 1.5)))
-                if tr.diverged:
-                    last = np.nonzero(np.isfinite(tr.x[:, i]))[0]
-                    if last.size:
-                        ax.plot(tr.t[last[-1]], tr.x[last[-1], i], "rx", ms=8, mew=2)
-            ax.axhline(xs[i], color="k", ls="--", lw=1)
-            for v in dom[i]:
-                if math.isfinite(v):
-                    ax.axhline(v, color="0.6", ls=":", lw=0.8)
-            ax.set_ylabel(result.states[i])
-            if i == 0:
-                n_div = sum(tr.diverged for tr in trajs)
-                n_conv = sum(tr.converged for tr in trajs)
-                ax.set_title(f"{title}\n{n_conv}/{len(trajs)} converged"
-                             + (f", {n_div} DIVERGED (red x)" if n_div else ""), fontsize=9,
-                             color="red" if n_div else "black")
-        ax = fig.add_subplot(gs[n, c], sharex=axes0[0], sharey=None)
-        lowest = 1.0
+
+
+def _state_panels(fig, gs, c: int, title: str, trajs: list, result: SimulationResult, colour: list,
+                  axes0: list) -> None:
+    """One panel per state over time: the trajectories, x* dashed, the domain's sides dotted."""
+    xs, dom = np.asarray(result.x_star), np.asarray(result.domain)
+    for i in range(len(result.states)):
+        ax = fig.add_subplot(gs[i, c], sharex=axes0[0] if axes0 else None)
+        if c == 0:
+            axes0.append(ax)
         for tr in trajs:
-            if tr.initial_distance <= 0:
-                continue
-            r = np.linalg.norm(tr.x - xs, axis=1) / tr.initial_distance
-            ok = np.isfinite(r) & (r > 0)
-            if ok.any():
-                lowest = min(lowest, float(r[ok].min()))
-            style = "-" if tr.started_in_region else (0, (4, 1.5))
-            ax.semilogy(tr.t[ok], r[ok], color=colour[tr.index], lw=1.1, ls=style)
-            if tr.diverged and ok.any():
-                ax.semilogy(tr.t[ok][-1], r[ok][-1], "rx", ms=8, mew=2)
-            if tr.controller == "nn" and tr.bound_violated_at is not None and tr.started_in_region:
-                ax.axvline(tr.bound_violated_at, color="red", lw=1.5)
-        if result.rate is not None and c == 0:
-            t = trajs[0].t
-            ax.semilogy(t, result.overshoot * np.exp(-result.rate * t), "k--", lw=1.2,
-                        label=r"certified bound $\sqrt{m^+/m^-}\,e^{-\rho t}$")
-            ax.legend(fontsize=7, loc="lower left")
-        ax.set_ylim(bottom=max(lowest * 0.5, 1e-12))
-        ax.set_ylabel(r"$|x - x^*| \,/\, |x_0 - x^*|$")
-        ax.set_xlabel("t [s]")
-    if phase:
-        _phase_portrait(fig.add_subplot(gs[:, len(cols)]), cert, result, colour)
+            ax.plot(tr.t, tr.x[:, i], color=colour[tr.index], lw=1.1,
+                    ls="-" if tr.started_in_region or result.rate is None else (0, (4, 1.5)))
+            if tr.diverged:
+                last = np.nonzero(np.isfinite(tr.x[:, i]))[0]
+                if last.size:
+                    ax.plot(tr.t[last[-1]], tr.x[last[-1], i], "rx", ms=8, mew=2)
+        ax.axhline(xs[i], color="k", ls="--", lw=1)
+        for v in dom[i]:
+            if math.isfinite(v):
+                ax.axhline(v, color="0.6", ls=":", lw=0.8)
+        ax.set_ylabel(result.states[i])
+        if i == 0:
+            n_div = sum(tr.diverged for tr in trajs)
+            n_conv = sum(tr.converged for tr in trajs)
+            ax.set_title(f"{title}\n{n_conv}/{len(trajs)} converged" + (f", {n_div} DIVERGED (red x)" if n_div else ""),
+                         fontsize=9, color="red" if n_div else "black")
+
+
+def _distance_panel(ax, trajs: list, result: SimulationResult, colour: list, with_bound: bool) -> None:
+    """|x - x*| / |x0 - x*| against the certified envelope sqrt(m+/m-) e^(-rho t)."""
+    xs = np.asarray(result.x_star)
+    lowest = 1.0
+    for tr in trajs:
+        if tr.initial_distance <= 0:
+            continue
+        r = np.linalg.norm(tr.x - xs, axis=1) / tr.initial_distance
+        ok = np.isfinite(r) & (r > 0)
+        if ok.any():
+            lowest = min(lowest, float(r[ok].min()))
+        style = "-" if tr.started_in_region else (0, (4, 1.5))
+        ax.semilogy(tr.t[ok], r[ok], color=colour[tr.index], lw=1.1, ls=style)
+        if tr.diverged and ok.any():
+            ax.semilogy(tr.t[ok][-1], r[ok][-1], "rx", ms=8, mew=2)
+        if tr.controller == "nn" and tr.bound_violated_at is not None and tr.started_in_region:
+            ax.axvline(tr.bound_violated_at, color="red", lw=1.5)
+    if result.rate is not None and with_bound:
+        t = trajs[0].t
+        ax.semilogy(t, result.overshoot * np.exp(-result.rate * t), "k--", lw=1.2,
+                    label=r"certified bound $\sqrt{m^+/m^-}\,e^{-\rho t}$")
+        ax.legend(fontsize=7, loc="lower left")
+    ax.set_ylim(bottom=max(lowest * 0.5, 1e-12))
+    ax.set_ylabel(r"$|x - x^*| \,/\, |x_0 - x^*|$")
+    ax.set_xlabel("t [s]")
+
+
+def _legend(fig, result: SimulationResult) -> None:
+    from matplotlib.lines import Line2D
+
     handles = [Line2D([], [], color="k", ls="--", label="x*"),
                Line2D([], [], color="0.3", ls="-", label="start in certified region"),
                Line2D([], [], color="0.3", ls=(0, (4, 1.5)), label="start outside it"),
@@ -119,7 +138,6 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     if result.violations:
         handles.append(Line2D([], [], color="red", lw=1.5, label="certified bound first broken"))
     fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
-    fig.savefig(path, dpi=130)
 
 
 def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:

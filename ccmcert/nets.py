@@ -70,6 +70,19 @@ class Controller(nn.Module):
             return self.u_star + lin + self.scale * (self.network(x) - self.network(self.x_star[None]))
         return lin + self.scale * self.network(x)
 
+    def frozen(self):
+        """`forward` for fixed weights with N(x*) computed once (a simulation calls it at every
+        step): the same operations in the same order, so the same values."""
+        if not self.anchor:
+            return self.forward
+        with torch.no_grad():
+            n_star = self.network(self.x_star[None])
+
+        def u(x: torch.Tensor) -> torch.Tensor:
+            lin = -(x - self.x_star) @ self.K.T
+            return self.u_star + lin + self.scale * (self.network(x) - n_star)
+        return u
+
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """du/dx = -K + s W_o D_L W_L ... D_1 W_1 (paper, eq. (Jacobian)): (B, n) -> (B, m, n)."""
         B = x.shape[0]

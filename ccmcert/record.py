@@ -56,7 +56,7 @@ def plain(obj):
 def versions() -> dict:
     import casadi
 
-    from . import __version__
+    from ._version import __version__
     return {"ccmcert": str(__version__), "torch": str(torch.__version__), "casadi": str(casadi.__version__),
             "numpy": str(np.__version__), "python": str(platform.python_version())}
 

@@ -152,26 +152,10 @@ def lqr_gain(cert) -> np.ndarray:
         raise ConfigError(f"--compare lqr: the linearization at x* is not stabilizable ({exc})") from None
 
 
-def _anchored(ctrl, probe: torch.Tensor):
-    """The controller with N(x*) evaluated once instead of at every call (the same formula
-    as `Controller.forward`); used only if it agrees with the controller on `probe`."""
-    if not getattr(ctrl, "anchor", False) or not hasattr(ctrl, "network"):
-        return ctrl
-    with torch.no_grad():
-        n_star = ctrl.network(ctrl.x_star[None])
-
-        def u(x: torch.Tensor) -> torch.Tensor:
-            return ctrl.u_star - (x - ctrl.x_star) @ ctrl.K.T + ctrl.scale * (ctrl.network(x) - n_star)
-
-        ref, got = ctrl(probe), u(probe)
-    same = bool(((ref - got).abs() <= 1e-12 * (1.0 + ref.abs())).all())
-    return u if same else ctrl
-
-
-def _controllers(cert, compare: str, probe: torch.Tensor) -> tuple[dict, list | None]:
+def _controllers(cert, compare: str) -> tuple[dict, list | None]:
     dyn = cert.system.plant
     x_star, u_star = dyn.x_star, dyn.u_star
-    ctrls = {"nn": _anchored(cert.controller, probe)}
+    ctrls = {"nn": cert.controller.frozen()}
     gain = None
     if compare == "lqr":
         K = torch.tensor(lqr_gain(cert), dtype=DTYPE)
@@ -545,7 +529,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     X0, sampled_from, warnings = _initial_states(cert, x0, n, source, seed)
     N, claim, roa = X0.shape[0], _Claim.of(cert), cert.record.roa
     t_final = _horizon(claim, cert, t_final)
-    ctrls, gain = _controllers(cert, compare, torch.cat([X0, plant.x_star[None]]))
+    ctrls, gain = _controllers(cert, compare)
     h, steps, t_final = _time_grid(cert, ctrls, t_final, dt)
     names = list(ctrls)
     groups = [torch.arange(k * N, (k + 1) * N) for k in range(len(names))]

@@ -79,7 +79,8 @@ class TrainConfig:
 
 
 _CONFIGS = {"certificate": CertificateConfig, "controller": ControllerConfig, "train": TrainConfig}
-_CHOICES = {("certificate", "method"): ("box", "thm2"),
+METHODS = ("box", "thm2")  # certificate.method: the branch and bound (default) or the corrected Theorem 2
+_CHOICES = {("certificate", "method"): METHODS,
             ("certificate", "metric"): ("identity", "constant", "neural"),
             ("controller", "prestabilize"): ("none", "lqr")}
 

@@ -29,7 +29,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import __version__, equilibrium
+from . import equilibrium
+from ._version import __version__
 from .artifact import Certificate
 from .falsify import confirmed_lower, falsify
 from .obligations import Contraction

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import Tensor
 
+from ccmcert import activation as act
 from ccmcert.loop import ClosedLoop
 from ccmcert.metrics import ConstantMetric, IdentityMetric
 from ccmcert.nets import Controller
@@ -63,3 +65,21 @@ def linear_closed_loop(spec, K, M, rho: float) -> ClosedLoop:
         ctrl.W_o.zero_()
     metric = ConstantMetric(spec.n, 0.0, torch.tensor(M, dtype=torch.float64))
     return ClosedLoop(dyn, ctrl, metric, float(rho))
+
+
+# The activation's piece enclosures as the affine linearisation takes them: its raw bounds
+# widened by their margins (the tests check that these enclose sigma' and sigma'').
+
+
+def activation_slope_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """Enclosures of sigma' over the pieces of the grid t (the raw bounds widened by their margin)."""
+    lo, hi = act.slope_pieces_raw(torch.sigmoid(t), alpha)
+    m = act.slope_margin(alpha)
+    return lo - m, hi + m
+
+
+def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+    """Enclosures of sigma'' over the pieces of the grid t."""
+    lo, hi = act.curvature_pieces_raw(torch.sigmoid(t), alpha)
+    m = act.curvature_margin(alpha)
+    return (lo - m).clamp(min=0.0), hi + m

@@ -21,6 +21,7 @@ from ccmcert import affine as af
 from ccmcert import activation as act
 from ccmcert.enclosures import controller_jacobian_affine, controller_jacobian_box, jacobian_natural
 from ccmcert.interval import Interval
+from problems import activation_curvature_pieces, activation_slope_pieces
 from ccmcert.nets import Controller
 
 F64 = torch.float64
@@ -122,9 +123,9 @@ def test_univariate_activation_and_slope(bx, alpha, pieces, gain):
     for form, vals in ((a, x), (a2, x * x)):
         P = form.interval()
         s = apply_univariate(form, P, lambda t: act.leaky_softplus(t, alpha),
-                                lambda t: act.activation_slope_pieces(t, alpha), 1.0, pieces)
+                                lambda t: activation_slope_pieces(t, alpha), 1.0, pieces)
         d = apply_univariate(form, P, lambda t: act.leaky_softplus_slope(t, alpha),
-                                lambda t: act.activation_curvature_pieces(t, alpha), 0.25, pieces)
+                                lambda t: activation_curvature_pieces(t, alpha), 0.25, pieces)
         eps = noise_of(box, x)
         assert_inside(s, act.leaky_softplus(vals, alpha), eps)
         assert_inside(d, act.leaky_softplus_slope(vals, alpha), eps)
@@ -141,8 +142,8 @@ def test_univariate_dense_sweep(pieces, alpha):
     box = Interval(c - r, c + r)
     x = c[:, None] + r[:, None] * torch.linspace(-1, 1, 4001, dtype=F64)[None, :, None]
     a = af.from_box(box)
-    for phi, dphi, mag in ((act.leaky_softplus, act.activation_slope_pieces, 1.0),
-                           (act.leaky_softplus_slope, act.activation_curvature_pieces, 0.25)):
+    for phi, dphi, mag in ((act.leaky_softplus, activation_slope_pieces, 1.0),
+                           (act.leaky_softplus_slope, activation_curvature_pieces, 0.25)):
         out = apply_univariate(a, a.interval(), lambda t: phi(t, alpha), lambda t: dphi(t, alpha), mag, pieces)
         vals = phi(x, alpha)
         assert_inside(out, vals, noise_of(box, x))
@@ -163,7 +164,7 @@ def test_univariate_error_is_second_order():
     for r in (0.1, 0.01, 0.001):
         a = af.from_box(Interval(c - r, c + r))
         s = apply_univariate(a, a.interval(), lambda t: act.leaky_softplus(t, 0.3),
-                                lambda t: act.activation_slope_pieces(t, 0.3), 1.0)
+                                lambda t: activation_slope_pieces(t, 0.3), 1.0)
         errs.append(float(s.e))
     assert errs[1] < 0.02 * errs[0] and errs[2] < 0.02 * errs[1], errs
 
@@ -173,7 +174,7 @@ def test_non_finite_inputs_fail_closed():
     a = af.linear(torch.tensor([[1.0, 2.0]], dtype=F64), af.from_box(box))
     r = a.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
-    s = apply_univariate(a, r, lambda t: act.leaky_softplus(t, 0.3), lambda t: act.activation_slope_pieces(t, 0.3), 1.0)
+    s = apply_univariate(a, r, lambda t: act.leaky_softplus(t, 0.3), lambda t: activation_slope_pieces(t, 0.3), 1.0)
     r = s.interval()
     assert float(r.lo) == -math.inf and float(r.hi) == math.inf
 

@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 from ccmcert import activation as act
 from ccmcert import interval as iv
 from ccmcert.interval import Interval
+from problems import activation_curvature_pieces, activation_slope_pieces
 
 F64 = torch.float64
 INF = math.inf
@@ -637,7 +638,7 @@ def exact_curvature(s: float, alpha: float) -> float:
 @given(st.lists(fin(-40.0, 40.0), min_size=2, max_size=9), fractions01(), fin(0.0, 0.95))
 def test_activation_pieces_enclose_each_piece(grid, ts, alpha):
     t = T(sorted(grid))
-    for rule, exact in ((act.activation_slope_pieces, exact_slope), (act.activation_curvature_pieces, exact_curvature)):
+    for rule, exact in ((activation_slope_pieces, exact_slope), (activation_curvature_pieces, exact_curvature)):
         lo, hi = rule(t, alpha)
         assert lo.shape == (len(grid) - 1,)
         for i in range(len(grid) - 1):

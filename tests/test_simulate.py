@@ -105,7 +105,14 @@ def test_figure_and_csv(cert, run, tmp_path):
 def test_divergence_is_stopped_and_shown(cert, tmp_path):
     # A destabilizing controller in place of the certified one: positive velocity feedback.
     u_star = cert.system.plant.u_star
-    bad = dataclasses.replace(cert, controller=lambda x: u_star + 5.0 * x[:, 1:2])
+    class PositiveFeedback:
+        def __call__(self, x):
+            return u_star + 5.0 * x[:, 1:2]
+
+        def frozen(self):
+            return self
+
+    bad = dataclasses.replace(cert, controller=PositiveFeedback())
     res = simulate(bad, x0=[[0.8, 0.1]], n=0, t_final=0.5, compare="open-loop")
     tr = res.trajectories[0]
     assert tr.diverged and tr.diverged_at is not None and tr.diverged_at < 0.5

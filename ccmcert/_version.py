@@ -1,0 +1,3 @@
+"""The version of ccmcert (one place; pyproject.toml reads it)."""
+
+__version__ = "0.3.0"
