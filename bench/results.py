@@ -39,7 +39,9 @@ def run(name: str, text: str, time_limit: float, tmp: Path, extra_point=None) ->
         return row
     rec = torch.load(cert, weights_only=True)
     v = rec["verdict"]
-    ev = v.get("evidence", {})
+    ev = {**((rec.get("training") or {}).get("search") or {}).get("evidence", {}), **v.get("evidence", {})}
+    pre = (rec.get("training") or {}).get("prestabilization") or {}
+    row["linear"] = f"{pre.get('kind', '')}: {(pre.get('baseline') or {}).get('verdict', '')}"
     row.update(verdict=v["verdict"], boxes=ev.get("boxes", ""), leaves=ev.get("leaves", ""),
                certified=f"{100 * ev.get('certified_fraction', 0):.1f}%" if "certified_fraction" in ev else "",
                rho=rec["rho"], domain=[[round(a, 3), round(b, 3)] for a, b in rec["domain"].tolist()])
@@ -95,7 +97,7 @@ def main() -> None:
                 row["run"] = name
                 rows.append(row)
                 print(row, flush=True)
-    cols = ["run", "verdict", "rho", "train_s", "boxes", "leaves", "certified", "verify_exit", "verify_s", "ball_R",
+    cols = ["run", "verdict", "rho", "linear", "train_s", "boxes", "leaves", "certified", "verify_exit", "verify_s", "ball_R",
             "ellipsoid_axes", "x0_in_region"]
     print(table(rows, cols))
     print("machine:", machine())

@@ -220,9 +220,11 @@ def train(
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
                      "checks": [dataclasses.asdict(c) for c in final.checks],
                      "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, "seconds": result.seconds,
-                     "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history})
+                     "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history,
+                     "prestabilization": result.prestabilization})
     else:
         out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
+        out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
         t = render.roa_table(report.roa)
         if t is not None:
             out.print(t)

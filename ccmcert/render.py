@@ -164,3 +164,22 @@ def simulation(console: Console, res, output, csv_path, rows, rel_tol: float) ->
             console.print("no trajectory starts in the certified region: nothing was checked against the certificate")
     else:
         console.print(f"[yellow]the certificate is {res.verdict}: it certifies no region, so no bound was checked[/]")
+
+
+def linear_baseline(pre: dict | None, report, rounds: int) -> str:
+    """What the linear part alone achieved on X, and so what the network added."""
+    if not pre:
+        return ""
+    base = pre.get("baseline") or {}
+    line = f"linear part: {pre['kind'].upper()} ({escape(pre['message'])})"
+    if base.get("verdict") in (None, "none"):
+        return line
+    alone = f"{base['verdict']}" + (f", {100 * base['certified_fraction']:.1f}% of X" if base["verdict"] != "CERTIFIED" else
+                                   f" in {base['seconds']:.2f} s, {base['leaves']} leaves")
+    if base["verdict"] == "CERTIFIED" and rounds == 0:
+        added = "the network was not needed (its output is zero in the certificate)"
+    elif report.certified:
+        added = "the network made it CERTIFIED"
+    else:
+        added = f"with the network: {report.verdict}"
+    return f"{line}\nthe linear controller alone on X (rho = {base['rho']:g}): {alone}; {added}"

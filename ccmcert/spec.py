@@ -59,7 +59,7 @@ class CertificateConfig:
 class ControllerConfig:
     hidden: tuple = (32, 32)
     alpha: float = 0.3           # slope of the smooth leaky ReLU, sigma' in (alpha, 1)
-    prestabilize: str = "lqr"    # none | lqr: u = u* - K (x - x*) + s (N(x) - N(x*))
+    prestabilize: str = "auto"   # auto | lmi | lqr | none: u = u* - K (x - x*) + s (N(x) - N(x*)) (ccmcert.prestabilize)
     anchor: bool = True          # subtract N(x*): the equilibrium holds exactly
     scale: float = 1.0           # output scale s of the network
     lqr: dict = field(default_factory=dict)  # {Q: [...], R: [...]} (diagonals or matrices)
@@ -76,13 +76,14 @@ class TrainConfig:
     time_limit: float = 900.0    # seconds
     falsify: int = 20000         # falsifier samples before writing the file
     checkpoint_every: float = 30.0  # seconds
+    linear_first: bool = True    # keep the linear part alone (no training) where the verifier certifies it on X
 
 
 _CONFIGS = {"certificate": CertificateConfig, "controller": ControllerConfig, "train": TrainConfig}
 METHODS = ("box", "thm2")  # certificate.method: the branch and bound (default) or the corrected Theorem 2
 _CHOICES = {("certificate", "method"): METHODS,
             ("certificate", "metric"): ("identity", "constant", "neural"),
-            ("controller", "prestabilize"): ("none", "lqr")}
+            ("controller", "prestabilize"): ("auto", "lmi", "lqr", "none")}
 
 
 def build_config(cls, data: Any, path: str, section: str):

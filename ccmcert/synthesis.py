@@ -32,6 +32,7 @@ from .errors import ConfigError, one_line
 from .interval import Interval
 
 SOLVERS = ("CLARABEL", "SCS")  # in order of preference: interior point first, then first order
+SOLVER_OPTIONS = {"CLARABEL": {"time_limit": 60.0}, "SCS": {"time_limit_secs": 60.0}}  # a design must not hang training
 _SOLVED = ("optimal", "optimal_inaccurate")   # a solution to re-check (lmi_residual)
 _DECIDED = _SOLVED + ("infeasible",)           # an answer: no need to ask the next solver
 MAX_SAMPLES = 20_000
@@ -158,6 +159,22 @@ def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, ver
                            covers=affine == coords or V is not None)
 
 
+def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = None) -> JacobianSamples:
+    """df/dx at x* and at `count` - 1 states drawn uniformly in X (seeded): for systems whose
+    Jacobian depends on too many coordinates for a grid. They cover nothing (`covers` False);
+    the verifier decides, as always."""
+    domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
+    coords = jacobian_dependencies(spec)
+    _bounded(spec, domain, coords)
+    rng = np.random.default_rng(seed)
+    x = np.tile(np.asarray(spec.x_star, dtype=np.float64), (count, 1))
+    if coords:
+        lo, hi = domain[list(coords), 0], domain[list(coords), 1]
+        x[1:, list(coords)] = lo + rng.random((count - 1, len(coords))) * (hi - lo)
+    return JacobianSamples(A=jacobians_at(spec, x), coords=coords, affine=affine_coordinates(spec), points=0,
+                           n_vertices=0, covers=False)
+
+
 # ---------------------------------------------------------------- the solver layer
 
 
@@ -182,7 +199,7 @@ def _solve(problem) -> tuple[str, str, str]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # cvxpy's inaccuracy warnings: the status says it
-                problem.solve(solver=name)
+                problem.solve(solver=name, **SOLVER_OPTIONS.get(name, {}))
         except (cp.error.SolverError, ArithmeticError, ValueError) as exc:
             trouble = trouble or f"{name} failed: {exc}"
             continue
@@ -311,6 +328,40 @@ def _lmi_result(A, B, rho, W, Y, t, status, solver, secs) -> LmiResult:
     if status != "optimal":
         msg += f" (solver status {status})"
     return LmiResult(feasible, rho, t, checked, rate, K, M, W, Y, status, solver, secs, len(A), one_line(msg))
+
+
+def conditioned_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_max: float = 1000.0,
+                                y_max: float = 1000.0) -> LmiResult:
+    """The roundest metric that contracts at rate rho + extra on the samples: minimise kappa
+    subject to LMI-c at rate rho + extra (<= 0), I <= W <= kappa I and |Y|_F <= y_max.
+
+    The margin-maximising design (`robust_contraction_lmi`) pushes cond(M) to its bound, since
+    its margin t grows with W: a thin metric, a thin sub-level ellipsoid and a large overshoot
+    sqrt(m+/m-). This one keeps a scale-free margin instead, Q <= -2 extra M, the same
+    relative slack for the verifier whatever the scale of M. Feasible when kappa <= kappa_max."""
+    cp = _cvxpy()
+    A, B = _checked_inputs(A_samples, B, rho)
+    n, m = B.shape
+    W, Y, kappa = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
+    eye = np.eye(n)
+    cons = [_contraction_lmi(As, B, rho + extra, W, Y) << 0 for As in A]
+    cons += [W >> eye, W << kappa * eye, kappa <= kappa_max, cp.norm(Y, "fro") <= y_max]
+    t0 = time.perf_counter()
+    status, solver, trouble = _solve(cp.Problem(cp.Minimize(kappa), cons))
+    secs = time.perf_counter() - t0
+    if status not in _SOLVED or W.value is None:
+        return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver, secs,
+                         len(A), one_line(f"no metric with cond <= {kappa_max:g} contracts at rate {rho + extra:g} "
+                                          f"on the samples ({trouble or status})"))
+    Wv, Yv = 0.5 * (np.asarray(W.value) + np.asarray(W.value).T), np.asarray(Y.value)
+    K, M = _gain_and_metric(Wv, Yv)
+    checked = -lmi_residual(A, B, rho, Wv, Yv)  # > 0: a strict margin at rate rho
+    feasible = checked > 0.0
+    msg = (f"LMI feasible at rho={rho:g}: the roundest metric contracting at {rho + extra:.4g} on {len(A)} Jacobian "
+           f"samples, cond(M)={np.linalg.cond(M):.3g}, |K|={np.linalg.norm(K):.3g} [{solver}, {secs:.2f} s]"
+           if feasible else f"the conditioned LMI at rho={rho:g} misses the samples by {-checked:.3g}")
+    return LmiResult(feasible, rho, checked, checked, rate_bound(rho, checked, Wv), K, M, Wv, Yv, status, solver,
+                     secs, len(A), one_line(msg))
 
 
 # --------------------------------------------------------------- the rate scan

@@ -21,12 +21,12 @@ from typing import Callable
 import torch
 
 from . import interval as iv
-from . import lqr
 from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
 from .falsify import falsify, sample_domain
 from .obligations import Contraction
+from .prestabilize import Prestabilization, candidates, prestabilize, with_baseline
 from .report import FALSIFIED, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
@@ -48,23 +48,23 @@ class TrainResult:
     seconds: float = 0.0
     rounds: int = 0
     interrupted: bool = False
-    lqr_gain: list | None = None
+    prestabilization: dict | None = None  # Prestabilization.summary(): the linear part and its baseline
 
 
-def build_loop(spec, seed: int = 0) -> tuple[ClosedLoop, list | None]:
-    """The untrained closed loop: controller (LQR-prestabilized by default) and metric,
-    warm-started from the Riccati solution of the linearization (docs/theory.md, section 8)."""
+def build_loop(spec, seed: int = 0, pre: Prestabilization | None = None) -> tuple[ClosedLoop, Prestabilization]:
+    """The untrained closed loop: the controller with its linear part (controller.prestabilize,
+    ccmcert.prestabilize) and the metric warm-started from that design (docs/theory.md, section 8)."""
     plant = spec.plant
     cc, cert = spec.controller, spec.certificate
-    K = M0 = None
-    if cc.prestabilize == "lqr":
-        found = lqr.prestabilizing(spec, cert.rho)
-        if found is not None:
-            K, M0 = found
-    ctrl = Controller(spec.n, spec.m, cc.hidden, cc.alpha, plant.x_star, plant.u_star, K, cc.scale, cc.anchor, seed)
+    pre = prestabilize(spec) if pre is None else pre
+    ctrl = Controller(spec.n, spec.m, cc.hidden, cc.alpha, plant.x_star, plant.u_star, pre.K, cc.scale, cc.anchor,
+                      seed)
+    if pre.zero_network:  # the network adds to a linear design that already contracts on the samples
+        with torch.no_grad():
+            ctrl.W_o.zero_()
     metric = make_metric(cert.metric, spec.n, cert.eps, plant.kernel, plant.x_star,
-                         None if cert.metric == "identity" else M0, seed=seed)
-    return ClosedLoop(plant, ctrl, metric, cert.rho), (K.tolist() if K is not None else None)
+                         None if cert.metric == "identity" else pre.M0, seed=seed)
+    return ClosedLoop(plant, ctrl, metric, cert.rho), pre
 
 
 def _m_scale(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
@@ -118,7 +118,7 @@ class _Session:
 
     spec: object
     loop: ClosedLoop
-    K: list | None
+    pre: dict
     opt: torch.optim.Optimizer
     gen: torch.Generator
     seed: int
@@ -129,6 +129,7 @@ class _Session:
     start_round: int = 0
     history: list = field(default_factory=list)
     hard: torch.Tensor | None = None
+    baseline: Report | None = None  # the verifier on the linear part alone, before any training
 
     def elapsed(self) -> float:
         return time.time() - self.t0
@@ -142,16 +143,35 @@ class _Session:
                 "hard_boxes": self.hard, "history": self.history, "seed": self.seed}
 
     def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
-        return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.K)
+        return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
+
+
+def _start(spec, seed: int, max_memory: int | None, fresh: bool):
+    """The untrained loop with the linear part training starts from, and the verifier's report on
+    that linear part alone (box method, fresh runs): of the candidates (ccmcert.prestabilize), the
+    first whose linear controller certifies X, else the one that certifies the most of it."""
+    if spec.certificate.method != "box" or not fresh or not spec.train.linear_first:
+        loop, pre = build_loop(spec, seed)
+        return loop, pre, None
+    best = None
+    for pre in candidates(spec):
+        loop, pre = build_loop(spec, seed, pre)
+        pre, rep = with_baseline(pre, loop, max_memory)
+        if rep is not None and rep.certified:
+            return loop, pre, rep
+        fraction = (rep.evidence.get("certified_fraction", 0.0) if rep is not None else -1.0)
+        if best is None or fraction > best[0]:
+            best = (fraction, loop, pre, rep)
+    return best[1], best[2], best[3]
 
 
 def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume) -> _Session:
     """A fresh run, or one resumed from a checkpoint of the same system file."""
     cfg = spec.train
     torch.manual_seed(seed)
-    loop, K = build_loop(spec, seed)
+    loop, pre, baseline = _start(spec, seed, max_memory, fresh=resume is None)
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
-    s = _Session(spec, loop, K, torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
+    s = _Session(spec, loop, pre.summary(), torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
                  cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop,
                  hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
     elapsed0 = 0.0
@@ -166,6 +186,7 @@ def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, 
         s.hard = resume.get("hard_boxes", s.hard)
         s.history = list(resume.get("history", []))
     s.t0 = time.time() - elapsed0
+    s.baseline = baseline
     return s
 
 
@@ -283,6 +304,12 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     progress = progress or NullProgress()
     s = _session(spec, seed, time_limit, max_memory, should_stop, resume)
     method = _Theorem2Method(s) if spec.certificate.method == "thm2" else _BoxMethod(s)
+    if s.baseline is not None and s.baseline.certified:
+        # the linear controller alone is certified on X: the network has nothing to add
+        with torch.no_grad():
+            s.loop.controller.W_o.zero_()
+            s.loop.controller.b_o.zero_()
+        return _falsified_or(s, s.baseline, 0)
     rounds, report, rnd, last_ckpt = method.rounds(s), None, s.start_round, time.time()
     progress.start(float(rounds), "training")
     for rnd in range(s.start_round, rounds):
@@ -344,7 +371,7 @@ def record_from_training(spec, result: TrainResult, seed: int):
     nums = theorem2_numbers(loop, dyn.domain, max_points=record_grid_points(spec.certificate.method, spec.n))
     roa = region_of_attraction(loop, dyn.domain, dyn.x_star, loop.residual()) if report.certified else None
     training = {"rounds": result.rounds, "seconds": result.seconds, "history": result.history,
-                "lqr_gain": result.lqr_gain,
+                "prestabilization": result.prestabilization,
                 "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}
     rec = build_record(spec, loop, report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,

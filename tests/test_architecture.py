@@ -18,7 +18,7 @@ LAYERS = {
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
     "claims": ["obligations", "proof", "report", "search", "falsify", "theorem2", "region"],
-    "design": ["lqr", "synthesis"],
+    "design": ["lqr", "synthesis", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["train", "simulate", "figures", "codegen", "export"],
     "interface": ["render", "cli", "__init__"],

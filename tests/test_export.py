@@ -62,8 +62,11 @@ def needs(fmt: str) -> None:
 @pytest.fixture(scope="module")
 def pendulum(tmp_path_factory):
     """(path, record) of a CERTIFIED certificate of the shipped pendulum system."""
-    out = tmp_path_factory.mktemp("pendulum") / "pendulum.pt"
-    r = runner.invoke(app, ["train", str(ROOT / "systems" / "pendulum.yaml"), "-o", str(out), "--json"])
+    d = tmp_path_factory.mktemp("pendulum")
+    out, system = d / "pendulum.pt", d / "pendulum.yaml"
+    # a trained network to export (the linear part alone certifies the shipped domain)
+    system.write_text((ROOT / "systems" / "pendulum.yaml").read_text() + "train: {linear_first: false}\n")
+    r = runner.invoke(app, ["train", str(system), "-o", str(out), "--json"])
     assert r.exit_code == 0, r.output[-3000:]
     rec = torch.load(out, map_location="cpu", weights_only=True)
     assert rec["verdict"]["verdict"] == "CERTIFIED" and rec["proof"] is not None

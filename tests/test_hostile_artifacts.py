@@ -50,7 +50,8 @@ def good(tmp_path_factory):
     """(path, record) of a real CERTIFIED pendulum certificate, trained with a short budget."""
     d = tmp_path_factory.mktemp("good")
     system = d / "pendulum_fast.yaml"
-    system.write_text(PENDULUM.read_text() + "train: {steps: 10, batch: 256, falsify: 1000}\n")
+    # linear_first off: a trained network and a split tree to alter (the linear part alone certifies this X)
+    system.write_text(PENDULUM.read_text() + "train: {steps: 10, batch: 256, falsify: 1000, linear_first: false}\n")
     out = d / "good.pt"
     r = runner.invoke(app, ["train", str(system), "-o", str(out), "--json"])
     assert r.exit_code == 0, r.output[-3000:]

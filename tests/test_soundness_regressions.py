@@ -228,11 +228,14 @@ TWO_STATE_UNCONTROLLABLE = ("name: drift\nstates: [x1, x2]\ninputs: [u]\nf: [0.5
 
 @pytest.mark.parametrize("name,text,expected", [
     ("anchored", ONE_STATE.format(name="anchored", f="x", extra=""), "CERTIFIED"),
-    ("noanchor", ONE_STATE.format(name="noanchor", f="x", extra="controller: {anchor: false}\n"), "UNKNOWN"),
+    ("noanchor", ONE_STATE.format(name="noanchor", f="x", extra="controller: {anchor: false, prestabilize: lqr}\n")
+     .replace("falsify: 500}", "falsify: 500, linear_first: false}"), "UNKNOWN"),  # the trained network moves x*
+    ("noanchor_linear", ONE_STATE.format(name="noanchor_linear", f="x", extra="controller: {anchor: false}\n"),
+     "CERTIFIED"),  # the linear part alone holds x* exactly (u* = 0)
     ("drift", TWO_STATE_UNCONTROLLABLE, "FALSIFIED"),  # an uncontrollable growing mode: Q_11 > 0 everywhere
     ("budget", (ROOT / "systems/pendulum.yaml").read_text().replace("metric: constant}", "metric: constant, max_boxes: 5}")
      .replace("theta: [pi/4 - 1.5, pi/4 + 1.5]", "theta: [pi/4 - pi, pi/4 + pi]").replace("omega: [-4, 4]", "omega: [-32, 32]")
-     + "train: {rounds: 1, steps: 5, batch: 256, falsify: 500}\n", "UNKNOWN"),  # the search runs out of boxes
+     + "train: {rounds: 1, steps: 5, batch: 256, falsify: 500, linear_first: false}\n", "UNKNOWN"),  # out of boxes
 ])
 def test_train_and_verify_agree(tmp_path, name, text, expected):
     """Defect 3: train printed CERTIFIED for anchor: false while verify said UNKNOWN."""

@@ -167,3 +167,37 @@ def test_invariant_ellipsoid_matches_the_hand_computation():
 def test_invariant_ellipsoid_infeasible_rate_is_a_result():
     r = sy.invariant_ellipsoid_lmi(A_UNC, B_UNC, 1.1 * RATE_A, [0.0], [[-1.0, 1.0]], [1.0, 1.0])
     assert not r.feasible and r.K is None and "\n" not in r.message
+
+
+# ------------------------------------------ controller.prestabilize: lmi in training
+
+
+def _trained(tmp_path, rho: float, prestabilize: str):
+    from ccmcert.train import record_from_training, train
+    text = linear_yaml(A_UNC, B_UNC, rho=rho, metric="constant").replace(
+        "certificate:", f"controller: {{prestabilize: {prestabilize}, hidden: [8]}}\n"
+        "train: {rounds: 1, steps: 5, batch: 128, falsify: 500}\ncertificate:")
+    spec = loads_system(text)
+    result = train(spec, seed=0, time_limit=30)
+    rec, final = record_from_training(spec, result, 0)
+    return spec, result, rec, final
+
+
+def test_training_starts_from_the_lmi_and_stops_where_the_linear_controller_suffices(tmp_path):
+    """Below the threshold the LMI design alone is certified by the branch and bound: no
+    training round runs, and the certificate's controller is that linear feedback."""
+    spec, result, rec, final = _trained(tmp_path, 0.9 * RATE_A, "lmi")
+    pre = rec.training["prestabilization"]
+    assert pre["kind"] == "lmi" and pre["lmi"]["feasible"], pre["message"]
+    assert pre["baseline"]["verdict"] == "CERTIFIED"
+    assert final.report.certified and result.rounds == 0
+    assert float(result.loop.controller.W_o.abs().max()) == 0.0  # the network adds nothing
+    assert np.allclose(result.loop.controller.K.numpy(), pre["K"])
+
+
+def test_an_infeasible_lmi_falls_back_to_lqr_with_its_reason(tmp_path):
+    spec, result, rec, final = _trained(tmp_path, 1.2 * RATE_A, "lmi")
+    pre = rec.training["prestabilization"]
+    assert pre["kind"] == "lqr" and not pre["lmi"]["feasible"]
+    assert "LMI infeasible" in pre["message"] and "fall back to LQR" in pre["message"]
+    assert not final.report.certified  # above the threshold: no controller can

@@ -1,0 +1,160 @@
+"""The linear part of the controller and the warm start of the metric (controller.prestabilize):
+
+- `lqr`: LQR on the linearization at x*, its Riccati metric (ccmcert.lqr);
+- `lmi`: the robust linear feedback and constant metric of the contraction LMI on samples of
+  the open-loop Jacobian over X (ccmcert.synthesis), the network starting at output zero, so
+  that it only has to add what the linear controller lacks; LQR where the LMI is infeasible
+  or the solver fails, with the reason;
+- `auto` (the default): the LMI design where it is feasible, and LQR; training keeps the first
+  whose linear controller alone is certified on X, else the one certifying more of X;
+- `none`: no linear part.
+
+Either way the linear controller alone (network output zero) is put through the verifier on X:
+the baseline every training report gives, so that a user sees what the network added.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from . import lqr
+
+DTYPE = torch.float64
+BASELINE_MAX_BOXES = 20_000
+BASELINE_TIME = 30.0  # seconds the verifier may spend on the linear baseline
+
+
+@dataclass(frozen=True)
+class Prestabilization:
+    """What the controller's linear part is and where it came from."""
+
+    kind: str                       # lmi | lqr | none: what was used
+    K: torch.Tensor | None          # (m, n)
+    M0: torch.Tensor | None         # the metric's warm start (n, n)
+    zero_network: bool              # start the network at output zero
+    message: str
+    lmi: dict | None = None         # the LMI's margin, solver, time, where it was tried
+    baseline: dict | None = None    # the linear controller alone on X (`with_baseline`)
+
+    def summary(self) -> dict:
+        return {"kind": self.kind, "message": self.message, "lmi": self.lmi, "baseline": self.baseline,
+                "K": None if self.K is None else self.K.tolist()}
+
+
+def _lqr(spec, message: str = "") -> Prestabilization:
+    found = lqr.prestabilizing(spec, spec.certificate.rho)
+    if found is None:
+        return Prestabilization("none", None, None, False, (message + "; " if message else "") +
+                                "LQR failed too (the linearization is not stabilizable): no linear part")
+    K, M0 = found
+    return Prestabilization("lqr", K, M0, False, message or "LQR on the linearization at x*, Riccati metric")
+
+
+AUTO_MAX_STATES = 12  # measured: 16 states 24 s, 24 states 30 s of SDP; 10 states 1 to 3 s
+SAMPLE_WORK = 12_800  # Jacobian samples x n^2 of the LMI (the grid is coarsened beyond it): an SDP's cost
+
+
+def _budget(n: int) -> int:
+    return max(4, SAMPLE_WORK // (n * n))
+
+
+def _samples(spec):
+    """The grid of synthesis.jacobian_samples with as many points per coordinate (5 to 2) as the
+    budget allows, else random states of X."""
+    from . import synthesis
+    from .errors import ConfigError
+
+    for points in (5, 4, 3, 2):
+        try:
+            samples = synthesis.jacobian_samples(spec, points=points)
+        except ConfigError:  # the grid alone is over synthesis.MAX_SAMPLES
+            continue
+        if len(samples.A) <= _budget(spec.n):
+            return samples
+    return synthesis.random_samples(spec, _budget(spec.n))
+
+
+def _design(spec, samples):
+    """The roundest metric with a scale-free margin of half the rate, else a tenth of it, else
+    the margin-maximising design (synthesis.py); the last result says why where none is feasible."""
+    from . import synthesis
+
+    B, rho = np.asarray(spec.g, dtype=float), spec.certificate.rho
+    for extra in (0.5 * rho, 0.1 * rho):
+        res = synthesis.conditioned_contraction_lmi(samples.A, B, rho, extra)
+        if res.feasible:
+            return res
+    return synthesis.robust_contraction_lmi(samples.A, B, rho)
+
+
+def _lmi(spec) -> Prestabilization:
+    t0 = time.perf_counter()
+    samples = _samples(spec)
+    res = _design(spec, samples)
+    info = {"feasible": res.feasible, "margin": res.margin, "samples": res.samples, "covers": samples.covers,
+            "solver": res.solver, "seconds": time.perf_counter() - t0, "message": res.message,
+            "cond_M": float(np.linalg.cond(res.M)) if res.M is not None else None}
+    if not res.feasible:
+        return replace(_lqr(spec, res.message), lmi=info)
+    M0 = torch.tensor(res.M / np.linalg.eigvalsh(res.M)[0], dtype=DTYPE)  # scale free: lambda_min 1 >> eps
+    return Prestabilization("lmi", torch.tensor(res.K, dtype=DTYPE), M0, True, res.message, lmi=info)
+
+
+def prestabilize(spec) -> Prestabilization:
+    """The linear part named by controller.prestabilize (`auto`: the first of `candidates`)."""
+    return candidates(spec)[0]
+
+
+def candidates(spec) -> list[Prestabilization]:
+    """The linear parts to try, best first: for `auto` the LMI design (where feasible) and LQR,
+    of which training keeps the first whose linear controller alone certifies X, else the one
+    that certifies more of it (`train`); for the others the one they name."""
+    kind = spec.controller.prestabilize
+    if kind == "none":
+        return [Prestabilization("none", None, None, False, "no linear part (controller.prestabilize: none)")]
+    if kind == "lqr":
+        return [_lqr(spec)]
+    if kind == "auto" and spec.n > AUTO_MAX_STATES:
+        return [_lqr(spec, f"LQR (auto skips the LMI design above {AUTO_MAX_STATES} states, where its SDP takes tens "
+                           "of seconds: controller.prestabilize: lmi asks for it)")]
+    try:
+        first = _lmi(spec)
+    except ImportError as exc:  # cvxpy or its solver missing
+        return [_lqr(spec, f"the LMI needs cvxpy with Clarabel ({exc}); fall back to LQR")]
+    if kind == "auto" and first.kind == "lmi":
+        return [first, _lqr(spec, "LQR (auto: tried after the LMI design)")]
+    return [first]
+
+
+def linear_part(loop):
+    """The loop with the network's output weights zeroed: its linear controller alone (with
+    anchor, u = u* - K (x - x*); the same function for any output scale)."""
+    from .loop import ClosedLoop
+
+    ctrl = copy.deepcopy(loop.controller)
+    with torch.no_grad():
+        ctrl.W_o.zero_()
+        ctrl.b_o.zero_()
+    return ClosedLoop(loop.plant, ctrl, loop.metric, loop.rho)
+
+
+def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None):
+    """The verifier on the linear controller alone (`linear_part`), on X; returns the
+    prestabilization with the baseline's summary, and the verifier's report (None without a
+    linear part)."""
+    from .search import region_search
+
+    if pre.K is None:
+        return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
+    cert = loop.plant.spec.certificate
+    rep = region_search(linear_part(loop), loop.plant.domain, cert.delta, min(cert.max_boxes, BASELINE_MAX_BOXES),
+                        cert.max_depth, time_limit=BASELINE_TIME, max_memory=max_memory)
+    ev = rep.evidence
+    return replace(pre, baseline={"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,
+                                  "boxes": ev.get("boxes"), "leaves": ev.get("leaves"),
+                                  "certified_fraction": ev.get("certified_fraction", 0.0), "reason": rep.reason}), rep
