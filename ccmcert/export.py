@@ -47,7 +47,7 @@ CHECKED_FIELDS = ("format", "version", "export_format", "certified", "verdict", 
 # ------------------------------------------------------------------ results
 
 
-@dataclass
+@dataclass(frozen=True)
 class Comparison:
     """The exported function against the certificate's controller on `points` points of X."""
 
@@ -67,7 +67,7 @@ class Comparison:
         return {**asdict(self), "agrees": self.agrees}
 
 
-@dataclass
+@dataclass(frozen=True)
 class ExportResult:
     format: str
     files: list
@@ -84,7 +84,7 @@ class ExportResult:
                 "seconds": self.seconds, "metadata": self.metadata}
 
 
-@dataclass
+@dataclass(frozen=True)
 class CheckResult:
     """`check_against`: does an existing export still compute the certificate's controller?"""
 

@@ -26,7 +26,7 @@ DTYPE = torch.float64
 MAX_POINTS = 4_000_000
 
 
-@dataclass
+@dataclass(frozen=True)
 class GridBoundReport:
     c1: float
     c2: float                    # min of the sound bounds below

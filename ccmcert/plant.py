@@ -47,11 +47,12 @@ class Plant:
         self.parameters = tuple(spec.parameters)
         self.p_nominal = torch.tensor([float(v) for v in spec.parameters.values()], dtype=DTYPE)
 
-    def _nominal(self, p: Interval | None) -> None:
-        """Fail closed on a parameter box this plant cannot take into account."""
+    def _nominal(self, p) -> None:
+        """Fail closed on parameters (a box, or points) this plant cannot take into account."""
         if p is None:
             return
-        if not (bool((p.lo == self.p_nominal).all()) and bool((p.hi == self.p_nominal).all())):
+        lo, hi = (p.lo, p.hi) if isinstance(p, Interval) else (p, p)
+        if not (bool((lo == self.p_nominal).all()) and bool((hi == self.p_nominal).all())):
             raise ConfigError(f"{self.name}: the parameters are folded into f at their nominal values "
                               f"{self.p_nominal.tolist()}; another parameter box cannot be enclosed")
 
@@ -59,20 +60,23 @@ class Plant:
 
     def f(self, x: Tensor, p: Tensor | None = None) -> Tensor:
         """(B, n) -> (B, n)"""
+        self._nominal(p)
         return self._f(x)[..., 0]
 
     def jacobian(self, x: Tensor, p: Tensor | None = None) -> Tensor:
         """df/dx: (B, n) -> (B, n, n)"""
+        self._nominal(p)
         return self._jac(x)
 
     def hessian(self, x: Tensor, p: Tensor | None = None) -> Tensor:
         """d(df/dx)_ij / dx_k: (B, n) -> (B, n, n, n) indexed [b, i, j, k]."""
+        self._nominal(p)
         B, n = x.shape[0], self.n
         return self._hess(x).reshape(B, n, n, n).transpose(1, 2)
 
     def closed_loop(self, x: Tensor, u: Tensor, p: Tensor | None = None) -> Tensor:
         """xdot = f(x) + g u: (B, n), (B, m) -> (B, n)."""
-        return self.f(x) + u @ self.g.T
+        return self.f(x, p) + u @ self.g.T
 
     # --------------------------------------------------------------- over boxes
 

@@ -311,5 +311,6 @@ def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, wo
                            f"(max difference {float(np.abs(new[:, k] - rec).max()):.3g}): the file was altered or "
                            "made by another build")
     ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
-    return Report(CERTIFIED, "box", rho, f"all {new.shape[0]} stored leaves re-checked: lambda_max(Q) <= -{delta:g} "
-                  "on each, and they partition X", evidence=ev, proof=proof, seconds=time.time() - t0)
+    leaves_ = "the 1 stored leaf" if new.shape[0] == 1 else f"all {new.shape[0]} stored leaves"
+    return Report(CERTIFIED, "box", rho, f"{leaves_} re-checked: lambda_max(Q) <= -{delta:g} on each, and they "
+                  "partition X", evidence=ev, proof=proof, seconds=time.time() - t0)

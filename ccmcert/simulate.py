@@ -1,4 +1,4 @@
-"""Closed-loop rollouts of a certificate's controller, baselines, and figures.
+"""Closed-loop rollouts of a certificate's controller, and baselines (the figures are in figures.py).
 
 `simulate` integrates the TRUE dynamics xdot = f(x) + g u(x) in float64 from a batch of
 initial states and checks, along every trajectory that starts in the certified region,
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from .report import NullProgress
-from .region import in_region
+from .region import in_region, region_of_attraction
 from . import lqr
 from .errors import ConfigError
 
@@ -52,7 +52,7 @@ MAX_STEPS = 2_000_000
 # ------------------------------------------------------------------ results
 
 
-@dataclass
+@dataclass(frozen=True)
 class Trajectory:
     """One rollout. `x`, `u` are NaN after a divergence; distances are Euclidean."""
 
@@ -97,7 +97,7 @@ class Trajectory:
         return d
 
 
-@dataclass
+@dataclass(frozen=True)
 class SimulationResult:
     system: str
     states: tuple
@@ -300,6 +300,22 @@ class _Claim:
 
     def mnorm(self, d: torch.Tensor) -> torch.Tensor:
         return torch.einsum("bi,ij,bj->b", d, self.metric_M, d).clamp(min=0).sqrt()
+
+
+def _region_warnings(cert) -> list:
+    """The claim checked is the file's recorded region (a false claim is what the rollouts are there
+    to catch); where it differs from the one the weights give (ccmcert.region, as verify
+    recomputes it), say so."""
+    recorded = cert.record.roa
+    if not recorded:
+        return []
+    loop = cert.loop()
+    roa = region_of_attraction(loop, cert.domain, cert.x_star, loop.residual())
+    if roa is None or not math.isclose(roa["ball_radius"], float(recorded.get("ball_radius", math.nan)), rel_tol=1e-6) \
+            or float(recorded.get("rate", math.nan)) != cert.rho:
+        return ["the file's recorded region of attraction differs from the one its weights give (ccmcert verify "
+                "says so too): the recorded claim is what these rollouts check"]
+    return []
 
 
 def _initial_states(cert, x0, n, source: str, seed: int) -> tuple[torch.Tensor, str, list]:
@@ -527,6 +543,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         raise ConfigError(f"--compare {compare!r}: allowed: {', '.join(COMPARE)}")
     spec, plant = cert.system, cert.system.plant
     X0, sampled_from, warnings = _initial_states(cert, x0, n, source, seed)
+    warnings = _region_warnings(cert) + warnings
     N, claim, roa = X0.shape[0], _Claim.of(cert), cert.record.roa
     t_final = _horizon(claim, cert, t_final)
     ctrls, gain = _controllers(cert, compare)

@@ -39,7 +39,7 @@ from .nets import Controller
 DTYPE = torch.float64
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainResult:
     loop: ClosedLoop
     report: Report | None

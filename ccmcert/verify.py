@@ -125,11 +125,13 @@ def _check_consistency(st: _State) -> tuple:
     cert, spec = st.cert, st.cert.system
     if not np.array_equal(cert.domain.numpy(), spec.domain):
         st.disagreements.append("domain (differs from the embedded system file's domain)")
-    if cert.rho != spec.certificate.rho and cert.method == spec.certificate.method:
+    if cert.method != spec.certificate.method:
+        st.disagreements.append("method (differs from the embedded system file's certificate.method)")
+    elif cert.rho != spec.certificate.rho:
         st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
     if st.disagreements:
         return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
-    return PASSED, "the domain and rho are the embedded system file's", None
+    return PASSED, "the domain, method and rho are the embedded system file's", None
 
 
 def _check_counterexample(st: _State) -> tuple:
@@ -139,6 +141,7 @@ def _check_counterexample(st: _State) -> tuple:
     try:
         xt = torch.tensor([x], dtype=DTYPE)
     except (TypeError, ValueError):
+        st.disagreements.append("verdict.counterexample (not a point)")
         return FAILED, "the recorded counterexample is not a point", None
     dom = st.cert.domain
     if xt.shape != (1, dom.shape[0]) or not bool(((xt >= dom[:, 0]) & (xt <= dom[:, 1])).all()):
@@ -147,7 +150,7 @@ def _check_counterexample(st: _State) -> tuple:
     low = float(confirmed_lower(st.loop, xt)[0])
     if low > 0:
         lam = float(st.loop.lambda_max(xt)[0])
-        return FAILED, f"confirmed: lambda_max(Q(x)) >= {low:.4g}", _falsified(st, x, lam, low, "the recorded counterexample")
+        return FAILED, f"confirmed: lambda_max(Q(x)) >= {low:.4g}", _falsified(st, x, lam, low, "the counterexample")
     st.disagreements.append("verdict.counterexample (not confirmed)")
     return PASSED, f"the recorded counterexample is not confirmed (lower bound {low:.4g})", None
 
@@ -161,7 +164,8 @@ def _check_falsifier(st: _State) -> tuple:
     if fals["counterexample"]:
         return (FAILED, f"{fals['samples']} samples: counterexample confirmed",
                 _falsified(st, fals["worst_x"], fals["worst_lambda"], fals["lambda_lower"], "the falsifier"))
-    return PASSED, f"{fals['samples']} samples, worst lambda_max(Q) = {fals['worst_lambda']:.4g}", None
+    return PASSED, (f"{fals['samples']} samples, worst lambda_max(Q) = {fals['worst_lambda']:.4g} at "
+                    f"{[round(v, 4) for v in fals['worst_x']]}"), None
 
 
 def _check_equilibrium(st: _State) -> tuple:

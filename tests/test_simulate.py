@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import copy
 import dataclasses
 import json
 from pathlib import Path
@@ -105,14 +106,12 @@ def test_figure_and_csv(cert, run, tmp_path):
 def test_divergence_is_stopped_and_shown(cert, tmp_path):
     # A destabilizing controller in place of the certified one: positive velocity feedback.
     u_star = cert.system.plant.u_star
-    class PositiveFeedback:
-        def __call__(self, x):
-            return u_star + 5.0 * x[:, 1:2]
-
-        def frozen(self):
-            return self
-
-    bad = dataclasses.replace(cert, controller=PositiveFeedback())
+    ctrl = copy.deepcopy(cert.controller)
+    with torch.no_grad():  # u = u* + 5 omega: the network off, the gain's sign turned
+        ctrl.W_o.zero_()
+        ctrl.K.copy_(torch.tensor([[0.0, -5.0]], dtype=torch.float64))
+    bad = dataclasses.replace(cert, controller=ctrl)
+    assert torch.allclose(ctrl(torch.tensor([[0.3, 0.7]], dtype=torch.float64)), u_star + 5.0 * 0.7)
     res = simulate(bad, x0=[[0.8, 0.1]], n=0, t_final=0.5, compare="open-loop")
     tr = res.trajectories[0]
     assert tr.diverged and tr.diverged_at is not None and tr.diverged_at < 0.5
