@@ -23,6 +23,7 @@ from .errors import ArtifactError, CcmcertError, shown
 from .metrics import Metric, make_metric
 from .nets import Controller
 from .record import CertificateRecord, encode_proof, plain, versions
+from .region import Region
 from .spec import MAX_LAYERS, MAX_WIDTH, METHODS, SystemSpec, loads_system
 
 MAX_BYTES = 1 << 30  # 1 GiB: larger files are refused before reading
@@ -119,6 +120,19 @@ class Certificate:
     @property
     def verdict(self) -> str:
         return self.record.verdict_name
+
+    @property
+    def input_bounds(self) -> torch.Tensor | None:
+        """The actuator limits the certificate holds under, (m, 2) float64, or None."""
+        U = self.system.input_bounds
+        return None if U is None else torch.tensor(U, dtype=DTYPE)
+
+    @property
+    def region_of_attraction(self):
+        """The region the file claims (ccmcert.region.Region: contains, volume, center, matrix,
+        level), or None. `ccmcert verify` recomputes it; an outside checker samples it."""
+        roa = self.record.roa
+        return None if roa is None else Region.of(roa)
 
     def loop(self):
         from .loop import ClosedLoop

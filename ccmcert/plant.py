@@ -44,6 +44,8 @@ class Plant:
         self.x_star = torch.tensor(spec.x_star, dtype=DTYPE)
         self.u_star = torch.tensor(spec.u_star, dtype=DTYPE)
         self.domain = torch.tensor(spec.domain, dtype=DTYPE)
+        limits = spec.input_bounds
+        self.input_bounds = None if limits is None else torch.tensor(limits, dtype=DTYPE)  # (m, 2) or None
         self.parameters = tuple(spec.parameters)
         self.p_nominal = torch.tensor([float(v) for v in spec.parameters.values()], dtype=DTYPE)
 
@@ -73,6 +75,12 @@ class Plant:
         self._nominal(p)
         B, n = x.shape[0], self.n
         return self._hess(x).reshape(B, n, n, n).transpose(1, 2)
+
+    def saturate(self, u: Tensor) -> Tensor:
+        """u clipped to the actuator limits (unchanged where there are none): (B, m) -> (B, m)."""
+        if self.input_bounds is None:
+            return u
+        return torch.minimum(torch.maximum(u, self.input_bounds[:, 0]), self.input_bounds[:, 1])
 
     def closed_loop(self, x: Tensor, u: Tensor, p: Tensor | None = None) -> Tensor:
         """xdot = f(x) + g u: (B, n), (B, m) -> (B, n)."""

@@ -7,6 +7,10 @@
   or the solver fails, with the reason;
 - `auto` (the default): the LMI design where it is feasible, and LQR; training keeps the first
   whose linear controller alone is certified on X, else the one certifying more of X;
+- with actuator limits (input_bounds), `auto` and `lmi` try first the classical invariant
+  ellipsoid: the largest ellipsoid (max log det W) that the robust feedback keeps invariant
+  with |u_j - u*_j| <= ubar_j on it (synthesis.invariant_ellipsoid_lmi), and training keeps
+  the candidate whose certified region under the limits is the largest;
 - `none`: no linear part.
 
 Either way the linear controller alone (network output zero) is put through the verifier on X:
@@ -92,9 +96,8 @@ def _design(spec, samples):
     return synthesis.robust_contraction_lmi(samples.A, B, rho)
 
 
-def _lmi(spec) -> Prestabilization:
+def _lmi(spec, samples) -> Prestabilization:
     t0 = time.perf_counter()
-    samples = _samples(spec)
     res = _design(spec, samples)
     info = {"feasible": res.feasible, "margin": res.margin, "samples": res.samples, "covers": samples.covers,
             "solver": res.solver, "seconds": time.perf_counter() - t0, "message": res.message,
@@ -102,6 +105,24 @@ def _lmi(spec) -> Prestabilization:
     if not res.feasible:
         return replace(_lqr(spec, res.message), lmi=info)
     M0 = torch.tensor(res.M / np.linalg.eigvalsh(res.M)[0], dtype=DTYPE)  # scale free: lambda_min 1 >> eps
+    return Prestabilization("lmi", torch.tensor(res.K, dtype=DTYPE), M0, True, res.message, lmi=info)
+
+
+def _ellipsoid(spec, samples) -> Prestabilization | None:
+    """The invariant-ellipsoid design under the input limits (module docstring), or None where
+    it is infeasible (the reason is in the message of the design tried next)."""
+    from . import synthesis
+
+    t0 = time.perf_counter()
+    half = synthesis.box_half_widths(spec.domain, spec.x_star)
+    res = synthesis.invariant_ellipsoid_lmi(samples.A, np.asarray(spec.g, dtype=float), spec.certificate.rho,
+                                            spec.u_star, spec.input_bounds, half)
+    if not res.feasible:
+        return None
+    info = {"feasible": True, "design": "invariant ellipsoid", "volume": res.volume, "samples": len(samples.A),
+            "covers": samples.covers, "solver": res.solver, "seconds": time.perf_counter() - t0,
+            "message": res.message, "cond_M": float(np.linalg.cond(res.M))}
+    M0 = torch.tensor(res.M / np.linalg.eigvalsh(res.M)[0], dtype=DTYPE)
     return Prestabilization("lmi", torch.tensor(res.K, dtype=DTYPE), M0, True, res.message, lmi=info)
 
 
@@ -123,12 +144,17 @@ def candidates(spec) -> list[Prestabilization]:
         return [_lqr(spec, f"LQR (auto skips the LMI design above {AUTO_MAX_STATES} states, where its SDP takes tens "
                            "of seconds: controller.prestabilize: lmi asks for it)")]
     try:
-        first = _lmi(spec)
+        samples = _samples(spec)
+        first = _lmi(spec, samples)
+        limited = _ellipsoid(spec, samples) if spec.input_bounds is not None else None
     except ImportError as exc:  # cvxpy or its solver missing
         return [_lqr(spec, f"the LMI needs cvxpy with Clarabel ({exc}); fall back to LQR")]
-    if kind == "auto" and first.kind == "lmi":
-        return [first, _lqr(spec, "LQR (auto: tried after the LMI design)")]
-    return [first]
+    designs = [d for d in (limited, first if first.kind == "lmi" else None) if d is not None]
+    if not designs:
+        return [first]  # LQR, with the LMI's reason
+    if kind == "auto":
+        designs.append(_lqr(spec, "LQR (auto: tried after the LMI designs)"))
+    return designs
 
 
 def linear_part(loop):
@@ -155,6 +181,18 @@ def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None):
     rep = region_search(linear_part(loop), loop.plant.domain, cert.delta, min(cert.max_boxes, BASELINE_MAX_BOXES),
                         cert.max_depth, time_limit=BASELINE_TIME, max_memory=max_memory)
     ev = rep.evidence
-    return replace(pre, baseline={"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,
-                                  "boxes": ev.get("boxes"), "leaves": ev.get("leaves"),
-                                  "certified_fraction": ev.get("certified_fraction", 0.0), "reason": rep.reason}), rep
+    baseline = {"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,
+                "boxes": ev.get("boxes"), "leaves": ev.get("leaves"),
+                "certified_fraction": ev.get("certified_fraction", 0.0), "reason": rep.reason}
+    if rep.certified:
+        baseline["region_volume"] = region_volume(linear_part(loop))
+    return replace(pre, baseline=baseline), rep
+
+
+def region_volume(loop) -> float:
+    """The volume of the certified region of a loop certified on X (under the input limits)."""
+    from .region import Region, region_of_attraction
+
+    with torch.no_grad():
+        roa = region_of_attraction(loop, loop.plant.domain, loop.plant.x_star, loop.residual())
+    return 0.0 if roa is None else Region.of(roa).volume

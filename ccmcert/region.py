@@ -11,6 +11,12 @@ stays in X and converges at rate rho to the equilibrium x_e of the closed loop, 
 
     |x(t) - x*| <= sqrt(m+/m-) exp(-rho t) |x(0) - x*| + offset.
 
+With actuator limits U (the system's input_bounds) the region must also keep u(x) in U along
+every trajectory from it, so that a saturating actuator behaves exactly like the model
+(section 6.2): the ellipsoid's level is lowered to the largest level on which u(x) in U is
+proven (ccmcert.limits), and the ball's radius so that its envelope ball, of radius
+sqrt(m+/m-) R + offset, which holds every trajectory from it, has u(x) in U.
+
 Every number is a sound bound: eigenvalues with the solver's error, the diagonal of M^-1 from a
 residual bound of a computed inverse, distances rounded down.
 """
@@ -18,12 +24,14 @@ residual bound of a computed inverse, distances rounded down.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
 from . import equilibrium
 from . import interval as iv
 from ._rounding import UNIT, eig_slack, gamma
+from .limits import input_level
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
@@ -52,16 +60,50 @@ def _distances(domain: Tensor, x_star: Tensor) -> Tensor:
     return torch.minimum(x_star - domain[:, 0], domain[:, 1] - x_star) * (1.0 - 2 * UNIT)
 
 
-def _ellipsoid(M: Tensor, dist: Tensor, r: float, rho: float) -> dict | None:
-    """The largest M-ellipsoid about x* inside the box, if it is large enough to be invariant."""
+def _bounding_box(M: Tensor, c: float, x_star: Tensor, domain: Tensor) -> Tensor:
+    """A box (n, 2) holding the ellipsoid (x - x*)' M (x - x*) <= c, cut to the domain."""
+    half = (c * inverse_diagonal_upper(M)).sqrt() * (1.0 + 4 * UNIT)
+    return torch.stack([torch.maximum(x_star - half, domain[:, 0]), torch.minimum(x_star + half, domain[:, 1])], -1)
+
+
+def _domain_level(M: Tensor, dist: Tensor) -> float:
+    """The largest level c with the ellipsoid inside the box (distances `dist` from x*)."""
     if not bool(torch.isfinite(dist).all()):
-        return {"M": M.tolist(), "level": math.inf, "semi_axes": None}
-    c = float((dist.square() / inverse_diagonal_upper(M)).min()) * (1.0 - 8 * UNIT)
+        return math.inf
+    return float((dist.square() / inverse_diagonal_upper(M)).min()) * (1.0 - 8 * UNIT)
+
+
+def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist: Tensor, r: float) -> dict | None:
+    """The largest M-ellipsoid about x* inside the box on which u(x) lies in U, if it is large
+    enough to be invariant."""
+    c_domain = _domain_level(M, dist)
+    c, search = c_domain, None
+    U = loop.plant.input_bounds
+    if U is not None:
+        if not math.isfinite(c_domain):
+            return None  # input limits on an unbounded side: no finite box to search (docs/theory.md 6.2)
+        found = input_level(loop.controller, M, x_star, _bounding_box(M, c_domain, x_star, domain), U, c_domain)
+        c, search = found.level, {"boxes": found.boxes, "closed": found.closed, "estimate": found.estimate}
     lam_max = float(torch.linalg.eigvalsh(M)[-1] + eig_slack(M))
-    needed = (math.sqrt(lam_max) * r / rho) ** 2 * (1.0 + 8 * UNIT)
+    needed = (math.sqrt(lam_max) * r / loop.rho) ** 2 * (1.0 + 8 * UNIT)
     if not (c > 0 and c >= needed):
         return None
-    return {"M": M.tolist(), "level": c, "semi_axes": (c / torch.linalg.eigvalsh(M)).sqrt().tolist()}
+    semi = (c / torch.linalg.eigvalsh(M)).sqrt().tolist() if math.isfinite(c) else None
+    out = {"M": M.tolist(), "level": c, "semi_axes": semi, "level_domain": c_domain}
+    if search is not None:
+        out["input_search"] = search
+    return out
+
+
+def _input_radius(loop: ClosedLoop, domain: Tensor, x_star: Tensor, envelope: float) -> float:
+    """The largest radius up to `envelope` of a ball about x* on which u(x) in U is proven."""
+    U = loop.plant.input_bounds
+    if U is None or not math.isfinite(envelope) or not envelope > 0:
+        return envelope if U is None else 0.0
+    n = x_star.shape[0]
+    box = torch.stack([torch.maximum(x_star - envelope, domain[:, 0]), torch.minimum(x_star + envelope, domain[:, 1])], -1)
+    found = input_level(loop.controller, torch.eye(n, dtype=DTYPE), x_star, box, U, envelope**2)
+    return math.sqrt(found.level) * (1.0 - 4 * UNIT)
 
 
 def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, residual: float) -> dict | None:
@@ -75,13 +117,16 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     dist = _distances(domain, x_star)
     d_min = float(dist.min())
     kappa = math.sqrt(m_hi / m_lo) * (1.0 + 4 * UNIT)
-    radius = (d_min - offset) / kappa * (1.0 - 8 * UNIT) if math.isfinite(d_min) else math.inf
+    envelope = _input_radius(loop, domain, x_star, d_min)
+    radius = (envelope - offset) / kappa * (1.0 - 8 * UNIT) if math.isfinite(envelope) else math.inf
+    U = loop.plant.input_bounds
     out = {"m_lower": m_lo, "m_upper": m_hi, "overshoot": kappa, "rate": loop.rho,
            "ball_radius": radius, "x_star": x_star.tolist(),
-           "equilibrium_residual": residual, "equilibrium_offset": offset}
+           "equilibrium_residual": residual, "equilibrium_offset": offset,
+           "input_bounds": None if U is None else U.tolist(), "envelope_radius": envelope}
     M = loop.metric.fixed()
     if M is not None:  # a metric that does not depend on x: its sub-level ellipsoids
-        ell = _ellipsoid(M.detach(), dist, residual, loop.rho)
+        ell = _ellipsoid(loop, M.detach(), domain, x_star, dist, residual)
         if ell is not None:
             out["ellipsoid"] = ell
     if not radius > 0:
@@ -91,14 +136,55 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     return out
 
 
+@dataclass(frozen=True)
+class Region:
+    """A certified region of attraction as a set: the ball |x - x*| <= ball_radius united with,
+    for a constant metric, the ellipsoid (x - x*)' matrix (x - x*) <= level (module docstring)."""
+
+    center: Tensor                 # x* (n,)
+    ball_radius: float
+    matrix: Tensor | None = None   # M (n, n) of the ellipsoid, or None
+    level: float | None = None
+
+    @staticmethod
+    def of(roa: dict) -> "Region":
+        ell = roa.get("ellipsoid")
+        M = None if ell is None else torch.tensor(ell["M"], dtype=DTYPE)
+        return Region(torch.tensor(roa["x_star"], dtype=DTYPE), float(roa["ball_radius"]), M,
+                      None if ell is None else float(ell["level"]))
+
+    def contains(self, x: Tensor) -> Tensor:
+        """(B, n) float64 -> (B,) bool."""
+        d = x.to(DTYPE) - self.center
+        inside = d.norm(dim=-1) <= self.ball_radius
+        if self.matrix is not None:
+            inside = inside | (torch.einsum("bi,ij,bj->b", d, self.matrix, d) <= self.level)
+        return inside
+
+    @property
+    def ball_volume(self) -> float:
+        n = self.center.shape[0]
+        return unit_ball_volume(n) * self.ball_radius ** n
+
+    @property
+    def ellipsoid_volume(self) -> float:
+        if self.matrix is None:
+            return 0.0
+        n = self.center.shape[0]
+        if not math.isfinite(self.level):
+            return math.inf
+        return unit_ball_volume(n) * self.level ** (n / 2) / math.sqrt(float(torch.linalg.det(self.matrix)))
+
+    @property
+    def volume(self) -> float:
+        """The larger of the ball's and the ellipsoid's volumes (a lower bound of the union's)."""
+        return max(self.ball_volume, self.ellipsoid_volume)
+
+
+def unit_ball_volume(n: int) -> float:
+    return math.pi ** (n / 2) / math.gamma(n / 2 + 1)
+
+
 def in_region(roa: dict, x: Tensor) -> Tensor:
     """Whether points (B, n) lie in the certified region (ellipsoid if any, else ball)."""
-    xs = torch.tensor(roa["x_star"], dtype=DTYPE)
-    d = x - xs
-    inside = d.norm(dim=-1) <= roa["ball_radius"]
-    ell = roa.get("ellipsoid")
-    if ell is not None:
-        M = torch.tensor(ell["M"], dtype=DTYPE)
-        inside = inside | (torch.einsum("bi,ij,bj->b", d, M, d) <= ell["level"])
-    return inside
-
+    return Region.of(roa).contains(x)

@@ -30,6 +30,8 @@ def roa_table(roa: dict | None) -> Table | None:
     ell = roa.get("ellipsoid")
     if ell and ell.get("semi_axes"):
         t.add_row("M-ellipsoid (x-x*)'M(x-x*) <= c", f"c = {ell['level']:.4g}, semi-axes {[round(a, 4) for a in ell['semi_axes']]}")
+    if roa.get("input_bounds") is not None:
+        _input_rows(t, roa)
     t.add_row("overshoot sqrt(m+/m-)", f"{roa['overshoot']:.4g}")
     if "equilibrium_offset" in roa:
         t.add_row("trajectories converge to an equilibrium within", f"{roa['equilibrium_offset']:.3g} of x* "
@@ -39,6 +41,15 @@ def roa_table(roa: dict | None) -> Table | None:
 
 
 CHECK_STYLE = {"passed": "green", "failed": "bold red", "skipped": "dim"}
+
+
+def _input_rows(t: Table, roa: dict) -> None:
+    """The actuator limits the region holds under, and how much they cost."""
+    U = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in roa["input_bounds"])
+    t.add_row("u(x) in U proven on the region", f"U = {U}")
+    ell = roa.get("ellipsoid")
+    if ell and ell.get("level_domain") is not None and ell["level"] < 0.999 * ell["level_domain"]:
+        t.add_row("ellipsoid level limited by", f"the inputs (X alone allows c = {ell['level_domain']:.4g})")
 
 
 def checks_table(res) -> Table:

@@ -195,6 +195,7 @@ class SystemSpec:
     train: TrainConfig
     source: str
     path: str
+    input_bounds: np.ndarray | None = None  # (m, 2) actuator limits [lo, hi], or None (unbounded)
 
     @property
     def n(self) -> int:
@@ -223,7 +224,7 @@ class SystemSpec:
 
 
 _TOP_KEYS = {"name", "description", "states", "inputs", "parameters", "f", "g", "equilibrium",
-             "domain", "certificate", "controller", "train"}
+             "domain", "input_bounds", "certificate", "controller", "train"}
 _REQUIRED = ("name", "states", "inputs", "f", "g", "equilibrium", "domain")
 
 
@@ -260,11 +261,13 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     f = _vector_field(data["f"], names, n, path, faithful)
     g = _input_matrix(data["g"], names, x, n, m, path, faithful)
     x_star, u_star = _equilibrium(data["equilibrium"], f, g, x, domain, consts, path)
+    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, consts, path)
     kernel = _left_kernel(g)
     certificate, controller, train = _settings(data, n, m, domain, kernel, path)
     return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
                       x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
-                      certificate=certificate, controller=controller, train=train, source=text, path=str(path))
+                      certificate=certificate, controller=controller, train=train, source=text, path=str(path),
+                      input_bounds=limits)
 
 
 def _read_yaml(text: str, path: str) -> dict:
@@ -436,6 +439,39 @@ def _equilibrium(raw: Any, f: ca.SX, g: np.ndarray, x: ca.SX, domain: np.ndarray
                         f"{u_star.tolist()}, " + equilibrium.not_an_equilibrium(r, float(np.abs(f_star).max()),
                                                                               "|f(x*) + g u*|"))
     return x_star, u_star
+
+
+def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, consts: dict, path: str) -> np.ndarray | None:
+    """The actuator limits: input name -> [lo, hi] (expressions of the parameters), u* strictly
+    inside; an input left out is unbounded. Absent means no limits. Each bound is moved inwards
+    by a relative 2^-50, so that a limit written as an expression is never exceeded by its
+    float value's rounding (docs/systems.md)."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict) or not raw:
+        raise SpecError(path, "input_bounds", f"expected a mapping input: [lo, hi], got {shown(raw)}")
+    out = np.tile(np.array([-math.inf, math.inf]), (len(inputs), 1))
+    for k, pair in raw.items():
+        key = f"input_bounds.{k}"
+        if k not in inputs:
+            raise SpecError(path, key, f"unknown input; inputs: {', '.join(inputs)}")
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise SpecError(path, key, f"expected [lo, hi], got {shown(pair)}")
+        for j, e in enumerate(pair):
+            if isinstance(e, float) and not math.isfinite(e):
+                raise SpecError(path, key, f"bound {shown(e)} is not a finite number (leave the input out "
+                                "of input_bounds for no limit)")
+            out[inputs.index(k), j] = _constant(parse_expr(e, consts, path, key), path, key)
+        lo, hi = out[inputs.index(k)]
+        if not lo < hi:
+            raise SpecError(path, key, f"empty or inverted interval [{lo}, {hi}]")
+        u = float(u_star[inputs.index(k)])
+        if not lo < u < hi:
+            raise SpecError(path, key, f"the equilibrium input u* = {u:.6g} is not strictly inside [{lo}, {hi}]: "
+                            "no neighbourhood of x* can be held within the limits")
+    finite = np.isfinite(out)
+    out[finite] += (np.abs(out) * 2.0**-50 * np.array([1.0, -1.0]))[finite]
+    return out
 
 
 def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray, path: str):

@@ -30,6 +30,7 @@ import torch
 
 from .errors import ConfigError, one_line
 from .interval import Interval
+from .region import unit_ball_volume
 
 SOLVERS = ("CLARABEL", "SCS")  # in order of preference: interior point first, then first order
 SOLVER_OPTIONS = {"CLARABEL": {"time_limit": 60.0}, "SCS": {"time_limit_secs": 60.0}}  # a design must not hang training
@@ -459,10 +460,6 @@ def box_half_widths(domain, x_star) -> np.ndarray:
     d = np.asarray(domain, dtype=np.float64)
     xs = np.asarray(x_star, dtype=np.float64)
     return np.minimum(xs - d[:, 0], d[:, 1] - xs)
-
-
-def unit_ball_volume(n: int) -> float:
-    return math.pi ** (n / 2) / math.gamma(n / 2 + 1)
 
 
 def invariant_ellipsoid_lmi(A_samples, B, rho: float, u_star, u_bounds, half_widths,

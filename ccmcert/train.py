@@ -157,12 +157,22 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool):
     for pre in candidates(spec):
         loop, pre = build_loop(spec, seed, pre)
         pre, rep = with_baseline(pre, loop, max_memory)
-        if rep is not None and rep.certified:
+        if rep is not None and rep.certified and spec.input_bounds is None:
             return loop, pre, rep
-        fraction = (rep.evidence.get("certified_fraction", 0.0) if rep is not None else -1.0)
-        if best is None or fraction > best[0]:
-            best = (fraction, loop, pre, rep)
+        score = _baseline_score(pre, rep)
+        if best is None or score > best[0]:
+            best = (score, loop, pre, rep)
     return best[1], best[2], best[3]
+
+
+def _baseline_score(pre: Prestabilization, rep) -> tuple:
+    """How good a linear part is: certified on X first, then (under input limits) the volume of
+    its certified region, else the fraction of X it certifies."""
+    if rep is None:
+        return (False, -1.0)
+    if rep.certified:
+        return (True, pre.baseline.get("region_volume", 0.0))
+    return (False, rep.evidence.get("certified_fraction", 0.0))
 
 
 def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume) -> _Session:

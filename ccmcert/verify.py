@@ -113,6 +113,15 @@ def _close(a, b, tol: float) -> bool:
     return bool(ok.all())
 
 
+def _rel_close(a, b, tol: float) -> bool:
+    """a and b (numbers) agree to a relative tol (a region's size may be tiny: no absolute slack)."""
+    if not (isinstance(b, (int, float)) and not isinstance(b, bool)):
+        return False
+    if math.isinf(a) or math.isinf(b):
+        return a == b
+    return abs(a - b) <= tol * max(abs(a), abs(b))
+
+
 def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Report:
     return Report(FALSIFIED, st.cert.method, st.cert.rho,
                   f"{source}: lambda_max(Q(x)) >= {low:.6g} > 0 (a sound lower bound; float value {lam:.6g}) at "
@@ -249,11 +258,27 @@ def _check_region(st: _State) -> tuple:
             UNKNOWN, cert.method, cert.rho, "Q < 0 holds on X, but no region of attraction fits in X: the "
             f"closed loop's equilibrium may lie up to {equilibrium.offset_bound(st.residual, 1.0, 1.0, cert.rho):.3g} "
             "(times the metric's overshoot) from x*, beyond the distance to X's boundary")
-    rec_roa = cert.record.roa
-    if rec_roa is None or not _close(roa["ball_radius"], rec_roa.get("ball_radius", math.nan), 1e-6):
+    if not _same_region(roa, cert.record.roa):
         st.disagreements.append("roa")
         return FAILED, "the recorded region disagrees", _altered(st)
-    return PASSED, f"ball radius {roa['ball_radius']:.4g}, offset {roa['equilibrium_offset']:.3g}", None
+    ell = roa.get("ellipsoid")
+    shown = f"ball radius {roa['ball_radius']:.4g}" + (f", ellipsoid level {ell['level']:.4g}" if ell else "")
+    if roa.get("input_bounds") is not None:
+        shown += " (u in U proven on it)"
+    return PASSED, f"{shown}, offset {roa['equilibrium_offset']:.3g}", None
+
+
+def _same_region(roa: dict, recorded: dict | None) -> bool:
+    """The recomputed region against the file's: the ball radius, the ellipsoid's level (or its
+    absence) and the input limits it was computed under."""
+    if recorded is None or not _rel_close(roa["ball_radius"], recorded.get("ball_radius"), 1e-6):
+        return False
+    if recorded.get("input_bounds") != roa.get("input_bounds"):
+        return False
+    ell, rec_ell = roa.get("ellipsoid"), recorded.get("ellipsoid")
+    if (ell is None) != (rec_ell is None):
+        return False
+    return ell is None or (isinstance(rec_ell, dict) and _rel_close(ell["level"], rec_ell.get("level"), 1e-6))
 
 
 CHECKS: tuple[tuple[str, CheckFn], ...] = (

@@ -81,6 +81,13 @@ CASES = [
      {}),
     ("hidden_absurd_width.yaml", ["controller.hidden", "1000000000000000"],
      {}),
+    # actuator limits (issue 13)
+    ("input_bounds_unknown_input.yaml", ["input_bounds.torque", "unknown input", "tau"], {}),
+    ("input_bounds_inverted.yaml", ["input_bounds.tau", "[2.0, -2.0]", "inverted"], {}),
+    ("input_bounds_empty.yaml", ["input_bounds.tau", "[1.0, 1.0]", "empty"], {}),
+    ("input_bounds_inf.yaml", ["input_bounds.tau", "-inf", "not a finite number"], {}),
+    ("input_bounds_ustar_outside.yaml", ["input_bounds.tau", "u* = 0.520254", "[-1.0, 0.3]", "strictly inside"], {}),
+    ("input_bounds_not_pair.yaml", ["input_bounds.tau", "[lo, hi]", "got 6"], {}),
 ]
 
 
