@@ -8,9 +8,9 @@ Prints a table, writes bench/out/roa.json and, for two states, bench/out/roa_<ro
     python bench/roa.py pendulum_6   # rows whose name contains the argument
 
 Columns: `certified` the area (volume) of the certified region of `ccmcert train` with the
-file's settings and `prestabilize: auto`; `lqr` and `lmi` those of the linear controllers alone
-(0 where the linear controller is not certified on X); `network` the certified region after
-training the network on top of the best linear part (train.linear_first: false); `basin` the
+file's settings and `prestabilize: auto` (under input limits: the best linear part, then
+train.region_rounds rounds enlarging the region, ccmcert.objective); `lqr` and `lmi` those of
+the linear controllers alone (0 where the linear controller is not certified on X); `basin` the
 volume of the points of X whose saturated trajectory reaches x* (grid fraction times vol X);
 `cert/basin` the share of the simulated basin that is certified; `gain` the certified region
 over the better linear one.
@@ -18,7 +18,6 @@ over the better linear one.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -158,15 +157,14 @@ def row(name: str, text: str) -> dict:
     roa, loop, secs = certified(text, name)
     vol = Region.of(roa).volume if roa else 0.0
     lqr_v, lmi_v = linear_volume(text, name, "lqr"), linear_volume(text, name, "lmi")
-    net_roa, _, net_secs = certified(with_settings(text, train={"linear_first": False}), name)
-    net_v = Region.of(net_roa).volume if net_roa else 0.0
     basin, start, ok = saturated_basin(loop)
-    out = {"row": name, "n": loop.plant.n, "limits": str(loop.plant.input_bounds.tolist()) if loop.plant.input_bounds
-           is not None else "none", "certified": f"{vol:.4g}", "lqr": f"{lqr_v:.4g}", "lmi": f"{lmi_v:.4g}",
-           "network": f"{net_v:.4g}", "basin": f"{basin:.4g}",
+    U = loop.plant.input_bounds
+    out = {"row": name, "n": loop.plant.n, "limits": "none" if U is None else
+           ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in U.tolist()), "certified": f"{vol:.4g}", "lqr": f"{lqr_v:.4g}", "lmi": f"{lmi_v:.4g}",
+           "basin": f"{basin:.4g}",
            "cert/basin": f"{vol / basin:.3g}" if basin > 0 else "-",
            "gain": f"{vol / max(lqr_v, lmi_v):.3g}" if max(lqr_v, lmi_v) > 0 else "-",
-           "train s": f"{secs:.1f}", "network s": f"{net_secs:.1f}"}
+           "train s": f"{secs:.1f}", "verdict": "CERTIFIED" if roa else "not certified"}
     if name.startswith("manchester3d"):
         far = torch.tensor([[10.0, 10.0, 10.0]], dtype=D)
         out["(10,10,10) in R"] = bool(Region.of(roa).contains(far)[0]) if roa else False
@@ -179,8 +177,7 @@ def main() -> None:
     torch.set_num_threads(1)
     wanted = sys.argv[1:]
     rows = [row(name, text) for name, text in ROWS if not wanted or any(w in name for w in wanted)]
-    cols = ["row", "n", "limits", "certified", "lqr", "lmi", "network", "basin", "cert/basin", "gain", "train s",
-            "network s"]
+    cols = ["row", "n", "limits", "verdict", "certified", "lqr", "lmi", "basin", "cert/basin", "gain", "train s"]
     print(table(rows, cols))
     for r in rows:
         if "(10,10,10) in R" in r:

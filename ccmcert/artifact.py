@@ -187,6 +187,10 @@ def certificate_from_record(rec: CertificateRecord, path: str) -> Certificate:
         spec = loads_system(rec.system_yaml, f"{path}[system_yaml]")
     except CcmcertError as exc:
         raise ArtifactError(path, f"the embedded system file is invalid: {exc}") from None
+    if rec.domain_scale is not None:  # a grown certificate: its claim is on the scaled sub-box of X
+        if not (math.isfinite(rec.domain_scale) and 0.0 < rec.domain_scale <= 1.0):
+            raise ArtifactError(path, f"field domain_scale = {shown(rec.domain_scale)} must lie in (0, 1]")
+        spec = spec.grown(rec.domain_scale)
     x_star = _check_against_system(rec, spec, path)
     ctrl = _controller(rec, spec, x_star, path)
     metric = _metric(rec, spec, x_star, path)
@@ -276,7 +280,7 @@ def verdict_record(report) -> dict:
 
 
 def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float, c2: float, roa, falsifier,
-                 seed: int, training: dict | None = None) -> CertificateRecord:
+                 seed: int, training: dict | None = None, domain_scale: float | None = None) -> CertificateRecord:
     """Everything a certificate file holds."""
     plant = loop.plant
     return CertificateRecord(
@@ -288,7 +292,8 @@ def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float,
         proof=None if report.proof is None else encode_proof(report.proof), roa=plain(roa),
         falsifier=plain(falsifier), versions=versions(), seed=int(seed),
         created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        training=None if training is None else plain(training))
+        training=None if training is None else plain(training),
+        domain_scale=None if domain_scale is None else float(domain_scale))
 
 
 def _module_record(module: torch.nn.Module) -> dict:

@@ -184,6 +184,7 @@ def train(
     Progress shows round, loss and the certified fraction of X. Ctrl-C (or SIGTERM)
     stops after the current step, keeps any existing certificate file untouched, and
     leaves a resumable checkpoint (use --resume). Exits 0 only if CERTIFIED."""
+    from .grow import grow
     from .train import record_from_training, train as run_train
 
     try:
@@ -202,14 +203,21 @@ def train(
     console = err if as_json else out
     with _stop_on_signals() as stop:
         try:
-            result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
-                               should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
-                               max_memory=_mib(max_memory))
+            if spec.certificate.region == "grow":
+                grown = grow(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                             should_stop=stop.is_set, max_memory=_mib(max_memory))
+                result, scale, trained = grown.result, grown.scale, grown.spec
+                console.print(render.grow_steps(grown.steps))
+            else:
+                result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                                   should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
+                                   max_memory=_mib(max_memory))
+                scale, trained = None, spec
             if result.interrupted:
                 console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
                               f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
                 raise typer.Exit(EXIT_NOT_CERTIFIED)
-            rec, final = record_from_training(spec, result, seed)
+            rec, final = record_from_training(trained, result, seed, domain_scale=scale)
             artifact.save(rec, output)
         except CcmcertError as exc:
             _fail(exc)
@@ -225,6 +233,8 @@ def train(
     else:
         out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
         out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
+        if scale is not None:
+            out.print(render.grown(scale, trained.domain, spec.domain))
         t = render.roa_table(report.roa)
         if t is not None:
             out.print(t)

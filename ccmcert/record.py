@@ -35,6 +35,7 @@ _TYPES = {  # field: (type or types, required)
     "roa": ((dict, type(None)), True), "versions": (dict, True), "seed": (int, True),
     "du_L": (Tensor, False), "du_U": (Tensor, False), "falsifier": ((dict, type(None)), False),
     "training": (dict, False), "created": (str, False), "system_name": (str, False),
+    "domain_scale": (float, False),
 }
 
 
@@ -146,6 +147,7 @@ class CertificateRecord:
     training: dict | None = None
     created: str | None = None
     system_name: str | None = None
+    domain_scale: float | None = None  # certificate.region grow: the claim is on x* + s (X - x*)
 
     @property
     def verdict_name(self) -> str:

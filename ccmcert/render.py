@@ -10,6 +10,8 @@ from rich.markup import escape
 from rich.panel import Panel
 from rich.table import Table
 
+from .region import Region
+
 VERDICT_STYLE = {"CERTIFIED": "bold green", "FALSIFIED": "bold red", "UNKNOWN": "bold yellow"}
 
 
@@ -187,10 +189,31 @@ def linear_baseline(pre: dict | None, report, rounds: int) -> str:
         return line
     alone = f"{base['verdict']}" + (f", {100 * base['certified_fraction']:.1f}% of X" if base["verdict"] != "CERTIFIED" else
                                    f" in {base['seconds']:.2f} s, {base['leaves']} leaves")
+    volume = _region_volume(report.roa) if report.certified else None
     if base["verdict"] == "CERTIFIED" and rounds == 0:
         added = "the network was not needed (its output is zero in the certificate)"
+    elif base["verdict"] == "CERTIFIED" and volume is not None and base.get("region_volume") is not None:
+        before = base["region_volume"]
+        added = (f"the network enlarged the certified region from volume {before:.4g} to {volume:.4g} "
+                 f"({volume / before:.3g}x)" if before > 0 and volume > before * (1 + 1e-9) else
+                 f"the network did not enlarge its region (volume {before:.4g}): the certificate keeps the linear part")
     elif report.certified:
         added = "the network made it CERTIFIED"
     else:
         added = f"with the network: {report.verdict}"
     return f"{line}\nthe linear controller alone on X (rho = {base['rho']:g}): {alone}; {added}"
+
+
+def _region_volume(roa: dict | None) -> float | None:
+    return None if not roa else Region.of(roa).volume
+
+
+def grow_steps(steps) -> str:
+    """certificate.region grow: the verdict at each scale of X."""
+    shown = ", ".join(f"{st['scale']:g}: {st['verdict']}" for st in steps)
+    return f"grow (scale of X about x*: verdict): {shown}"
+
+
+def grown(scale: float, sub, domain) -> str:
+    return (f"certificate.region grow: the claim is on x* + {scale:g} (X - x*) = {sub.tolist()}, "
+            f"not on the file's X = {domain.tolist()}")

@@ -53,6 +53,7 @@ class CertificateConfig:
     delta: float = 1e-6          # each leaf is certified with lambda_max(Q) <= -delta
     max_boxes: int = 3_000_000   # branch-and-bound budget (boxes examined)
     max_depth: int = 48          # deepest split of one box
+    region: str = "exact"        # exact: certify all of X or say why not | grow: the largest certified x* + s (X - x*)
 
 
 @dataclass(frozen=True)
@@ -77,13 +78,16 @@ class TrainConfig:
     falsify: int = 20000         # falsifier samples before writing the file
     checkpoint_every: float = 30.0  # seconds
     linear_first: bool = True    # keep the linear part alone (no training) where the verifier certifies it on X
+    region_rounds: int = 8       # with input_bounds: rounds after the first certificate spent enlarging the region (0: stop there)
 
 
 _CONFIGS = {"certificate": CertificateConfig, "controller": ControllerConfig, "train": TrainConfig}
+_ZERO_ALLOWED = ("margin", "region_rounds")  # settings for which 0 is meaningful
 METHODS = ("box", "thm2")  # certificate.method: the branch and bound (default) or the corrected Theorem 2
 _CHOICES = {("certificate", "method"): METHODS,
             ("certificate", "metric"): ("identity", "constant", "neural"),
-            ("controller", "prestabilize"): ("auto", "lmi", "lqr", "none")}
+            ("controller", "prestabilize"): ("auto", "lmi", "lqr", "none"),
+            ("certificate", "region"): ("exact", "grow")}
 
 
 def build_config(cls, data: Any, path: str, section: str):
@@ -115,8 +119,8 @@ def build_config(cls, data: Any, path: str, section: str):
             if isinstance(default, int) and not float(v).is_integer():
                 raise SpecError(path, where, f"expected an integer, got {shown(v)}")
             v = type(default)(v)
-            if v < 0 or (v == 0 and k != "margin"):
-                raise SpecError(path, where, f"must be {'non-negative' if k == 'margin' else 'positive'}, got {shown(v)}")
+            if v < 0 or (v == 0 and k not in _ZERO_ALLOWED):
+                raise SpecError(path, where, f"must be {'non-negative' if k in _ZERO_ALLOWED else 'positive'}, got {shown(v)}")
         elif isinstance(default, str):
             choices = _CHOICES.get((section, k))
             if not isinstance(v, str) or (choices and v not in choices):
@@ -218,9 +222,23 @@ class SystemSpec:
     def bounded(self) -> bool:
         return bool(np.isfinite(self.domain).all())
 
+    def grown(self, scale: float) -> "SystemSpec":
+        """The system on the sub-box x* + scale (X - x*) of its domain (certificate.region: grow)."""
+        return dataclasses.replace(self, domain=scaled_domain(self.domain, self.x_star, scale))
+
     def with_overrides(self, **changes) -> "SystemSpec":
         """A copy with some fields replaced (e.g. a widened domain or another rho)."""
         return dataclasses.replace(self, **changes)
+
+
+def scaled_domain(domain: np.ndarray, x_star: np.ndarray, scale: float) -> np.ndarray:
+    """x* + scale (X - x*) for 0 < scale <= 1, cut to X (so that it never leaves X by rounding)."""
+    if not (0.0 < scale <= 1.0):
+        raise ValueError(f"a domain scale must lie in (0, 1], got {scale!r}")
+    out = x_star[:, None] + scale * (domain - x_star[:, None])
+    out[:, 0] = np.maximum(out[:, 0], domain[:, 0])
+    out[:, 1] = np.minimum(out[:, 1], domain[:, 1])
+    return out
 
 
 _TOP_KEYS = {"name", "description", "states", "inputs", "parameters", "f", "g", "equilibrium",

@@ -14,6 +14,8 @@ through a `should_stop` callable checked between steps.
 
 from __future__ import annotations
 
+import copy
+
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -26,7 +28,8 @@ from .enclosures import algorithm1
 from .loop import ClosedLoop
 from .falsify import falsify, sample_domain
 from .obligations import Contraction
-from .prestabilize import Prestabilization, candidates, prestabilize, with_baseline
+from .objective import region_loss
+from .prestabilize import Prestabilization, candidates, prestabilize, region_volume, with_baseline
 from .report import FALSIFIED, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
@@ -191,7 +194,8 @@ def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, 
                               "delete it or train without --resume")
         loop.controller.load_state_dict(resume["controller"])
         loop.metric.load_state_dict(resume["metric"])
-        s.opt.load_state_dict(resume["optimizer"])
+        if "optimizer" in resume:  # a checkpoint (a warm start from another domain has none)
+            s.opt.load_state_dict(resume["optimizer"])
         s.start_round, elapsed0 = int(resume["round"]), float(resume["elapsed"])
         s.hard = resume.get("hard_boxes", s.hard)
         s.history = list(resume.get("history", []))
@@ -246,6 +250,9 @@ class _BoxMethod:
             s.hard = torch.cat([s.hard, report.open_boxes])[-4096:]
         return report
 
+    def done(self, report: Report | None) -> bool:
+        return report is not None and report.certified
+
     def final(self, s: _Session, report: Report | None) -> Report | None:
         """The full-budget search if none ran yet (None if interrupted during it)."""
         if report is not None and (report.certified or self.final_done):
@@ -284,8 +291,61 @@ class _Theorem2Method:
         entry["certified_fraction"] = 1.0 if report is not None and report.certified else 0.0
         return report
 
+    def done(self, report: Report | None) -> bool:
+        return report is not None and report.certified
+
     def final(self, s: _Session, report: Report | None) -> Report:
         return report if report is not None else theorem2(s.loop, s.loop.plant.domain)
+
+
+class _RegionMethod(_BoxMethod):
+    """Training for the largest certified region (ccmcert.objective): the box method's loss plus
+    the shape and input terms; every certified round's region is computed (under the input
+    limits), the best state is kept, and training goes on for train.region_rounds rounds after
+    the first certificate. The result is the best certified state (the linear part alone where
+    the network never beat it)."""
+
+    def __init__(self, s: _Session):
+        super().__init__(s)
+        self.best: tuple[float, dict, Report] | None = None
+        self.after, self.rounds_after = 0, s.spec.train.region_rounds
+        if s.baseline is not None and s.baseline.certified:  # the linear part alone: the region to beat
+            with torch.no_grad():
+                s.loop.controller.W_o.zero_()
+                s.loop.controller.b_o.zero_()
+            self.keep(s, s.baseline)
+
+    def keep(self, s: _Session, report: Report) -> None:
+        volume = region_volume(s.loop)
+        if self.best is None or volume > self.best[0]:
+            state = {"controller": copy.deepcopy(s.loop.controller.state_dict()),
+                     "metric": copy.deepcopy(s.loop.metric.state_dict())}
+            self.best = (volume, state, report)
+
+    def loss(self, s: _Session) -> tuple[torch.Tensor, dict]:
+        loss, stats = super().loss(s)
+        extra, more = region_loss(s.loop, s.spec.train.batch // 4, s.gen)
+        return loss + extra, {**stats, **more}
+
+    def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:
+        report = super().end_round(s, rnd, rounds, stats, entry)
+        if self.best is not None:
+            self.after += 1
+        if report is not None and report.certified:
+            self.keep(s, report)
+            entry["region_volume"] = self.best[0]
+        return report
+
+    def done(self, report: Report | None) -> bool:
+        return self.best is not None and self.after >= self.rounds_after
+
+    def final(self, s: _Session, report: Report | None) -> Report | None:
+        if self.best is None:
+            return super().final(s, report)
+        _, state, best = self.best
+        s.loop.controller.load_state_dict(state["controller"])
+        s.loop.metric.load_state_dict(state["metric"])
+        return best
 
 
 def _steps(s: _Session, method) -> tuple[torch.Tensor | None, dict, bool]:
@@ -313,8 +373,8 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
     resumable state (tensors and plain data); `resume` is such a state."""
     progress = progress or NullProgress()
     s = _session(spec, seed, time_limit, max_memory, should_stop, resume)
-    method = _Theorem2Method(s) if spec.certificate.method == "thm2" else _BoxMethod(s)
-    if s.baseline is not None and s.baseline.certified:
+    method = _method(s)
+    if s.baseline is not None and s.baseline.certified and not isinstance(method, _RegionMethod):
         # the linear controller alone is certified on X: the network has nothing to add
         with torch.no_grad():
             s.loop.controller.W_o.zero_()
@@ -337,13 +397,24 @@ def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, s
         if checkpoint is not None and time.time() - last_ckpt > spec.train.checkpoint_every:
             checkpoint(s.state(rnd + 1))
             last_ckpt = time.time()
-        if (report is not None and report.certified) or s.out_of_time():
+        if method.done(report) or s.out_of_time():
             break
     progress.stop()
     report = method.final(s, report)
     if report is None:
         return _interrupted(s, checkpoint, rnd + 1)
     return _falsified_or(s, report, rnd + 1)
+
+
+def _method(s: _Session):
+    """The training strategy: Theorem 2's rows, the region of a constant metric under input
+    limits (with train.region_rounds > 0), or contraction on X."""
+    spec = s.spec
+    if spec.certificate.method == "thm2":
+        return _Theorem2Method(s)
+    if spec.input_bounds is not None and spec.certificate.metric == "constant" and spec.train.region_rounds > 0:
+        return _RegionMethod(s)
+    return _BoxMethod(s)
 
 
 def _interrupted(s: _Session, checkpoint, rnd: int) -> TrainResult:
@@ -363,7 +434,7 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     return s.result(report, fals, rounds, False)
 
 
-def record_from_training(spec, result: TrainResult, seed: int):
+def record_from_training(spec, result: TrainResult, seed: int, domain_scale: float | None = None):
     """The certificate file's content for a finished training run, and its verdict: the record is
     built from the training's last report, then verified by `ccmcert.verify`'s own checks, whose
     verdict is what the file holds (and what `ccmcert verify FILE` will say). Returns
@@ -385,7 +456,7 @@ def record_from_training(spec, result: TrainResult, seed: int):
                 "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}
     rec = build_record(spec, loop, report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
-                       training=training)
+                       training=training, domain_scale=domain_scale)
     checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
     final = verify_certificate(certificate_from_record(checked, spec.path))
     return rec.replace(verdict=verdict_record(final.report), roa=plain(final.report.roa)), final

@@ -140,6 +140,10 @@ def _check_consistency(st: _State) -> tuple:
         st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
     if st.disagreements:
         return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
+    s = cert.record.domain_scale
+    if s is not None:
+        return PASSED, (f"the domain is x* + {s:g} (X - x*) of the embedded system file's X (certificate.region: "
+                        "grow), the method and rho are the file's"), None
     return PASSED, "the domain, method and rho are the embedded system file's", None
 
 

@@ -20,7 +20,7 @@ LAYERS = {
     "claims": ["obligations", "proof", "report", "search", "falsify", "theorem2", "limits", "region"],
     "design": ["lqr", "synthesis", "prestabilize"],
     "file": ["record", "artifact", "verify"],
-    "use": ["train", "simulate", "figures", "codegen", "export"],
+    "use": ["objective", "train", "grow", "simulate", "figures", "codegen", "export"],
     "interface": ["render", "cli", "__init__"],
 }
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}

@@ -47,7 +47,7 @@ domain: {theta: [pi/4 - 1.5, pi/4 + 1.5], omega: [-4, 4]}
 input_bounds: {tau: [-1.2*m*grav*l, 1.2*m*grav*l]}
 certificate: {method: box, rho: 0.5, metric: constant}
 controller: {hidden: [8], alpha: 0.3}
-train: {steps: 60, rounds: 2}
+train: {steps: 60, rounds: 2, region_rounds: 2}
 """
 
 
@@ -139,6 +139,15 @@ def test_certificate_exposes_the_limits_and_region(tight):
     R = cert.region_of_attraction
     assert R.matrix is not None and R.level > 0 and R.volume > 0
     assert bool(R.contains(cert.x_star[None])[0])
+
+
+def test_region_training_keeps_at_least_the_linear_region(tight):
+    """Under input limits training keeps the best certified state: never a smaller region than
+    the linear part alone (the invariant-ellipsoid design here)."""
+    cert = load_certificate(tight)
+    pre = cert.record.training["prestabilization"]
+    assert pre["baseline"]["verdict"] == "CERTIFIED"
+    assert cert.region_of_attraction.volume >= pre["baseline"]["region_volume"] * (1 - 1e-12)
 
 
 def test_points_in_the_region_contract_and_respect_the_limits(tight):

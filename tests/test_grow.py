@@ -1,0 +1,81 @@
+"""certificate.region: grow (issue 13): the largest certified sub-box x* + s (X - x*), recorded as
+domain_scale and rebuilt by verify from the embedded system file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ccmcert.artifact import load_certificate, read_record, save
+from ccmcert.cli import app
+from ccmcert.errors import ArtifactError
+from ccmcert.spec import loads_system, scaled_domain
+from ccmcert.verify import verify_certificate
+
+# xdot = x^3 + u with the LQR gain K = 2 and (almost) no training: contraction at rate 0.5 holds
+# exactly where 3 x^2 - 2 + 0.5 < 0, |x| < 0.707, so the growth must stop at x in [-0.5, 0.5].
+CUBIC = """
+name: cubic
+states: [x]
+inputs: [u]
+f: [x**3]
+g: [[1]]
+equilibrium: {x: [0]}
+domain: {x: [-2, 2]}
+certificate: {rho: 0.5, region: grow}
+controller: {hidden: [4], prestabilize: lqr}
+train: {rounds: 1, steps: 1, falsify: 1000}
+"""
+
+
+@pytest.fixture(scope="module")
+def cubic(tmp_path_factory):
+    d = tmp_path_factory.mktemp("grow")
+    system, out = d / "cubic.yaml", d / "cubic.pt"
+    system.write_text(CUBIC)
+    r = CliRunner().invoke(app, ["train", str(system), "-o", str(out)])
+    assert r.exit_code == 0, r.output[-3000:]
+    assert "0.375: FALSIFIED" in " ".join(r.output.split())
+    return out
+
+
+def test_grown_certificate_is_the_last_certified_scale(cubic):
+    cert = load_certificate(cubic)
+    assert cert.record.domain_scale == 0.25
+    assert cert.domain.tolist() == [[-0.5, 0.5]]
+    res = verify_certificate(cert)
+    assert res.report.certified, res.report.reason
+    assert "x* + 0.25 (X - x*)" in res.checks[0].detail
+
+
+def test_an_enlarged_scale_is_not_certified(cubic, tmp_path):
+    rec = read_record(cubic)
+    out = tmp_path / "enlarged.pt"
+    save(rec.replace(domain_scale=0.5), out)
+    assert not verify_certificate(load_certificate(out)).report.certified
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.25, 1.5, float("nan")])
+def test_an_impossible_scale_is_refused(cubic, tmp_path, bad):
+    out = tmp_path / "bad.pt"
+    save(read_record(cubic).replace(domain_scale=bad), out)
+    with pytest.raises(ArtifactError, match="domain_scale"):
+        load_certificate(out)
+
+
+@pytest.mark.parametrize("s", [0.125, 0.3, 0.999, 1.0])
+def test_scaled_domain_lies_in_the_domain_and_holds_x_star(s):
+    X = np.array([[-1.3, 2.7], [0.1, 0.9], [-5.0, -1.0]])
+    xs = np.array([0.2, 0.35, -4.9])
+    D = scaled_domain(X, xs, s)
+    assert (D[:, 0] >= X[:, 0]).all() and (D[:, 1] <= X[:, 1]).all()
+    assert (D[:, 0] <= xs).all() and (xs <= D[:, 1]).all()
+    if s == 1.0:
+        assert (D == X).all()
+    assert np.allclose(D - xs[:, None], s * (X - xs[:, None]))
+
+
+def test_region_key_is_checked():
+    with pytest.raises(Exception, match="certificate.region"):
+        loads_system(CUBIC.replace("region: grow", "region: biggest"))
