@@ -163,7 +163,15 @@ def _controllers(cert, compare: str) -> tuple[dict, list | None]:
         ctrls["lqr"] = lambda x: u_star - (x - x_star) @ K.T
     elif compare == "open-loop":
         ctrls["open-loop"] = lambda x: u_star.expand(x.shape[0], -1).clone()
-    return ctrls, gain
+    return {name: _saturated(dyn, c) for name, c in ctrls.items()}, gain
+
+
+def _saturated(plant, ctrl):
+    """The controller as the actuator applies it: clipped to the system's input_bounds (where it
+    has them), so rollouts are those of the saturating plant the certificate speaks about."""
+    if plant.input_bounds is None:
+        return ctrl
+    return lambda x: plant.saturate(ctrl(x))
 
 
 # ------------------------------------------------------- initial conditions
