@@ -55,6 +55,8 @@ ROWS = [
                                                     "controller": {"prestabilize": "auto"}}),
     variant("manchester3d_neural", "manchester3d", {"certificate": {"metric": "neural"},
                                                     "controller": {"prestabilize": "auto"}}),
+    variant("manchester3d_wide", "manchester3d", {"domain": {"x1": [-12, 12], "x2": [-12, 12], "x3": [-12, 12]},
+                                                  "controller": {"prestabilize": "auto"}}),
     variant("vanderpol", "vanderpol", {}),
     variant("coupled_oscillators", "coupled_oscillators", {}),
     variant("pvtol", "pvtol", {}),

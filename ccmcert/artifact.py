@@ -130,9 +130,16 @@ class Certificate:
     @property
     def region_of_attraction(self):
         """The region the file claims (ccmcert.region.Region: contains, volume, center, matrix,
-        level), or None. `ccmcert verify` recomputes it; an outside checker samples it."""
+        level), or None: the recorded ball radius and ellipsoid level about the certificate's own
+        x* and metric (not the file's copies of them). `ccmcert verify` recomputes and checks
+        them; an outside checker samples the set."""
         roa = self.record.roa
-        return None if roa is None else Region.of(roa)
+        if roa is None:
+            return None
+        M = self.metric.fixed()
+        ell = roa.get("ellipsoid") if M is not None else None
+        return Region(self.x_star, float(roa["ball_radius"]), None if ell is None else M.detach().clone(),
+                      None if ell is None else float(ell["level"]))
 
     def loop(self):
         from .loop import ClosedLoop

@@ -182,7 +182,7 @@ def export_metadata(cert: Certificate, fmt: str) -> dict:
             "certificate_file": Path(cert.path).name, "certificate_sha256": sha256_file(cert.path),
             "system": cert.system.name, "states": list(cert.system.states), "inputs": list(cert.system.inputs),
             "rho": cert.rho, "domain": cert.domain.tolist(),
-            "input_bounds": None,  # the certificate format has no input bounds yet
+            "input_bounds": None if cert.input_bounds is None else cert.input_bounds.tolist(),
             "ccmcert_version": __version__}
 
 

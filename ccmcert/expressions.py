@@ -153,6 +153,30 @@ def build(tree: ast.AST, names: dict[str, Any], path: str, key: str, text: Any =
         raise SpecError(path, key, f"expression {shown(_source(text))} is nested too deeply") from None
 
 
+def exact_constant(text: Any, params: dict, path: str, key: str) -> mpmath.mpf:
+    """A constant expression's value in 60-digit arithmetic, its numbers and parameters taken as
+    the float64 values the parser makes of them (so that only the operations are exact); the
+    expression must already have parsed (parse_expr names its errors)."""
+    with mpmath.workdps(FAITHFUL_DIGITS):
+        try:
+            value, _ = _exact(parse_tree(text, path, key), {p: mpmath.mpf(v) for p, v in params.items()},
+                              frozenset(), [mpmath.mpf(0)])
+        except _Undefined:
+            raise SpecError(path, key, f"{shown(_source(text))} has no real value") from None
+        return +value
+
+
+def inner_float(value: mpmath.mpf, upward: bool) -> float:
+    """The float64 nearest `value` on its inner side: the smallest float >= value (upward) or the
+    largest <= value."""
+    v = float(value)
+    if upward and mpmath.mpf(v) < value:
+        v = math.nextafter(v, math.inf)
+    elif not upward and mpmath.mpf(v) > value:
+        v = math.nextafter(v, -math.inf)
+    return v
+
+
 def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
     """Parse one expression (a YAML number or string) into CasADi SX (module docstring)."""
     return build(parse_tree(text, path, key), names, path, key, text)

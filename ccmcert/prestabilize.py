@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from . import lqr
+from .errors import ConfigError
 
 DTYPE = torch.float64
 BASELINE_MAX_BOXES = 20_000
@@ -71,7 +72,6 @@ def _samples(spec):
     """The grid of synthesis.jacobian_samples with as many points per coordinate (5 to 2) as the
     budget allows, else random states of X."""
     from . import synthesis
-    from .errors import ConfigError
 
     for points in (5, 4, 3, 2):
         try:
@@ -149,6 +149,8 @@ def candidates(spec) -> list[Prestabilization]:
         limited = _ellipsoid(spec, samples) if spec.input_bounds is not None else None
     except ImportError as exc:  # cvxpy or its solver missing
         return [_lqr(spec, f"the LMI needs cvxpy with Clarabel ({exc}); fall back to LQR")]
+    except ConfigError as exc:  # no samples of df/dx (an unbounded side df/dx depends on)
+        return [_lqr(spec, f"no LMI design ({exc}); LQR on the linearization at x*")]
     designs = [d for d in (limited, first if first.kind == "lmi" else None) if d is not None]
     if not designs:
         return [first]  # LQR, with the LMI's reason

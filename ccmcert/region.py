@@ -185,6 +185,81 @@ def unit_ball_volume(n: int) -> float:
     return math.pi ** (n / 2) / math.gamma(n / 2 + 1)
 
 
+# ------------------------------------------------------- the recorded claim against the recomputed one
+
+SIZES = ("ball_radius", "envelope_radius", "m_lower")         # the file may only claim less
+BOUNDS = ("overshoot", "m_upper", "equilibrium_residual", "equilibrium_offset")  # ... may only claim more
+SHADE = 1e-9    # train records sizes this much smaller and bounds this much larger than computed
+ACCEPT = 1e-6   # verify accepts a recorded size within this below the recomputed one (bounds: above)
+
+
+def conservative(roa: dict | None) -> dict | None:
+    """The region as a file records it: sizes shaded down and bounds up by SHADE, so that a
+    recomputation on another machine (a few ulps apart) still finds the file on the safe side."""
+    if roa is None:
+        return None
+    out = dict(roa)
+    for k in SIZES:
+        out[k] = roa[k] * (1.0 - SHADE)
+    for k in BOUNDS:
+        out[k] = roa[k] * (1.0 + SHADE)
+    if roa.get("ellipsoid") is not None:
+        ell = dict(roa["ellipsoid"])
+        ell["level"] = ell["level"] * (1.0 - SHADE)
+        if ell.get("semi_axes") is not None:
+            ell["semi_axes"] = [a * (1.0 - SHADE) for a in ell["semi_axes"]]
+        out["ellipsoid"] = ell
+    return out
+
+
+def _size_ok(new: float, rec) -> bool:
+    if not isinstance(rec, (int, float)) or isinstance(rec, bool) or math.isnan(rec):
+        return False
+    if math.isinf(new):
+        return rec == new or (0 <= rec < math.inf and new > 0)
+    return new * (1.0 - ACCEPT) - 1e-300 <= rec <= new
+
+
+def _bound_ok(new: float, rec) -> bool:
+    if not isinstance(rec, (int, float)) or isinstance(rec, bool) or math.isnan(rec):
+        return False
+    return new <= rec <= new * (1.0 + ACCEPT) + 1e-300
+
+
+def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
+    """The fields of a recorded region `rec` that do not follow from the recomputed `new`:
+    sizes above it (or more than ACCEPT below), bounds below it, another rate, centre, limits,
+    metric or ellipsoid."""
+    if not isinstance(rec, dict):
+        return ["roa (missing)"]
+    bad = [k for k in SIZES if not _size_ok(new[k], rec.get(k))]
+    bad += [k for k in BOUNDS if not _bound_ok(new[k], rec.get(k))]
+    if rec.get("rate") != rho:
+        bad.append("rate")
+    for k in ("x_star", "input_bounds"):
+        if rec.get(k) != new.get(k):
+            bad.append(k)
+    ell, rec_ell = new.get("ellipsoid"), rec.get("ellipsoid")
+    if (ell is None) != (rec_ell is None) or (rec_ell is not None and not isinstance(rec_ell, dict)):
+        return bad + ["ellipsoid"]
+    if ell is not None:
+        if not _size_ok(ell["level"], rec_ell.get("level")):
+            bad.append("ellipsoid.level")
+        if not _same_matrix(ell["M"], rec_ell.get("M")):
+            bad.append("ellipsoid.M")
+    return bad
+
+
+def _same_matrix(a, b) -> bool:
+    try:
+        A, B = torch.tensor(a, dtype=DTYPE), torch.tensor(b, dtype=DTYPE)
+    except (TypeError, ValueError, RuntimeError):
+        return False
+    if A.shape != B.shape or not bool(torch.isfinite(B).all()):
+        return False
+    return float((A - B).norm()) <= 1e-12 * float(A.norm())
+
+
 def in_region(roa: dict, x: Tensor) -> Tensor:
     """Whether points (B, n) lie in the certified region (ellipsoid if any, else ball)."""
     return Region.of(roa).contains(x)

@@ -24,7 +24,7 @@ import yaml
 from . import equilibrium
 from .compile import CompiledExpr
 from .errors import SpecError, shown
-from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_expr, parse_tree
+from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, exact_constant, inner_float, parse_expr, parse_tree
 from .interval import Interval
 
 MAX_LAYERS, MAX_WIDTH = 16, 4096
@@ -279,7 +279,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     f = _vector_field(data["f"], names, n, path, faithful)
     g = _input_matrix(data["g"], names, x, n, m, path, faithful)
     x_star, u_star = _equilibrium(data["equilibrium"], f, g, x, domain, consts, path)
-    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, consts, path)
+    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path)
     kernel = _left_kernel(g)
     certificate, controller, train = _settings(data, n, m, domain, kernel, path)
     return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
@@ -459,11 +459,12 @@ def _equilibrium(raw: Any, f: ca.SX, g: np.ndarray, x: ca.SX, domain: np.ndarray
     return x_star, u_star
 
 
-def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, consts: dict, path: str) -> np.ndarray | None:
+def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, consts: dict,
+                  path: str) -> np.ndarray | None:
     """The actuator limits: input name -> [lo, hi] (expressions of the parameters), u* strictly
-    inside; an input left out is unbounded. Absent means no limits. Each bound is moved inwards
-    by a relative 2^-50, so that a limit written as an expression is never exceeded by its
-    float value's rounding (docs/systems.md)."""
+    inside; an input left out is unbounded. Absent means no limits. Each bound is the expression's
+    value in exact arithmetic rounded inwards to a float, then moved inwards by a relative 2^-50,
+    so that float evaluation (even with cancellation) never widens a limit (docs/systems.md)."""
     if raw is None:
         return None
     if not isinstance(raw, dict) or not raw:
@@ -479,7 +480,8 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, consts: dict, pat
             if isinstance(e, float) and not math.isfinite(e):
                 raise SpecError(path, key, f"bound {shown(e)} is not a finite number (leave the input out "
                                 "of input_bounds for no limit)")
-            out[inputs.index(k), j] = _constant(parse_expr(e, consts, path, key), path, key)
+            _constant(parse_expr(e, consts, path, key), path, key)  # named errors first
+            out[inputs.index(k), j] = inner_float(exact_constant(e, params, path, key), upward=(j == 0))
         lo, hi = out[inputs.index(k)]
         if not lo < hi:
             raise SpecError(path, key, f"empty or inverted interval [{lo}, {hi}]")

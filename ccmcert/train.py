@@ -442,15 +442,15 @@ def record_from_training(spec, result: TrainResult, seed: int, domain_scale: flo
     import copy
 
     from .artifact import build_record, certificate_from_record, verdict_record
-    from .record import CertificateRecord, plain
+    from .record import CertificateRecord
     from .theorem2 import record_grid_points, theorem2_numbers
-    from .region import region_of_attraction
+    from .region import conservative, region_of_attraction
     from .verify import verify_certificate
 
     loop, report = result.loop, result.report
     dyn = loop.plant
     nums = theorem2_numbers(loop, dyn.domain, max_points=record_grid_points(spec.certificate.method, spec.n))
-    roa = region_of_attraction(loop, dyn.domain, dyn.x_star, loop.residual()) if report.certified else None
+    roa = conservative(region_of_attraction(loop, dyn.domain, dyn.x_star, loop.residual())) if report.certified else None
     training = {"rounds": result.rounds, "seconds": result.seconds, "history": result.history,
                 "prestabilization": result.prestabilization,
                 "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}
@@ -459,4 +459,5 @@ def record_from_training(spec, result: TrainResult, seed: int, domain_scale: flo
                        training=training, domain_scale=domain_scale)
     checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
     final = verify_certificate(certificate_from_record(checked, spec.path))
-    return rec.replace(verdict=verdict_record(final.report), roa=plain(final.report.roa)), final
+    written = rec.roa if final.report.certified else None  # the shaded region verify accepted
+    return rec.replace(verdict=verdict_record(final.report), roa=written), final

@@ -34,7 +34,7 @@ from ._version import __version__
 from .artifact import Certificate
 from .falsify import confirmed_lower, falsify
 from .obligations import Contraction
-from .region import region_of_attraction
+from .region import disagreements, region_of_attraction
 from .report import FALSIFIED, UNKNOWN, Report
 from .search import recheck, region_search
 from .theorem2 import record_grid_points, theorem2, theorem2_numbers
@@ -111,15 +111,6 @@ def _close(a, b, tol: float) -> bool:
     with np.errstate(invalid="ignore"):
         ok = both_inf | (np.abs(a - b) <= tol * (1.0 + np.abs(a)))
     return bool(ok.all())
-
-
-def _rel_close(a, b, tol: float) -> bool:
-    """a and b (numbers) agree to a relative tol (a region's size may be tiny: no absolute slack)."""
-    if not (isinstance(b, (int, float)) and not isinstance(b, bool)):
-        return False
-    if math.isinf(a) or math.isinf(b):
-        return a == b
-    return abs(a - b) <= tol * max(abs(a), abs(b))
 
 
 def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Report:
@@ -262,27 +253,15 @@ def _check_region(st: _State) -> tuple:
             UNKNOWN, cert.method, cert.rho, "Q < 0 holds on X, but no region of attraction fits in X: the "
             f"closed loop's equilibrium may lie up to {equilibrium.offset_bound(st.residual, 1.0, 1.0, cert.rho):.3g} "
             "(times the metric's overshoot) from x*, beyond the distance to X's boundary")
-    if not _same_region(roa, cert.record.roa):
-        st.disagreements.append("roa")
-        return FAILED, "the recorded region disagrees", _altered(st)
+    bad = disagreements(roa, cert.record.roa, cert.rho)
+    if bad:
+        st.disagreements.append(f"roa ({', '.join(bad)})")
+        return FAILED, f"the recorded region disagrees: {', '.join(bad)}", _altered(st)
     ell = roa.get("ellipsoid")
     shown = f"ball radius {roa['ball_radius']:.4g}" + (f", ellipsoid level {ell['level']:.4g}" if ell else "")
     if roa.get("input_bounds") is not None:
         shown += " (u in U proven on it)"
     return PASSED, f"{shown}, offset {roa['equilibrium_offset']:.3g}", None
-
-
-def _same_region(roa: dict, recorded: dict | None) -> bool:
-    """The recomputed region against the file's: the ball radius, the ellipsoid's level (or its
-    absence) and the input limits it was computed under."""
-    if recorded is None or not _rel_close(roa["ball_radius"], recorded.get("ball_radius"), 1e-6):
-        return False
-    if recorded.get("input_bounds") != roa.get("input_bounds"):
-        return False
-    ell, rec_ell = roa.get("ellipsoid"), recorded.get("ellipsoid")
-    if (ell is None) != (rec_ell is None):
-        return False
-    return ell is None or (isinstance(rec_ell, dict) and _rel_close(ell["level"], rec_ell.get("level"), 1e-6))
 
 
 CHECKS: tuple[tuple[str, CheckFn], ...] = (

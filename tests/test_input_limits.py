@@ -132,6 +132,17 @@ def tight(tmp_path_factory):
     return path
 
 
+def test_the_recorded_region_is_on_the_safe_side_of_the_recomputed_one(tight):
+    """The file claims a little less than verify recomputes (so that another machine's ulps never
+    turn an honest file into a disagreement), and verify accepts it."""
+    cert = load_certificate(tight)
+    res = verify_certificate(cert)
+    assert res.report.certified, res.report.reason
+    new, rec = res.report.roa, cert.record.roa
+    assert rec["ellipsoid"]["level"] < new["ellipsoid"]["level"]
+    assert rec["ball_radius"] <= new["ball_radius"] and rec["overshoot"] >= new["overshoot"]
+
+
 def test_certificate_exposes_the_limits_and_region(tight):
     cert = load_certificate(tight)
     U = cert.input_bounds
@@ -147,7 +158,7 @@ def test_region_training_keeps_at_least_the_linear_region(tight):
     cert = load_certificate(tight)
     pre = cert.record.training["prestabilization"]
     assert pre["baseline"]["verdict"] == "CERTIFIED"
-    assert cert.region_of_attraction.volume >= pre["baseline"]["region_volume"] * (1 - 1e-12)
+    assert cert.region_of_attraction.volume >= pre["baseline"]["region_volume"] * (1 - 1e-8)  # the file shades by 1e-9
 
 
 def test_points_in_the_region_contract_and_respect_the_limits(tight):
@@ -191,18 +202,37 @@ def test_saturated_trajectories_stay_in_the_region(tight):
         assert V[-1] < 0.5 * V[0]
 
 
-@pytest.mark.parametrize("edit", ["level", "input_bounds"])
+EDITS = {  # field: a change that claims more than was proven
+    "level": lambda roa: {**roa, "ellipsoid": {**roa["ellipsoid"], "level": roa["ellipsoid"]["level"] * (1 + 1e-8)}},
+    "M": lambda roa: {**roa, "ellipsoid": {**roa["ellipsoid"], "M": [[v / 100 for v in r] for r in roa["ellipsoid"]["M"]]}},
+    "x_star": lambda roa: {**roa, "x_star": [v + 1.0 for v in roa["x_star"]]},
+    "input_bounds": lambda roa: {**roa, "input_bounds": [[-6.0, 6.0]]},
+    "ball_radius": lambda roa: {**roa, "ball_radius": roa["ball_radius"] * (1 + 1e-8)},
+    "rate": lambda roa: {**roa, "rate": 50.0},
+    "overshoot": lambda roa: {**roa, "overshoot": 1.0},
+    "offset": lambda roa: {**roa, "equilibrium_offset": 0.0},
+    "envelope": lambda roa: {**roa, "envelope_radius": 99.0},
+}
+
+
+@pytest.mark.parametrize("edit", sorted(EDITS))
 def test_edited_region_or_limits_are_not_certified(tight, tmp_path, edit):
     rec = read_record(tight)
-    roa = dict(rec.roa)
-    if edit == "level":
-        ell = dict(roa["ellipsoid"])
-        ell["level"] *= 1.01
-        roa["ellipsoid"] = ell
-    else:
-        roa["input_bounds"] = [[-6.0, 6.0]]
+    roa = EDITS[edit](dict(rec.roa))
     out = tmp_path / "edited.pt"
     save(rec.replace(roa=roa), out)
     res = verify_certificate(load_certificate(out))
     assert not res.report.certified
-    assert "roa" in res.disagreements
+    assert any(d.startswith("roa") for d in res.disagreements)
+
+
+def test_a_limit_with_cancellation_is_its_exact_value_rounded_inwards():
+    """A limit's float evaluation may cancel ((2^53 + 1) - 2^53 - 0.5 is -0.5 in float64): the file's
+    limit is the exact value, rounded inwards."""
+    spec = loads_system(LINEAR.replace("input_bounds: {u: [-1, 2]}",
+                                       "input_bounds: {u: ['-0.6', '(2**53 + 1) - 2**53 - 0.5']}"))
+    lo, hi = spec.input_bounds[0]
+    assert -0.6 < lo < -0.6 * (1 - 1e-14) and 0.5 * (1 - 1e-14) < hi < 0.5
+    third = loads_system(LINEAR.replace("input_bounds: {u: [-1, 2]}", "input_bounds: {u: ['-1/3', '1/3']}"))
+    from fractions import Fraction
+    assert Fraction(third.input_bounds[0, 1]) < Fraction(1, 3) and Fraction(third.input_bounds[0, 0]) > Fraction(-1, 3)

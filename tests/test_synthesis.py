@@ -201,3 +201,23 @@ def test_an_infeasible_lmi_falls_back_to_lqr_with_its_reason(tmp_path):
     assert pre["kind"] == "lqr" and not pre["lmi"]["feasible"]
     assert "LMI infeasible" in pre["message"] and "fall back to LQR" in pre["message"]
     assert not final.report.certified  # above the threshold: no controller can
+
+
+def test_an_unbounded_domain_takes_lqr_under_auto():
+    """The LMI needs Jacobian samples over a bounded domain: on an unbounded side that df/dx
+    depends on, auto (the default) takes LQR and says why, instead of failing."""
+    from ccmcert.prestabilize import candidates
+
+    spec = loads_system("""
+name: unbounded
+states: [x1, x2]
+inputs: [u]
+f: [x2, -x1 - x1**3]
+g: [[0], [1]]
+equilibrium: {x: [0, 0]}
+domain: {x1: [-.inf, .inf], x2: [-1, 1]}
+certificate: {method: thm2}
+""")
+    found = candidates(spec)
+    assert [c.kind for c in found] == ["lqr"]
+    assert "unbounded" in found[0].message
