@@ -197,6 +197,9 @@ def certificate_from_record(rec: CertificateRecord, path: str) -> Certificate:
     if rec.domain_scale is not None:  # a grown certificate: its claim is on the scaled sub-box of X
         if not (math.isfinite(rec.domain_scale) and 0.0 < rec.domain_scale <= 1.0):
             raise ArtifactError(path, f"field domain_scale = {shown(rec.domain_scale)} must lie in (0, 1]")
+        if spec.certificate.region != "grow":
+            raise ArtifactError(path, f"field domain_scale = {shown(rec.domain_scale)} but the embedded system's "
+                                f"certificate.region is {spec.certificate.region!r}, not 'grow'")
         spec = spec.grown(rec.domain_scale)
     x_star = _check_against_system(rec, spec, path)
     ctrl = _controller(rec, spec, x_star, path)
@@ -213,7 +216,7 @@ def _check_against_system(rec: CertificateRecord, spec: SystemSpec, path: str) -
         raise ArtifactError(path, f"field 'domain' is empty, inverted or NaN: {domain.tolist()}")
     x_star = _tensor(rec, "x_star", (n,), path)
     _tensor(rec, "u_star", (m,), path)
-    if not np.allclose(x_star.numpy(), spec.x_star, rtol=0, atol=1e-12):
+    if not np.array_equal(x_star.numpy(), spec.x_star):  # bit for bit: both come from the same parse
         raise ArtifactError(path, f"field 'x_star' {x_star.tolist()} disagrees with the embedded system's {spec.x_star.tolist()}")
     for key in ("L", "U"):
         _tensor(rec, key, (n, n), path)

@@ -16,6 +16,7 @@ float64 constants.
 from __future__ import annotations
 
 import ast
+from fractions import Fraction
 import math
 from typing import Any
 
@@ -154,16 +155,61 @@ def build(tree: ast.AST, names: dict[str, Any], path: str, key: str, text: Any =
 
 
 def exact_constant(text: Any, params: dict, path: str, key: str) -> mpmath.mpf:
-    """A constant expression's value in 60-digit arithmetic, its numbers and parameters taken as
-    the float64 values the parser makes of them (so that only the operations are exact); the
-    expression must already have parsed (parse_expr names its errors)."""
-    with mpmath.workdps(FAITHFUL_DIGITS):
-        try:
-            value, _ = _exact(parse_tree(text, path, key), {p: mpmath.mpf(v) for p, v in params.items()},
-                              frozenset(), [mpmath.mpf(0)])
-        except _Undefined:
-            raise SpecError(path, key, f"{shown(_source(text))} has no real value") from None
-        return +value
+    """A constant expression's value, its numbers and parameters taken as the float64 values the
+    parser makes of them: exactly (rational arithmetic) where it uses + - * / and integer powers,
+    else in mpmath at 60 and at 240 digits, which must agree to 1e-40 relative (a cancellation
+    deeper than that is refused). The expression must already have parsed (parse_expr names its
+    errors)."""
+    tree = parse_tree(text, path, key)
+    rational = _rational(tree, {p: Fraction(float(v)) for p, v in params.items()})
+    if rational is not None:
+        with mpmath.workdps(FAITHFUL_DIGITS):
+            return mpmath.mpf(rational.numerator) / rational.denominator
+    values = []
+    for digits in (FAITHFUL_DIGITS, 4 * FAITHFUL_DIGITS):
+        with mpmath.workdps(digits):
+            try:
+                v, _ = _exact(tree, {p: mpmath.mpf(float(x)) for p, x in params.items()}, frozenset(), [mpmath.mpf(0)])
+            except _Undefined:
+                raise SpecError(path, key, f"{shown(_source(text))} has no real value") from None
+            values.append(+v)
+    with mpmath.workdps(4 * FAITHFUL_DIGITS):
+        if abs(values[0] - values[1]) > mpmath.mpf(10) ** -40 * abs(values[1]):
+            raise SpecError(path, key, f"{shown(_source(text))} cancels too deeply to be resolved "
+                            f"({mpmath.nstr(values[0], 6)} at {FAITHFUL_DIGITS} digits, {mpmath.nstr(values[1], 6)} "
+                            f"at {4 * FAITHFUL_DIGITS}): simplify it")
+    return values[1]
+
+
+_RATIONAL_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
+                 ast.Div: lambda a, b: a / b}
+
+
+def _rational(node: ast.AST, values: dict) -> Fraction | None:
+    """The exact value of a tree of numbers, names, + - * / and integer powers (None for anything
+    else, or a division by zero)."""
+    if isinstance(node, ast.Expression):
+        return _rational(node.body, values)
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
+        return Fraction(float(node.value))
+    if isinstance(node, ast.Name):
+        return values.get(node.id, Fraction(CONSTANTS[node.id]) if node.id in CONSTANTS else None)
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        v = _rational(node.operand, values)
+        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
+    if isinstance(node, ast.BinOp):
+        a, b = _rational(node.left, values), _rational(node.right, values)
+        if a is None or b is None:
+            return None
+        if isinstance(node.op, ast.Pow):
+            if b.denominator != 1 or abs(b) > 64 or (a == 0 and b < 0):
+                return None
+            return a ** int(b)
+        if isinstance(node.op, ast.Div) and b == 0:
+            return None
+        op = _RATIONAL_OPS.get(type(node.op))
+        return None if op is None else op(a, b)
+    return None
 
 
 def inner_float(value: mpmath.mpf, upward: bool) -> float:

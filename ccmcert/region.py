@@ -206,14 +206,27 @@ def conservative(roa: dict | None) -> dict | None:
     if roa.get("ellipsoid") is not None:
         ell = dict(roa["ellipsoid"])
         ell["level"] = ell["level"] * (1.0 - SHADE)
+        ell["level_domain"] = ell["level_domain"] * (1.0 - SHADE)
         if ell.get("semi_axes") is not None:
             ell["semi_axes"] = [a * (1.0 - SHADE) for a in ell["semi_axes"]]
         out["ellipsoid"] = ell
     return out
 
 
+def _number(rec) -> float | None:
+    """A recorded value as a float, None where it is not a number (bool, str, NaN, an int beyond float)."""
+    if not isinstance(rec, (int, float)) or isinstance(rec, bool):
+        return None
+    try:
+        v = float(rec)
+    except OverflowError:
+        return None
+    return None if math.isnan(v) else v
+
+
 def _size_ok(new: float, rec) -> bool:
-    if not isinstance(rec, (int, float)) or isinstance(rec, bool) or math.isnan(rec):
+    rec = _number(rec)
+    if rec is None:
         return False
     if math.isinf(new):
         return rec == new or (0 <= rec < math.inf and new > 0)
@@ -221,7 +234,8 @@ def _size_ok(new: float, rec) -> bool:
 
 
 def _bound_ok(new: float, rec) -> bool:
-    if not isinstance(rec, (int, float)) or isinstance(rec, bool) or math.isnan(rec):
+    rec = _number(rec)
+    if rec is None:
         return False
     return new <= rec <= new * (1.0 + ACCEPT) + 1e-300
 
@@ -243,11 +257,20 @@ def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
     if (ell is None) != (rec_ell is None) or (rec_ell is not None and not isinstance(rec_ell, dict)):
         return bad + ["ellipsoid"]
     if ell is not None:
-        if not _size_ok(ell["level"], rec_ell.get("level")):
-            bad.append("ellipsoid.level")
+        for k in ("level", "level_domain"):
+            if not _size_ok(ell[k], rec_ell.get(k)):
+                bad.append(f"ellipsoid.{k}")
+        if not _sizes_ok(ell.get("semi_axes"), rec_ell.get("semi_axes")):
+            bad.append("ellipsoid.semi_axes")
         if not _same_matrix(ell["M"], rec_ell.get("M")):
             bad.append("ellipsoid.M")
     return bad
+
+
+def _sizes_ok(new, rec) -> bool:
+    if new is None or rec is None:
+        return new is None and rec is None
+    return isinstance(rec, list) and len(rec) == len(new) and all(_size_ok(a, b) for a, b in zip(new, rec))
 
 
 def _same_matrix(a, b) -> bool:

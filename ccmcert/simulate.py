@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from .report import NullProgress
-from .region import in_region, region_of_attraction
+from .region import region_of_attraction
 from . import lqr
 from .errors import ConfigError
 
@@ -197,14 +197,13 @@ def sample_starts(cert, N: int, source: str, seed: int) -> tuple[torch.Tensor, s
                         "so the initial states are sampled from the domain instead")
         source = "domain"
     if source == "roa":
-        ell = roa.get("ellipsoid")
+        region = cert.region_of_attraction  # the recorded sizes about the certificate's own x* and M
         z = _sample_ball(n, N, gen) * (1.0 - 1e-9)  # stay strictly inside the closed region
-        if ell is not None and math.isfinite(ell["level"]):
-            M = torch.tensor(ell["M"], dtype=DTYPE)
-            Linv_T = torch.linalg.inv(torch.linalg.cholesky(M)).T  # d = sqrt(c) L^{-T} z: d'Md = c|z|^2
-            return xs + math.sqrt(ell["level"]) * z @ Linv_T.T, \
-                f"uniform in the certified M-ellipsoid (x-x*)'M(x-x*) <= {ell['level']:.4g}", warnings
-        R = roa["ball_radius"]
+        if region.matrix is not None and math.isfinite(region.level):
+            Linv_T = torch.linalg.inv(torch.linalg.cholesky(region.matrix)).T  # d = sqrt(c) L^{-T} z: d'Md = c|z|^2
+            return xs + math.sqrt(region.level) * z @ Linv_T.T, \
+                f"uniform in the certified M-ellipsoid (x-x*)'M(x-x*) <= {region.level:.4g}", warnings
+        R = region.ball_radius
         if math.isfinite(R):
             return xs + R * z, f"uniform in the certified ball |x-x*| <= {R:.4g}", warnings
         return xs + UNBOUNDED_RADIUS * z, (f"uniform in the ball |x-x*| <= {UNBOUNDED_RADIUS:g} "
@@ -566,7 +565,8 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     U = _inputs(XS, ctrls, names, groups, N, spec.m).numpy()
     XS = XS.numpy()
     in_domain = ((X0 >= cert.domain[:, 0]) & (X0 <= cert.domain[:, 1])).all(1)
-    in_reg = in_region(roa, X0) if roa else torch.zeros(N, dtype=torch.bool)
+    region = cert.region_of_attraction
+    in_reg = region.contains(X0) if region is not None else torch.zeros(N, dtype=torch.bool)
     trajs = {name: [_trajectory(i, k * N + i, name, X0, T, XS, U, checks, err_max, in_domain, in_reg, claim)
                     for i in range(N)] for k, name in enumerate(names)}
     more, worst_err = _integration_warnings(checks, err_max, err_nan, in_domain)

@@ -275,6 +275,12 @@ CHECKS: tuple[tuple[str, CheckFn], ...] = (
 )
 
 
+def _claim_scope(cert: Certificate) -> str:
+    """For a grown certificate, which box the claim is on (the reason then speaks of that X)."""
+    s = cert.record.domain_scale
+    return "" if s is None else f"on the sub-box x* + {s:g} (X - x*) = {cert.domain.tolist()} of the file's X: "
+
+
 def verify_certificate(cert: Certificate, options: Options | None = None, **kw) -> VerifyResult:
     """Run the checks in order; the first that does not pass decides (module docstring)."""
     options = options or Options(**kw)
@@ -288,7 +294,7 @@ def verify_certificate(cert: Certificate, options: Options | None = None, **kw) 
         status, detail, decided = fn(st)
         checks.append(Check(name, status, detail))
     if decided is None:
-        decided = dataclasses.replace(st.proof_report, roa=st.roa)
+        decided = dataclasses.replace(st.proof_report, roa=st.roa, reason=_claim_scope(cert) + st.proof_report.reason)
     numbers = {k: v for k, v in st.numbers.items() if not k.startswith("_")}
     return VerifyResult(decided, cert.record.verdict_name, tuple(checks),
                         tuple(st.disagreements), numbers, st.falsifier, st.residual, time.time() - t0)

@@ -79,3 +79,18 @@ def test_scaled_domain_lies_in_the_domain_and_holds_x_star(s):
 def test_region_key_is_checked():
     with pytest.raises(Exception, match="certificate.region"):
         loads_system(CUBIC.replace("region: grow", "region: biggest"))
+
+
+def test_a_scale_without_region_grow_is_refused(cubic, tmp_path):
+    """domain_scale belongs to certificate.region grow: in a file whose embedded system says
+    exact, it is refused (the claim would silently be on a sub-box)."""
+    rec = read_record(cubic)
+    out = tmp_path / "exact.pt"
+    save(rec.replace(system_yaml=rec.system_yaml.replace("region: grow", "region: exact")), out)
+    with pytest.raises(ArtifactError, match="domain_scale"):
+        load_certificate(out)
+
+
+def test_the_verdict_names_the_sub_box(cubic):
+    res = verify_certificate(load_certificate(cubic))
+    assert "sub-box x* + 0.25 (X - x*) = [[-0.5, 0.5]]" in res.report.reason

@@ -236,3 +236,35 @@ def test_a_limit_with_cancellation_is_its_exact_value_rounded_inwards():
     third = loads_system(LINEAR.replace("input_bounds: {u: [-1, 2]}", "input_bounds: {u: ['-1/3', '1/3']}"))
     from fractions import Fraction
     assert Fraction(third.input_bounds[0, 1]) < Fraction(1, 3) and Fraction(third.input_bounds[0, 0]) > Fraction(-1, 3)
+
+
+def test_a_limit_that_cancels_beyond_float_range_is_exact():
+    """0.5 - ((1e70 + 1) - 1e70) is -0.5 exactly (60-digit arithmetic would say 0.5): u* = 0 is then
+    outside [-1, -0.5] and the file is refused."""
+    from ccmcert.errors import SpecError
+
+    with pytest.raises(SpecError, match="strictly inside"):
+        loads_system(LINEAR.replace("input_bounds: {u: [-1, 2]}", "input_bounds: {u: [-1, '0.5 - ((1e70 + 1) - 1e70)']}"))
+
+
+@pytest.mark.parametrize("field,value", [("envelope_radius", 10**400), ("m_lower", True), ("overshoot", "1"),
+                                          ("ball_radius", float("nan"))])
+def test_odd_recorded_numbers_disagree_without_a_crash(tight, tmp_path, field, value):
+    rec = read_record(tight)
+    out = tmp_path / "odd.pt"
+    save(rec.replace(roa={**rec.roa, field: value}), out)
+    try:
+        res = verify_certificate(load_certificate(out))
+    except Exception as exc:  # refused on load is fine; a crash in verify is not
+        from ccmcert.errors import ArtifactError
+        assert isinstance(exc, ArtifactError), repr(exc)
+        return
+    assert not res.report.certified
+
+
+def test_semi_axes_and_domain_level_are_checked(tight, tmp_path):
+    rec = read_record(tight)
+    for edit in ({"semi_axes": [50.0, 50.0]}, {"level_domain": 2500.0}):
+        out = tmp_path / "semi.pt"
+        save(rec.replace(roa={**rec.roa, "ellipsoid": {**rec.roa["ellipsoid"], **edit}}), out)
+        assert not verify_certificate(load_certificate(out)).report.certified
