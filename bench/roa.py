@@ -6,6 +6,7 @@ Prints a table, writes bench/out/roa.json and, for two states, bench/out/roa_<ro
 
     python bench/roa.py              # every row (a few minutes on 2 cores)
     python bench/roa.py pendulum_6   # rows whose name contains the argument
+    python bench/roa.py --fresh      # recompute rows kept in bench/out/roa_rows/
 
 Columns: `certified` the area (volume) of the certified region of `ccmcert train` with the
 file's settings and `prestabilize: auto` (under input limits: the best linear part, then
@@ -18,6 +19,7 @@ over the better linear one.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -90,10 +92,12 @@ def linear_volume(text: str, name: str, kind: str) -> float:
     return float(pre.baseline.get("region_volume", 0.0))
 
 
-def saturated_basin(loop, points_per_axis: int = 41, samples: int = 2000, horizon: float = 20.0) -> tuple[float, np.ndarray, np.ndarray]:
+def saturated_basin(loop, points_per_axis: int = 41, samples: int = 2000) -> tuple[float, np.ndarray, np.ndarray]:
     """The volume of the points of X whose trajectory under u = sat_U(u(x)) ends within 1% of
     X's half-widths of x* (a grid for two states, random samples above), and the start points
-    and their outcome."""
+    and their outcome. The horizon, max(20, 12 / rho) s (at most 150), lets a trajectory that
+    decays at the certified rate reach that 1%."""
+    horizon = min(150.0, max(20.0, 12.0 / loop.rho))
     plant, ctrl = loop.plant, loop.controller.frozen()
     X, xs = plant.domain, plant.x_star
     n = X.shape[0]
@@ -159,26 +163,40 @@ def row(name: str, text: str) -> dict:
     roa, loop, secs = certified(text, name)
     vol = Region.of(roa).volume if roa else 0.0
     lqr_v, lmi_v = linear_volume(text, name, "lqr"), linear_volume(text, name, "lmi")
-    basin, start, ok = saturated_basin(loop)
+    bounded = bool(torch.isfinite(loop.plant.domain).all())
+    basin, start, ok = saturated_basin(loop) if bounded else (0.0, None, None)  # no grid of an unbounded X
     U = loop.plant.input_bounds
     out = {"row": name, "n": loop.plant.n, "limits": "none" if U is None else
            ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in U.tolist()), "certified": f"{vol:.4g}", "lqr": f"{lqr_v:.4g}", "lmi": f"{lmi_v:.4g}",
            "basin": f"{basin:.4g}",
            "cert/basin": f"{vol / basin:.3g}" if basin > 0 else "-",
-           "gain": f"{vol / max(lqr_v, lmi_v):.3g}" if max(lqr_v, lmi_v) > 0 else "-",
+           "gain": f"{vol / max(lqr_v, lmi_v):.3g}" if 0 < max(lqr_v, lmi_v) < math.inf else "-",
            "train s": f"{secs:.1f}", "verdict": "CERTIFIED" if roa else "not certified"}
     if name.startswith("manchester3d"):
         far = torch.tensor([[10.0, 10.0, 10.0]], dtype=D)
         out["(10,10,10) in R"] = bool(Region.of(roa).contains(far)[0]) if roa else False
-    if loop.plant.n == 2:
+    if loop.plant.n == 2 and bounded:
         out["figure"] = plot(name, loop, roa, lqr_region(text, name), start, ok)
     return out
 
 
+def cached_row(name: str, text: str, fresh: bool) -> dict:
+    """A row, computed once: bench/out/roa_rows/NAME.json keeps it (--fresh recomputes)."""
+    import json
+    path = ROOT / "bench" / "out" / "roa_rows" / f"{name}.json"
+    if path.exists() and not fresh:
+        return json.loads(path.read_text())
+    r = row(name, text)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(r, default=str))
+    return r
+
+
 def main() -> None:
     torch.set_num_threads(1)
-    wanted = sys.argv[1:]
-    rows = [row(name, text) for name, text in ROWS if not wanted or any(w in name for w in wanted)]
+    fresh = "--fresh" in sys.argv
+    wanted = [a for a in sys.argv[1:] if a != "--fresh"]
+    rows = [cached_row(name, text, fresh) for name, text in ROWS if not wanted or any(w in name for w in wanted)]
     cols = ["row", "n", "limits", "verdict", "certified", "lqr", "lmi", "basin", "cert/basin", "gain", "train s"]
     print(table(rows, cols))
     for r in rows:

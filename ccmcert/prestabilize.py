@@ -5,8 +5,9 @@
   the open-loop Jacobian over X (ccmcert.synthesis), the network starting at output zero, so
   that it only has to add what the linear controller lacks; LQR where the LMI is infeasible
   or the solver fails, with the reason;
-- `auto` (the default): the LMI design where it is feasible, and LQR; training keeps the first
-  whose linear controller alone is certified on X, else the one certifying more of X;
+- `auto` (the default): LQR first, kept where its linear controller alone is certified on X (no
+  SDP is solved then); else the LMI design where it is feasible, and LQR; training keeps the
+  first whose linear controller alone is certified on X, else the one certifying more of X;
 - with actuator limits (input_bounds), `auto` and `lmi` try first the classical invariant
   ellipsoid: the largest ellipsoid (max log det W) that the robust feedback keeps invariant
   with |u_j - u*_j| <= ubar_j on it (synthesis.invariant_ellipsoid_lmi), and training keeps
@@ -124,6 +125,13 @@ def _ellipsoid(spec, samples) -> Prestabilization | None:
             "message": res.message, "cond_M": float(np.linalg.cond(res.M))}
     M0 = torch.tensor(res.M / np.linalg.eigvalsh(res.M)[0], dtype=DTYPE)
     return Prestabilization("lmi", torch.tensor(res.K, dtype=DTYPE), M0, True, res.message, lmi=info)
+
+
+def lqr_first(spec) -> Prestabilization:
+    """Under `auto` without input limits, the design tried before any SDP: LQR, kept where its
+    linear controller alone certifies X (measured: pendulum, inverted pendulum and quadrotor10
+    certify at once, and the LMI designs would add 0.9 to 1.9 s, mostly cvxpy's import)."""
+    return _lqr(spec, "auto tried LQR first: its linear controller alone certifies X, so no LMI design was solved")
 
 
 def prestabilize(spec) -> Prestabilization:

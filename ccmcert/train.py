@@ -29,7 +29,7 @@ from .loop import ClosedLoop
 from .falsify import falsify, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
-from .prestabilize import Prestabilization, candidates, prestabilize, region_volume, with_baseline
+from .prestabilize import Prestabilization, candidates, lqr_first, prestabilize, region_volume, with_baseline
 from .report import FALSIFIED, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
@@ -156,6 +156,12 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool):
     if spec.certificate.method != "box" or not fresh or not spec.train.linear_first:
         loop, pre = build_loop(spec, seed)
         return loop, pre, None
+    if spec.controller.prestabilize == "auto" and spec.input_bounds is None:
+        # LQR first: where its linear controller alone certifies X (about 0.01 s), no SDP is solved
+        loop, pre = build_loop(spec, seed, lqr_first(spec))
+        pre, rep = with_baseline(pre, loop, max_memory)
+        if rep is not None and rep.certified:
+            return loop, pre, rep
     best = None
     for pre in candidates(spec):
         loop, pre = build_loop(spec, seed, pre)
