@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -33,6 +34,7 @@ import torch
 import yaml
 
 from _common import ROOT, machine, table, write_json
+from ccmcert.errors import CcmcertError
 from ccmcert.spec import loads_system
 from ccmcert.train import record_from_training, train
 
@@ -76,13 +78,15 @@ def fresh(path: Path, mode: str) -> dict:
 
 def row(path: Path, mode: str, repeat: int) -> dict:
     runs = [fresh(path, mode) for _ in range(repeat)]
-    best = min(runs, key=lambda r: r["wall"])
+    best = min(runs, key=lambda r: (math.isnan(r["wall"]), r["wall"]))
     file_mode = (yaml.safe_load(path.read_text()).get("controller") or {}).get("prestabilize", "(auto)")
     out = {"system": path.stem, "file": file_mode, "mode": mode, **best,
            "wall_s": f"{best['wall']:.1f}", "train_s": f"{best['train']:.1f}",
            "walls": [round(r["wall"], 2) for r in runs],
            "same": all((r["verdict"], r["rounds"], r["leaves"], r["used"]) ==
                        (best["verdict"], best["rounds"], best["leaves"], best["used"]) for r in runs)}
+    if math.isnan(best["wall"]):
+        out.update(wall_s="", train_s="")
     if best["linear_alone"] not in ("CERTIFIED", "skipped", "none") and best["linear_fraction"] is not None:
         out["linear_alone"] = f"{best['linear_alone']} ({100 * best['linear_fraction']:.0f}% of X)"
     return out
@@ -97,7 +101,11 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.one:
-        print(json.dumps(once(Path(args.one[0]), args.one[1]), default=str))
+        try:
+            print(json.dumps(once(Path(args.one[0]), args.one[1]), default=str))
+        except CcmcertError as exc:  # what `ccmcert train` would print, and exit 2
+            print(json.dumps({"verdict": f"error: {exc}", "wall": math.nan, "train": math.nan, "used": "",
+                              "linear_alone": "", "rounds": "", "leaves": ""}))
         return
     paths = [ROOT / "systems" / f"{n}.yaml" for n in args.names] if args.names else sorted((ROOT / "systems").glob("*.yaml"))
     rows = []
