@@ -87,7 +87,7 @@ def row(path: Path, mode: str, repeat: int) -> dict:
                        (best["verdict"], best["rounds"], best["leaves"], best["used"]) for r in runs)}
     if math.isnan(best["wall"]):
         out.update(wall_s="", train_s="")
-    if best["linear_alone"] not in ("CERTIFIED", "skipped", "none") and best["linear_fraction"] is not None:
+    if best["linear_alone"] not in ("CERTIFIED", "skipped", "none") and best.get("linear_fraction") is not None:
         out["linear_alone"] = f"{best['linear_alone']} ({100 * best['linear_fraction']:.0f}% of X)"
     return out
 
