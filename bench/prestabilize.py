@@ -14,8 +14,9 @@ is infeasible, and auto skips the LMI above 12 states), the verifier's verdict o
 controller alone on X (the baseline line of `ccmcert train`; 'skipped' for method thm2 and
 where train.linear_first is false), the train-to-verdict wall time (loading the file,
 training, the falsifier and verify's checks of the record: the minimum over the repeats, all
-repeats in `walls`), training's own seconds (what `ccmcert train` prints), rounds, the verdict
-and the leaves of the proof. Timings are only as good as the machine is quiet: pin the run to
+repeats in `walls`), training's own seconds (what `ccmcert train` prints: it starts after the
+linear part's design and baseline), rounds, the verdict, the leaves of the proof, and the LMI
+design's seconds (cvxpy's import on first use, the Jacobian samples and the SDP). Timings are only as good as the machine is quiet: pin the run to
 one core (taskset) and read the minimum.
 """
 
@@ -85,6 +86,8 @@ def row(path: Path, mode: str, repeat: int) -> dict:
            "walls": [round(r["wall"], 2) for r in runs],
            "same": all((r["verdict"], r["rounds"], r["leaves"], r["used"]) ==
                        (best["verdict"], best["rounds"], best["leaves"], best["used"]) for r in runs)}
+    if best.get("lmi") and best["lmi"].get("seconds") is not None:  # cvxpy's import, the samples, the SDP
+        out["design_s"] = f"{best['lmi']['seconds']:.2f}"
     if math.isnan(best["wall"]):
         out.update(wall_s="", train_s="")
     if best["linear_alone"] not in ("CERTIFIED", "skipped", "none") and best.get("linear_fraction") is not None:
@@ -115,7 +118,7 @@ def main() -> None:
             print({k: v for k, v in rows[-1].items() if k not in ("lmi", "wall", "train", "linear_fraction")},
                   flush=True)
     cols = ["system", "file", "mode", "used", "linear_alone", "wall_s", "walls", "train_s", "rounds", "verdict", "leaves",
-            "same"]
+            "design_s", "same"]
     print(table(rows, cols))
     print("machine:", machine())
     print("wrote", write_json("prestabilize", {"rows": rows, "machine": machine(), "seed": SEED,
