@@ -114,26 +114,37 @@ def _sym_lambda_upper(S: Interval) -> torch.Tensor:
     return torch.where(torch.isnan(out), torch.full_like(out, math.inf), out)
 
 
-def _c2_over_boxes(dyn, metric, lows: torch.Tensor, highs: torch.Tensor, batch: int) -> tuple[float, list | None]:
-    """max over the boxes [lows, highs] of an upper bound of lambda_max(Sym[M df/dx]), by
+def c2_batch(dyn, metric, lo: torch.Tensor, hi: torch.Tensor) -> tuple[float, list]:
+    """max over one batch of boxes [lo, hi] of an upper bound of lambda_max(Sym[M df/dx]), by
     interval arithmetic (outward rounded, so degenerate boxes give sound point values even where
     the products cancel), and the box where it is attained."""
-    best, arg = -math.inf, None
     with torch.no_grad():
-        for s in range(0, lows.shape[0], batch):
-            box = Interval(lows[s:s + batch], highs[s:s + batch])
-            MD = metric.enclose(box).times(dyn.jacobian_box(box))
-            ub = _sym_lambda_upper(iv.sym(MD))
-            i = int(ub.argmax())
-            if float(ub[i]) > best:
-                best, arg = float(ub[i]), box.lo[i].tolist()
+        box = Interval(lo, hi)
+        MD = metric.enclose(box).times(dyn.jacobian_box(box))
+        ub = _sym_lambda_upper(iv.sym(MD))
+        i = int(ub.argmax())
+        return float(ub[i]), box.lo[i].tolist()
+
+
+def _c2_over_boxes(dyn, metric, lows: torch.Tensor, highs: torch.Tensor, batch: int,
+                   spread=None) -> tuple[float, list | None]:
+    """`c2_batch` over all the boxes, batch by batch (on workers where `spread` is given: the same
+    batches, combined in the same order, so the same result), and its maximum."""
+    chunks = [(lows[s:s + batch], highs[s:s + batch]) for s in range(0, lows.shape[0], batch)]
+    parts = spread(chunks) if spread is not None and len(chunks) > 1 else \
+        [c2_batch(dyn, metric, lo, hi) for lo, hi in chunks]
+    best, arg = -math.inf, None
+    for value, at in parts:
+        if value > best:
+            best, arg = value, at
     return best, arg
 
 
 def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, resolution: int = 201,
-               batch: int | None = None, max_points: int = MAX_POINTS) -> GridBoundReport:
+               batch: int | None = None, max_points: int = MAX_POINTS, spread=None) -> GridBoundReport:
     """c1 and c2 over the domain by both methods (docs/theory.md, section 7), each grid within
-    `max_points` points or cells, evaluated in batches of about 2^22 matrix entries."""
+    `max_points` points or cells, evaluated in batches of about 2^22 matrix entries (on worker
+    processes with `spread`, from ccmcert.parallel.Backend.grid_spread)."""
     domain = dyn.domain if domain is None else domain
     n = dyn.n
     batch = batch or max(1, min(65536, 2**22 // (n * n)))
@@ -145,7 +156,7 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
     edges = _cells(domain, counts)
     lows = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, n)
     highs = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, n)
-    c2_int, _ = _c2_over_boxes(dyn, metric, lows, highs, batch)
+    c2_int, _ = _c2_over_boxes(dyn, metric, lows, highs, batch, spread)
 
     # Grid with Lipschitz constants (Proposition 1): bounded domain, constant metric, smooth
     # df/dx (a jump of |.| or sign has zero second derivative in CasADi's graph). The grid
@@ -161,7 +172,7 @@ def grid_bound(dyn, metric, rho: float, domain: torch.Tensor | None = None, reso
         lips = [2.0 * lam_M * float(H[:, :, k].square().sum().sqrt()) * (1 + 8 * n * n * UNIT) for k in range(n)]
         S_df = float(dyn.jacobian_box(whole).mag[0].square().sum().sqrt())
         pts = torch.cartesian_prod(*axes).reshape(-1, n)
-        best, arg = _c2_over_boxes(dyn, metric, pts, pts, batch)
+        best, arg = _c2_over_boxes(dyn, metric, pts, pts, batch, spread)
         slack = sum(L * h for L, h in zip(lips, half) if L > 0)
         bound = best + slack
         rep.update(c2_grid=bound * (1 + 8 * UNIT) + 1e-300 if bound > 0 else bound * (1 - 8 * UNIT) + 1e-300,

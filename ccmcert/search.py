@@ -30,6 +30,8 @@ DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
 MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (measured 1.3-1.9x slower per box at 8192)
 REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have
+INTERPRETER_BYTES = 256 << 20  # the interpreter, torch and the model itself
+RECHECK_GROUP = 16384  # leaves the re-check hands an evaluator at once (levels kept apart: the same batches)
 
 
 @dataclass(frozen=True)
@@ -44,17 +46,22 @@ class Budget:
     split_rule: str = "best"    # best | widest
 
 
+def store_bytes(n: int, max_boxes: int) -> int:
+    """The stored boxes of a level: at most `max_boxes`, three copies while splitting, plus one margin each."""
+    return max_boxes * (3 * 2 * n * 8 + 16)
+
+
 def plan_batch(obligations: Sequence[Obligation], n: int, max_boxes: int, max_memory: int | None = None) -> int:
     """Boxes per torch call such that the search fits in `max_memory` bytes: the stored
     boxes of a level (at most `max_boxes`, three copies while splitting, plus one margin
     each) take their share first, the batch's working memory the rest. Refuses up front,
     with what to change, when even one box does not fit."""
     max_memory = max_memory or DEFAULT_MAX_MEMORY
-    store = max_boxes * (3 * 2 * n * 8 + 16)
+    store = store_bytes(n, max_boxes)
     per_box = sum(ob.bytes_per_box() for ob in obligations)
-    free = max_memory - store - (256 << 20)  # interpreter, torch and the model itself
+    free = max_memory - store - INTERPRETER_BYTES
     if free < per_box:
-        raise ConfigError(f"the verifier needs about {(store + per_box + (256 << 20)) >> 20} MiB for "
+        raise ConfigError(f"the verifier needs about {(store + per_box + INTERPRETER_BYTES) >> 20} MiB for "
                           f"certificate.max_boxes = {max_boxes} boxes of a {n}-state system, over the limit of "
                           f"{max_memory >> 20} MiB: raise --max-memory or lower certificate.max_boxes")
     return int(max(1, min(MAX_BATCH, free // per_box)))
@@ -76,6 +83,13 @@ def _passes(obligations: Sequence[Obligation], b: Tensor) -> Tensor:
     return ok
 
 
+def bounds_many(evaluator, obligations: Sequence[Obligation], sets: Sequence[Tensor]) -> list[Tensor]:
+    """[evaluator.bounds(obligations, s) for s in sets]; an evaluator with workers
+    (ccmcert.parallel) takes the batches of all sets at once."""
+    many = getattr(evaluator, "bounds_many", None)
+    return many(obligations, sets) if many is not None else [evaluator.bounds(obligations, s) for s in sets]
+
+
 def choose_splits(obligations, evaluator, boxes: Tensor, scale: Tensor, rule: str = "best") -> tuple:
     """The side to bisect for each failing box, its children and their bounds (N, K).
 
@@ -91,9 +105,8 @@ def choose_splits(obligations, evaluator, boxes: Tensor, scale: Tensor, rule: st
         kids = split(boxes, widest)
         return widest, kids, evaluator.bounds(obligations, kids)
     scores, kid_bounds = [], []
-    for k in range(n):
-        dims = torch.full((N,), k, dtype=torch.long)
-        b = evaluator.bounds(obligations, split(boxes, dims))  # (2N, K)
+    sides = [split(boxes, torch.full((N,), k, dtype=torch.long)) for k in range(n)]
+    for k, b in enumerate(bounds_many(evaluator, obligations, sides)):  # (2N, K) each
         s = _scores(obligations, b).reshape(N, 2)
         # a side of zero width cannot be split; prefer the widest side on equal scores
         scores.append(torch.where(boxes[:, k, 1] > boxes[:, k, 0], s.max(dim=1).values,
@@ -252,6 +265,19 @@ def region_search(loop: ClosedLoop, domain: Tensor, delta: float, max_boxes: int
 # ------------------------------------------------------------------ re-check
 
 
+def _groups(levels, size: int):
+    """Consecutive levels of leaves (tree index, boxes), gathered until they hold `size` boxes."""
+    group, count = [], 0
+    for _, boxes in levels:
+        group.append(boxes)
+        count += boxes.shape[0]
+        if count >= size:
+            yield group
+            group, count = [], 0
+    if group:
+        yield group
+
+
 def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho: float, tolerance: float = 1e-9,
             evaluator=None, progress=None, max_memory: int | None = None, max_nodes: int = MAX_NODES) -> Report:
     """Re-check a stored proof without searching: decode the leaves (which partition X by
@@ -264,14 +290,14 @@ def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho
     got, worst, worst_box, failed = [], -math.inf, None, 0
     progress.start(float(proof.n_leaves), "re-checking leaves")
     try:
-        for _, boxes in leaves(proof, domain, max_nodes):
-            b = evaluator.bounds(obligations, boxes)
-            got.append(b)
-            failed += int((~_passes(obligations, b)).sum())
-            s = _scores(obligations, b)
-            if s.numel() and float(s.max()) > worst:
-                i = int(s.argmax())
-                worst, worst_box = float(s[i]), boxes[i].tolist()
+        for group in _groups(leaves(proof, domain, max_nodes), RECHECK_GROUP):
+            for boxes, b in zip(group, bounds_many(evaluator, obligations, group)):
+                got.append(b)
+                failed += int((~_passes(obligations, b)).sum())
+                s = _scores(obligations, b)
+                if s.numel() and float(s.max()) > worst:
+                    i = int(s.argmax())
+                    worst, worst_box = float(s[i]), boxes[i].tolist()
             progress.update(float(sum(t.shape[0] for t in got)))
     except (ValueError, KeyError) as exc:
         return Report(UNKNOWN, "box", rho, f"the stored proof is malformed: {exc}", seconds=time.time() - t0)

@@ -17,7 +17,7 @@ LAYERS = {
               "definiteness"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
-    "claims": ["obligations", "proof", "report", "search", "falsify", "theorem2", "region"],
+    "claims": ["obligations", "proof", "report", "search", "falsify", "theorem2", "region", "parallel"],
     "design": ["lqr", "synthesis", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["train", "simulate", "figures", "codegen", "export"],

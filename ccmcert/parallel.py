@@ -1,0 +1,546 @@
+"""The verifier's batches on several cores (`ProcessPool`) or a Dask cluster (`Dask`).
+
+Both are evaluators with the `bounds` method of `obligations.InProcess` and split a call into
+exactly its batches (`batch` boxes, sliced the same way), send whole batches to workers and
+concatenate the results in order. Bounds can depend on which boxes share a torch call (the
+significance mask of `definiteness.sym_abs_terms` is taken over the batch), so the same
+batches are what makes the results bit-identical to one process: same leaves, same margins,
+same verdict. Which process computed a batch changes nothing, so a call whose work is too
+small to pay for the transfer runs here.
+
+Workers never receive pickled closures or compiled functions: they get a description made of
+plain data (the system file's text, each module's config and state dict, rho, delta), saved
+with `torch.save` and read back with `weights_only=True`, and rebuild the obligations once per
+description (the plant once per system text). The rebuilt plant is compared with this
+process's on a fingerprint, and each worker checks that it runs the same ccmcert code, torch
+and casadi, with the same float settings, before it computes anything (docs/cluster.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import signal
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from .errors import CcmcertError, ConfigError
+from .loop import ClosedLoop
+from .metrics import make_metric
+from .nets import Controller
+from .obligations import Contraction, InProcess, Obligation
+from .search import INTERPRETER_BYTES, plan_batch, store_bytes
+from .spec import loads_system
+
+DTYPE = torch.float64
+Tensor = torch.Tensor
+WORKER_BYTES = 384 << 20    # one worker process: interpreter, torch, casadi, the rebuilt model (measured 260 MB)
+LOCAL_MIN_SECONDS = 0.05    # a call expected to take less than this here stays here (process pool)
+DASK_MIN_SECONDS = 0.25     # the same for a Dask cluster, whose round trip is longer
+EAGER = False               # True: every call of two batches or more goes to the workers, waited for (tests)
+CACHE = 4                   # descriptions a worker keeps rebuilt
+CONNECT_TIMEOUT = 20.0      # seconds to reach a Dask scheduler
+PKG = Path(__file__).resolve().parent
+
+
+def available_cores() -> int:
+    """The cores this process may run on (the default of --workers)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+# ------------------------------------------------------------------ descriptions
+
+
+def module_record(module: torch.nn.Module) -> dict:
+    return {"config": module.config(), "state": {k: v.detach().clone() for k, v in module.state_dict().items()}}
+
+
+def plant_fingerprint(plant) -> dict:
+    """What a rebuilt plant must reproduce bit for bit: its constants, f and df/dx at x* and at
+    a second point."""
+    x = plant.x_star[None]
+    y = x + 0.1234567 * torch.arange(1, plant.n + 1, dtype=DTYPE)[None] / plant.n
+    with torch.no_grad():
+        pts = torch.cat([x, y])
+        return {"g": plant.g, "kernel": plant.kernel, "x_star": plant.x_star, "u_star": plant.u_star,
+                "domain": plant.domain, "f": plant.f(pts), "jacobian": plant.jacobian(pts)}
+
+
+def _system(plant) -> dict:
+    spec = plant.spec
+    return {"yaml": spec.source, "path": spec.path, "fingerprint": plant_fingerprint(plant)}
+
+
+def loop_description(loop: ClosedLoop) -> dict:
+    return {"system": _system(loop.plant), "controller": module_record(loop.controller),
+            "metric": module_record(loop.metric), "rho": float(loop.rho)}
+
+
+def obligations_description(obligations: Sequence[Obligation]) -> dict:
+    """Plain data from which a worker rebuilds the obligations (loops shared by identity stay
+    shared). Fails closed on an obligation this module cannot describe."""
+    loops, index, obs = [], {}, []
+    for ob in obligations:
+        if type(ob) is not Contraction:
+            raise ConfigError(f"the obligation {ob.name!r} ({type(ob).__name__}) cannot be sent to worker processes "
+                              "yet: run with --workers 1")
+        if id(ob.loop) not in index:
+            index[id(ob.loop)] = len(loops)
+            loops.append(loop_description(ob.loop))
+        obs.append({"kind": "contraction", "loop": index[id(ob.loop)], "delta": float(ob.delta), "name": ob.name})
+    return {"job": "bounds", "loops": loops, "obligations": obs}
+
+
+def grid_description(plant, metric) -> dict:
+    return {"job": "c2", "system": _system(plant), "metric": module_record(metric)}
+
+
+def pack(description: dict) -> tuple[str, bytes]:
+    """(key, payload): the description saved with torch.save, and its SHA-256."""
+    buf = io.BytesIO()
+    torch.save(description, buf)
+    payload = buf.getvalue()
+    return hashlib.sha256(payload).hexdigest(), payload
+
+
+def unpack(payload: bytes) -> dict:
+    return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+
+
+# ------------------------------------------------------------------ rebuilding (in a worker)
+
+
+_PLANTS: dict = {}
+_CONTEXTS: dict = {}
+_LOCK = threading.Lock()
+
+
+def _plant(system: dict):
+    key = hashlib.sha256(system["yaml"].encode()).hexdigest()
+    plant = _PLANTS.get(key)
+    if plant is None:
+        plant = loads_system(system["yaml"], system["path"]).plant
+        _PLANTS.clear()
+        _PLANTS[key] = plant
+    mine = plant_fingerprint(plant)
+    for k, v in system["fingerprint"].items():
+        if not torch.equal(mine[k], v):
+            raise ConfigError(f"{system['path']}: the plant rebuilt from the system file's text differs from the "
+                              f"caller's in {k} (was the system changed after it was read?); run with --workers 1")
+    return plant
+
+
+def _metric(plant, rec: dict):
+    cfg = rec["config"]
+    metric = make_metric(cfg["kind"], cfg["n"], cfg.get("eps", 0.01), plant.kernel, plant.x_star, None,
+                         hidden=cfg.get("hidden", 16))
+    metric.load_state_dict(rec["state"], strict=True)
+    return metric.requires_grad_(False)
+
+
+def _controller(plant, rec: dict) -> Controller:
+    c = rec["config"]
+    ctrl = Controller(c["n"], c["m"], tuple(c["hidden"]), c["alpha"], plant.x_star, plant.u_star, None, c["scale"],
+                      c["anchor"])
+    ctrl.load_state_dict(rec["state"], strict=True)
+    return ctrl.requires_grad_(False)
+
+
+def rebuild(description: dict):
+    """The worker's side of `obligations_description` / `grid_description`."""
+    if description["job"] == "c2":
+        plant = _plant(description["system"])
+        return plant, _metric(plant, description["metric"])
+    loops = []
+    for d in description["loops"]:
+        plant = _plant(d["system"])
+        loops.append(ClosedLoop(plant, _controller(plant, d["controller"]), _metric(plant, d["metric"]), d["rho"]))
+    return [Contraction(loops[o["loop"]], o["delta"], o["name"]) for o in description["obligations"]]
+
+
+def _context(key: str, payload: bytes):
+    with _LOCK:
+        ctx = _CONTEXTS.get(key)
+        if ctx is None:
+            ctx = rebuild(unpack(payload))
+            while len(_CONTEXTS) >= CACHE:
+                _CONTEXTS.pop(next(iter(_CONTEXTS)))
+            _CONTEXTS[key] = ctx
+        return ctx
+
+
+# ------------------------------------------------------------------ settings
+
+
+def code_fingerprint() -> str:
+    """SHA-256 of ccmcert's own source files: workers must run the same code as the caller."""
+    h = hashlib.sha256()
+    for p in sorted(PKG.glob("*.py")):
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def settings(threads: int) -> dict:
+    """What a worker must share with this process for its bounds to be this process's."""
+    import casadi
+
+    return {"threads": int(threads), "dtype": str(torch.get_default_dtype()),
+            "matmul": torch.get_float32_matmul_precision(), "deterministic": torch.are_deterministic_algorithms_enabled(),
+            "code": code_fingerprint(), "torch": str(torch.__version__), "casadi": str(casadi.__version__)}
+
+
+_APPLIED: dict = {}
+
+
+def apply_settings(wanted: dict) -> None:
+    """Refuse to compute with other code or libraries; take the caller's float settings."""
+    with _LOCK:
+        if _APPLIED == wanted:
+            return
+        here = settings(wanted["threads"])
+        for k in ("code", "torch", "casadi"):
+            if here[k] != wanted[k]:
+                raise ConfigError(f"a worker runs another {'ccmcert source' if k == 'code' else k} "
+                                  f"({here[k][:16]}) than the caller ({wanted[k][:16]}): install the same versions "
+                                  "on every worker")
+        torch.set_num_threads(wanted["threads"])
+        torch.set_default_dtype(getattr(torch, wanted["dtype"].split(".")[-1]))
+        torch.set_float32_matmul_precision(wanted["matmul"])
+        torch.use_deterministic_algorithms(wanted["deterministic"])
+        _APPLIED.clear()
+        _APPLIED.update(wanted)
+
+
+def work(key: str, payload: bytes, chunk: tuple, wanted: dict):
+    """One batch in a worker: (batch, boxes) -> bounds (N, K), or (lo, hi) -> (c2 bound, its box)."""
+    from .gridbound import c2_batch
+
+    try:
+        apply_settings(wanted)
+        ctx = _context(key, payload)
+        if isinstance(ctx, tuple):
+            return c2_batch(ctx[0], ctx[1], chunk[0], chunk[1])
+        return InProcess(chunk[0]).bounds(ctx, chunk[1])
+    except CcmcertError as exc:  # its subclasses' constructors do not survive pickling
+        raise ConfigError(str(exc)) from None
+
+
+def _start_worker(wanted: dict) -> None:
+    """Initializer of a pool process: Ctrl-C is the caller's to handle (it stops between levels)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    apply_settings(wanted)
+
+
+def _warm(key: str, payload: bytes, wanted: dict) -> int:
+    apply_settings(wanted)
+    _context(key, payload)
+    return os.getpid()
+
+
+def _check_worker(wanted: dict) -> str:
+    """Run on every Dask worker when connecting: '' if it can compute for this caller, else why not."""
+    try:
+        apply_settings(wanted)
+    except CcmcertError as exc:
+        return str(exc)
+    return ""
+
+
+# ------------------------------------------------------------------ where batches run
+
+
+class _Local:
+    """Worker processes ('spawn': torch and fork do not mix), started on demand and in the
+    background: until they are ready the caller computes its batches itself."""
+
+    def __init__(self, processes: int, wanted: dict):
+        self.processes, self.wanted = processes, wanted
+        self._ex: ProcessPoolExecutor | None = None
+        self._warming: list = []
+
+    def start(self, key: str, payload: bytes) -> None:
+        if self._ex is None:
+            import multiprocessing
+
+            self._ex = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_start_worker, initargs=(self.wanted,))
+            self._warming = [self._ex.submit(_warm, key, payload, self.wanted) for _ in range(self.processes)]
+
+    def ready(self) -> bool:
+        if self._ex is None:
+            return False
+        if EAGER:
+            wait(self._warming)
+        done = [f for f in self._warming if f.done()]
+        for f in done:
+            _result(f)  # a worker that could not start says why
+        return len(done) == len(self._warming)
+
+    def map(self, key: str, payload: bytes, chunks: list) -> list:
+        futures = [self._ex.submit(work, key, payload, c, self.wanted) for c in chunks]
+        try:
+            return [_result(f) for f in futures]
+        finally:
+            for f in futures:
+                f.cancel()
+
+    def resize(self, processes: int) -> None:
+        """Fewer processes where a later plan needs more memory per batch (restarted on demand)."""
+        if processes < self.processes:
+            self.close()
+            self.processes = processes
+
+    def close(self) -> None:
+        if self._ex is not None:
+            self._ex.shutdown(wait=True, cancel_futures=True)
+            self._ex, self._warming = None, []
+
+
+def _result(future):
+    try:
+        return future.result()
+    except BrokenProcessPool:
+        raise ConfigError("a worker process ended unexpectedly (out of memory?): lower --workers or "
+                          "--max-memory") from None
+
+
+def import_distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError("--scheduler needs Dask's distributed package, which is not installed: "
+                          "pip install 'ccmcert[cluster]'") from None
+    return distributed
+
+
+class _Dask:
+    """A client of a running Dask cluster: each description is scattered once to every worker, the
+    batches are submitted as tasks and gathered in order."""
+
+    def __init__(self, address: str, wanted: dict):
+        distributed = import_distributed()
+        self.address, self.wanted = address, wanted
+        try:
+            self.client = distributed.Client(address, timeout=CONNECT_TIMEOUT, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler there ({exc})") from None
+        problems = self.client.run(_check_worker, wanted)
+        bad = {w: why for w, why in problems.items() if why}
+        if not problems or bad:
+            self.client.close()
+            raise ConfigError(f"--scheduler {address}: " + ("the cluster has no workers" if not problems else
+                              "; ".join(f"worker {w}: {why}" for w, why in sorted(bad.items()))))
+        self._key, self._payload = None, None
+
+    def start(self, key: str, payload: bytes) -> None:
+        if key != self._key:
+            if self._payload is not None:
+                self._payload.release()
+            self._payload = self.client.scatter(payload, broadcast=True, hash=False)
+            self._key = key
+
+    def ready(self) -> bool:
+        return True
+
+    def map(self, key: str, payload: bytes, chunks: list) -> list:
+        self.start(key, payload)
+        futures = [self.client.submit(work, key, self._payload, c, self.wanted, pure=False) for c in chunks]
+        try:
+            return self.client.gather(futures)
+        finally:
+            for f in futures:
+                f.release()
+
+    def workers(self) -> int:
+        return len(self.client.scheduler_info()["workers"])
+
+    def close(self) -> None:
+        self.client.close()
+
+
+# ------------------------------------------------------------------ the evaluators
+
+
+class _Spread:
+    """What `ProcessPool` and `Dask` share (abstract): InProcess's batches, computed here when a
+    call is small or the workers are not ready, else by the workers; the same numbers either way."""
+
+    def __init__(self, batch: int, runner, threads: int = 1, min_seconds: float = LOCAL_MIN_SECONDS):
+        self.batch, self.runner, self.threads, self.min_seconds = int(batch), runner, int(threads), min_seconds
+        self.stats = {"calls": 0, "batches": 0, "remote_batches": 0, "local_seconds": 0.0, "remote_seconds": 0.0}
+        self._rate: float | None = None  # seconds per box here, measured
+
+    def bounds(self, obligations: Sequence[Obligation], boxes: Tensor) -> Tensor:
+        """(N, n, 2) -> (N, K), exactly as InProcess(batch).bounds."""
+        return self.bounds_many(obligations, [boxes])[0]
+
+    def bounds_many(self, obligations: Sequence[Obligation], sets: Sequence[Tensor]) -> list[Tensor]:
+        """[InProcess(batch).bounds(obligations, s) for s in sets], the batches of all sets at once."""
+        n_batches = sum(-(-s.shape[0] // self.batch) for s in sets)
+        self.stats["calls"] += 1
+        self.stats["batches"] += n_batches
+        boxes = sum(s.shape[0] for s in sets)
+        if n_batches >= 2 and (EAGER or (self._rate is not None and boxes * self._rate >= self.min_seconds)):
+            key, payload = pack(obligations_description(obligations))
+            self.runner.start(key, payload)
+            if self.runner.ready():
+                return self._there(key, payload, len(obligations), sets)
+        return self._here(obligations, sets)
+
+    def _here(self, obligations, sets) -> list[Tensor]:
+        t = time.perf_counter()
+        with _threads(self.threads):
+            out = [InProcess(self.batch).bounds(obligations, s) for s in sets]
+        dt, boxes = time.perf_counter() - t, sum(s.shape[0] for s in sets)
+        self.stats["local_seconds"] += dt
+        if boxes:
+            self._rate = dt / boxes
+        return out
+
+    def _there(self, key: str, payload: bytes, k: int, sets) -> list[Tensor]:
+        t = time.perf_counter()
+        chunks, owner = [], []
+        for i, s in enumerate(sets):
+            for a in range(0, s.shape[0], self.batch):
+                chunks.append((self.batch, s[a:a + self.batch].clone()))  # a copy: a view would send all of s
+                owner.append(i)
+        parts = self.runner.map(key, payload, chunks)
+        out = [[] for _ in sets]
+        for i, p in zip(owner, parts):
+            out[i].append(p)
+        self.stats["remote_batches"] += len(chunks)
+        self.stats["remote_seconds"] += time.perf_counter() - t
+        return [torch.cat(o) if o else torch.zeros(0, k, dtype=DTYPE) for o in out]
+
+    def with_batch(self, batch: int):
+        """The same workers with another batch size (another search's memory plan)."""
+        return type(self)(batch, self.runner, self.threads, self.min_seconds)
+
+
+class ProcessPool(_Spread):
+    """The batches over worker processes of this machine (final)."""
+
+
+class Dask(_Spread):
+    """The batches over the workers of a Dask cluster (final)."""
+
+
+class _threads:
+    """torch's intra-op threads set to n for a block (the workers' setting, so that what is
+    computed here is computed as there)."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __enter__(self):
+        self.old = torch.get_num_threads()
+        if self.old != self.n:
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        if self.old != self.n:
+            torch.set_num_threads(self.old)
+
+
+# ------------------------------------------------------------------ a run's workers
+
+
+@dataclass(frozen=True)
+class Workers:
+    """How a run spreads its batches: `count` processes of this machine, or the workers of the Dask
+    cluster whose scheduler listens at `scheduler`; torch `threads` in each."""
+
+    count: int = 1
+    scheduler: str | None = None
+    threads: int = 1
+
+    def __post_init__(self):
+        if not isinstance(self.count, int) or self.count < 1:
+            raise ConfigError(f"--workers {self.count!r}: must be at least 1")
+        if self.scheduler is not None and not str(self.scheduler).strip():
+            raise ConfigError("--scheduler: give the scheduler's address, e.g. tcp://10.0.0.5:8786")
+        if not isinstance(self.threads, int) or self.threads < 1:
+            raise ConfigError(f"--threads {self.threads!r}: must be at least 1")
+
+
+def processes_within(obligations: Sequence[Obligation], n: int, max_boxes: int, max_memory: int | None,
+                     batch: int, wanted: int) -> int:
+    """The most worker processes (at most `wanted`) such that this process's plan (the stored
+    boxes, the interpreter, one batch) plus each worker's interpreter and batch stay within
+    `max_memory`: the limit holds for the run, and the batch is the one-process plan's."""
+    from .search import DEFAULT_MAX_MEMORY
+
+    per_batch = batch * sum(ob.bytes_per_box() for ob in obligations)
+    here = store_bytes(n, max_boxes) + INTERPRETER_BYTES + per_batch
+    free = (max_memory or DEFAULT_MAX_MEMORY) - here
+    return int(max(1, min(wanted, free // (WORKER_BYTES + per_batch))))
+
+
+@dataclass
+class Backend:
+    """The workers of one run (a verification, a training): started once, on demand, and closed
+    at the end (use as a context manager)."""
+
+    workers: Workers = field(default_factory=Workers)
+    notes: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self._wanted = settings(self.workers.threads)
+        self._runner = _Dask(self.workers.scheduler, self._wanted) if self.workers.scheduler else None
+
+    def evaluator(self, obligations: Sequence[Obligation], n: int, max_boxes: int, max_memory: int | None = None):
+        """The evaluator for one search or re-check: the one-process batch plan (search.plan_batch),
+        on as many processes as the memory limit allows, or on the cluster."""
+        batch = plan_batch(obligations, n, max_boxes, max_memory)
+        w = self.workers
+        if w.scheduler:
+            return Dask(batch, self._runner, w.threads, DASK_MIN_SECONDS)
+        p = processes_within(obligations, n, max_boxes, max_memory, batch, w.count)
+        if p < w.count:
+            self._note(f"{w.count} workers asked for, {p} fit in --max-memory with batches of {batch} boxes")
+        if p <= 1:
+            return InProcess(batch)
+        if self._runner is None:
+            self._runner = _Local(p, self._wanted)
+        self._runner.resize(p)
+        return ProcessPool(batch, self._runner, w.threads, LOCAL_MIN_SECONDS)
+
+    def grid_spread(self, plant, metric):
+        """For gridbound.grid_bound: a function that computes its batches on the workers (None: here)."""
+        w = self.workers
+        if not w.scheduler and w.count <= 1:
+            return None
+        if self._runner is None:
+            self._runner = _Local(w.count, self._wanted)
+        key, payload = pack(grid_description(plant, metric))
+
+        def spread(chunks: list) -> list:
+            self._runner.start(key, payload)
+            return self._runner.map(key, payload, [(lo.clone(), hi.clone()) for lo, hi in chunks])
+        return spread
+
+    def _note(self, text: str) -> None:
+        if text not in self.notes:
+            self.notes.append(text)
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
+
+    def __enter__(self) -> "Backend":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
