@@ -137,6 +137,20 @@ def _mib(value: int) -> int:
     return int(value) << 20
 
 
+WORKERS_HELP = ("Processes the verifier spreads its batches over, on this machine [default: the cores this process "
+                "may use]; the results are the same on any number. --max-memory holds for all of them together.")
+SCHEDULER_HELP = ("Address of a running Dask scheduler (tcp://HOST:8786) whose workers compute the verifier's "
+                  "batches instead (docs/cluster.md; needs pip install 'ccmcert[cluster]').")
+
+
+def _workers(count: Optional[int], scheduler: Optional[str]):
+    """The run's workers: --workers (default: the usable cores) or --scheduler, with --threads each."""
+    import torch
+
+    from .parallel import Workers, available_cores
+    return Workers(available_cores() if count is None else count, scheduler, torch.get_num_threads())
+
+
 def _resume_state(ckpt: Path) -> dict:
     if not ckpt.exists():
         raise CcmcertError(f"{ckpt}: no checkpoint to resume from")
@@ -177,6 +191,8 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue from the checkpoint OUTPUT.ckpt.pt."),
     max_memory: int = typer.Option(4096, "--max-memory", help="MiB the verifier may use; it works in batches that "
                                    "fit, or refuses up front."),
+    workers: Optional[int] = typer.Option(None, "--workers", help=WORKERS_HELP),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help=SCHEDULER_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Co-train controller and metric, verify, and write the certificate file.
@@ -193,6 +209,7 @@ def train(
         output = output or Path(re.sub(r"[^A-Za-z0-9_.-]", "_", spec.name).lstrip(".") + ".pt")
         ckpt = _checkpoint_path(output)
         state = _resume_state(ckpt) if resume else None
+        spread = _workers(workers, scheduler)
     except CcmcertError as exc:
         _fail(exc)
 
@@ -204,12 +221,12 @@ def train(
         try:
             result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
                                should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
-                               max_memory=_mib(max_memory))
+                               max_memory=_mib(max_memory), workers=spread)
             if result.interrupted:
                 console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
                               f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
                 raise typer.Exit(EXIT_NOT_CERTIFIED)
-            rec, final = record_from_training(spec, result, seed)
+            rec, final = record_from_training(spec, result, seed, spread)
             artifact.save(rec, output)
         except CcmcertError as exc:
             _fail(exc)
@@ -245,6 +262,8 @@ def verify(
     against: Optional[Path] = typer.Option(None, "--against", help="Also re-check an export written by `ccmcert "
                                            "export` (.casadi, .c or .onnx): its metadata must name this file's "
                                            "sha256 and its function must agree with the controller; exit 1 if not."),
+    workers: Optional[int] = typer.Option(None, "--workers", help=WORKERS_HELP),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help=SCHEDULER_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Re-check a certificate offline from its weights alone.
@@ -259,7 +278,7 @@ def verify(
         cert = artifact.load_certificate(certificate)
         res = verify_certificate(cert, Options(search=search, falsify_n=falsify, seed=seed,
                                                progress=RichProgress(err if as_json else out),
-                                               max_memory=_mib(max_memory)))
+                                               max_memory=_mib(max_memory), workers=_workers(workers, scheduler)))
         if against is not None:
             from .export import check_against
             checked = check_against(cert, against)
@@ -331,6 +350,9 @@ def grid_bound_cmd(
     source: Path = typer.Argument(..., help="A system file (uses M = I) or a certificate file (uses its metric)."),
     resolution: int = typer.Option(201, "--resolution", help="Grid points (and cells) per coordinate that df/dx depends on."),
     rho: Optional[float] = typer.Option(None, "--rho", help="Rate for c1 [default: the file's certificate.rho]."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes the grid's batches are spread over "
+                                          "[default: the cores this process may use]; the same bounds on any number."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help=SCHEDULER_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """c1 >= 2 rho sup lambda_max(M) and c2 >= sup lambda_max(Sym[M df/dx]) over the domain.
@@ -339,6 +361,7 @@ def grid_bound_cmd(
     enclosure over cells; prints both, the grid, the covering radius and the constants."""
     from .gridbound import grid_bound
     from .metrics import IdentityMetric
+    from .parallel import Backend
 
     try:
         if resolution < 2:
@@ -352,7 +375,8 @@ def grid_bound_cmd(
             spec = _load_spec(source, None, None)
             metric, domain, r = IdentityMetric(spec.n), spec.plant.domain, spec.certificate.rho
         r = rho if rho is not None else r
-        rep = grid_bound(spec.plant, metric, r, domain, resolution)
+        with Backend(_workers(workers, scheduler)) as backend:
+            rep = grid_bound(spec.plant, metric, r, domain, resolution, spread=backend.grid_spread(spec.plant, metric))
     except CcmcertError as exc:
         _fail(exc)
     if as_json:

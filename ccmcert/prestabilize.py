@@ -143,17 +143,21 @@ def linear_part(loop):
     return ClosedLoop(loop.plant, ctrl, loop.metric, loop.rho)
 
 
-def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None):
-    """The verifier on the linear controller alone (`linear_part`), on X; returns the
-    prestabilization with the baseline's summary, and the verifier's report (None without a
-    linear part)."""
+def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, backend=None):
+    """The verifier on the linear controller alone (`linear_part`), on X, on the workers of
+    `backend` (ccmcert.parallel.Backend) if given; returns the prestabilization with the
+    baseline's summary, and the verifier's report (None without a linear part)."""
+    from .obligations import Contraction
     from .search import region_search
 
     if pre.K is None:
         return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
     cert = loop.plant.spec.certificate
-    rep = region_search(linear_part(loop), loop.plant.domain, cert.delta, min(cert.max_boxes, BASELINE_MAX_BOXES),
-                        cert.max_depth, time_limit=BASELINE_TIME, max_memory=max_memory)
+    lin, budget = linear_part(loop), min(cert.max_boxes, BASELINE_MAX_BOXES)
+    evaluator = None if backend is None else backend.evaluator([Contraction(lin, cert.delta)], loop.plant.n, budget,
+                                                               max_memory)
+    rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth, time_limit=BASELINE_TIME,
+                        max_memory=max_memory, evaluator=evaluator)
     ev = rep.evidence
     return replace(pre, baseline={"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,
                                   "boxes": ev.get("boxes"), "leaves": ev.get("leaves"),

@@ -26,6 +26,7 @@ from .enclosures import algorithm1
 from .loop import ClosedLoop
 from .falsify import falsify, sample_domain
 from .obligations import Contraction
+from .parallel import Backend, Workers
 from .prestabilize import Prestabilization, candidates, prestabilize, with_baseline
 from .report import FALSIFIED, NullProgress, Report
 from .search import plan_batch, region_search
@@ -125,6 +126,7 @@ class _Session:
     time_limit: float
     max_memory: int | None
     should_stop: Callable[[], bool]
+    backend: Backend
     t0: float = 0.0
     start_round: int = 0
     history: list = field(default_factory=list)
@@ -142,11 +144,18 @@ class _Session:
                 "optimizer": self.opt.state_dict(), "round": rnd, "elapsed": self.elapsed(),
                 "hard_boxes": self.hard, "history": self.history, "seed": self.seed}
 
+    def search(self, budget: int, time_limit: float) -> Report:
+        """The verifier's branch and bound on the loop as it is now, on the run's workers."""
+        cert, domain = self.spec.certificate, self.loop.plant.domain
+        ev = self.backend.evaluator([Contraction(self.loop, cert.delta)], self.spec.n, budget, self.max_memory)
+        return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.max_memory,
+                             should_stop=self.should_stop, time_limit=time_limit, evaluator=ev)
+
     def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
         return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
 
 
-def _start(spec, seed: int, max_memory: int | None, fresh: bool):
+def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backend | None = None):
     """The untrained loop with the linear part training starts from, and the verifier's report on
     that linear part alone (box method, fresh runs): of the candidates (ccmcert.prestabilize), the
     first whose linear controller certifies X, else the one that certifies the most of it."""
@@ -156,7 +165,7 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool):
     best = None
     for pre in candidates(spec):
         loop, pre = build_loop(spec, seed, pre)
-        pre, rep = with_baseline(pre, loop, max_memory)
+        pre, rep = with_baseline(pre, loop, max_memory, backend)
         if rep is not None and rep.certified:
             return loop, pre, rep
         fraction = (rep.evidence.get("certified_fraction", 0.0) if rep is not None else -1.0)
@@ -165,14 +174,15 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool):
     return best[1], best[2], best[3]
 
 
-def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume) -> _Session:
+def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume,
+             backend: Backend) -> _Session:
     """A fresh run, or one resumed from a checkpoint of the same system file."""
     cfg = spec.train
     torch.manual_seed(seed)
-    loop, pre, baseline = _start(spec, seed, max_memory, fresh=resume is None)
+    loop, pre, baseline = _start(spec, seed, max_memory, resume is None, backend)
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
     s = _Session(spec, loop, pre.summary(), torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
-                 cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop,
+                 cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop, backend,
                  hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
     elapsed0 = 0.0
     if resume is not None:
@@ -223,9 +233,7 @@ class _BoxMethod:
         final = rnd >= rounds - 1 or elapsed > s.time_limit
         self.final_done = final
         budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
-        report = region_search(s.loop, domain, cert.delta, budget, cert.max_depth, max_memory=s.max_memory,
-                               should_stop=s.should_stop,
-                               time_limit=remaining if final else min(remaining, max(10.0, 0.25 * s.time_limit)))
+        report = s.search(budget, remaining if final else min(remaining, max(10.0, 0.25 * s.time_limit)))
         entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
         entry["boxes"] = report.evidence.get("boxes")
         if report.verdict == FALSIFIED:
@@ -240,10 +248,7 @@ class _BoxMethod:
         """The full-budget search if none ran yet (None if interrupted during it)."""
         if report is not None and (report.certified or self.final_done):
             return report
-        cert = s.spec.certificate
-        report = region_search(s.loop, s.loop.plant.domain, cert.delta, cert.max_boxes, cert.max_depth,
-                               max_memory=s.max_memory, should_stop=s.should_stop,
-                               time_limit=max(10.0, s.time_limit - s.elapsed()))
+        report = s.search(s.spec.certificate.max_boxes, max(10.0, s.time_limit - s.elapsed()))
         return None if s.should_stop() else report
 
 
@@ -296,13 +301,20 @@ def _steps(s: _Session, method) -> tuple[torch.Tensor | None, dict, bool]:
 
 
 def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
-          checkpoint=None, resume: dict | None = None, max_memory: int | None = None) -> TrainResult:
+          checkpoint=None, resume: dict | None = None, max_memory: int | None = None,
+          workers: Workers | None = None) -> TrainResult:
     """Train until the verifier certifies, the rounds or the time run out, or `should_stop()`.
 
     `checkpoint(state: dict)` is called periodically and on interruption with a
-    resumable state (tensors and plain data); `resume` is such a state."""
-    progress = progress or NullProgress()
-    s = _session(spec, seed, time_limit, max_memory, should_stop, resume)
+    resumable state (tensors and plain data); `resume` is such a state. The verifier's runs
+    spread their batches over `workers` (ccmcert.parallel; the same results on any number)."""
+    with Backend(workers or Workers()) as backend:
+        return _train(spec, seed, time_limit, progress or NullProgress(), should_stop, checkpoint, resume, max_memory,
+                      backend)
+
+
+def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, max_memory, backend) -> TrainResult:
+    s = _session(spec, seed, time_limit, max_memory, should_stop, resume, backend)
     method = _Theorem2Method(s) if spec.certificate.method == "thm2" else _BoxMethod(s)
     if s.baseline is not None and s.baseline.certified:
         # the linear controller alone is certified on X: the network has nothing to add
@@ -353,7 +365,7 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     return s.result(report, fals, rounds, False)
 
 
-def record_from_training(spec, result: TrainResult, seed: int):
+def record_from_training(spec, result: TrainResult, seed: int, workers: Workers | None = None):
     """The certificate file's content for a finished training run, and its verdict: the record is
     built from the training's last report, then verified by `ccmcert.verify`'s own checks, whose
     verdict is what the file holds (and what `ccmcert verify FILE` will say). Returns
@@ -377,5 +389,5 @@ def record_from_training(spec, result: TrainResult, seed: int):
                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
                        training=training)
     checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
-    final = verify_certificate(certificate_from_record(checked, spec.path))
+    final = verify_certificate(certificate_from_record(checked, spec.path), workers=workers)
     return rec.replace(verdict=verdict_record(final.report), roa=plain(final.report.roa)), final

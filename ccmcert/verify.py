@@ -34,6 +34,7 @@ from ._version import __version__
 from .artifact import Certificate
 from .falsify import confirmed_lower, falsify
 from .obligations import Contraction
+from .parallel import Backend, Workers
 from .region import region_of_attraction
 from .report import FALSIFIED, UNKNOWN, Report
 from .search import recheck, region_search
@@ -54,6 +55,7 @@ class Options:
     progress: object = None
     max_boxes: int | None = None
     max_memory: int | None = None
+    workers: Workers | None = None  # processes or a Dask cluster for the proof (ccmcert.parallel)
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,7 @@ class _State:
     falsifier: dict | None = None
     proof_report: Report | None = None
     roa: dict | None = None
+    backend: Backend | None = None
 
 
 # A check returns (status, detail, deciding report or None).
@@ -214,8 +217,9 @@ def _stored_proof(st: _State) -> Report:
     except ValueError as exc:
         return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
     o = st.options
-    report = recheck([Contraction(st.loop, cert.delta)], cert.domain, proof, cert.rho, tolerance=o.tolerance,
-                     progress=o.progress, max_memory=o.max_memory)
+    obs = [Contraction(st.loop, cert.delta)]
+    report = recheck(obs, cert.domain, proof, cert.rho, tolerance=o.tolerance, progress=o.progress,
+                     evaluator=st.backend.evaluator(obs, cert.domain.shape[0], proof.n_nodes, o.max_memory))
     ev = report.evidence or {}
     made_by = str(rec.versions.get("ccmcert", "?"))
     if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
@@ -232,8 +236,10 @@ def _check_proof(st: _State) -> tuple:
         report = theorem2(st.loop, cert.domain, numbers=st.numbers["_theorem2"])
     elif o.search:
         spec = cert.system
-        report = region_search(st.loop, cert.domain, cert.delta, o.max_boxes or spec.certificate.max_boxes,
-                               spec.certificate.max_depth, progress=o.progress, max_memory=o.max_memory)
+        max_boxes = o.max_boxes or spec.certificate.max_boxes
+        ev = st.backend.evaluator([Contraction(st.loop, cert.delta)], spec.n, max_boxes, o.max_memory)
+        report = region_search(st.loop, cert.domain, cert.delta, max_boxes, spec.certificate.max_depth,
+                               progress=o.progress, max_memory=o.max_memory, evaluator=ev)
     else:
         report = _stored_proof(st)
     st.proof_report = report
@@ -273,12 +279,13 @@ def verify_certificate(cert: Certificate, options: Options | None = None, **kw) 
     t0 = time.time()
     st = _State(cert, options, cert.loop())
     checks, decided = [], None
-    for name, fn in CHECKS:
-        if decided is not None:
-            checks.append(Check(name, SKIPPED, "not reached: an earlier check decided"))
-            continue
-        status, detail, decided = fn(st)
-        checks.append(Check(name, status, detail))
+    with Backend(options.workers or Workers()) as st.backend:
+        for name, fn in CHECKS:
+            if decided is not None:
+                checks.append(Check(name, SKIPPED, "not reached: an earlier check decided"))
+                continue
+            status, detail, decided = fn(st)
+            checks.append(Check(name, status, detail))
     if decided is None:
         decided = dataclasses.replace(st.proof_report, roa=st.roa)
     numbers = {k: v for k, v in st.numbers.items() if not k.startswith("_")}
