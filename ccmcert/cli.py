@@ -148,7 +148,8 @@ def _workers(count: Optional[int], scheduler: Optional[str]):
     import torch
 
     from .parallel import Workers, available_cores
-    return Workers(available_cores() if count is None else count, scheduler, torch.get_num_threads())
+    return Workers(available_cores() if count is None else count, scheduler, torch.get_num_threads(),
+                   lambda text: err.print(f"note: {text}", markup=False, highlight=False, soft_wrap=True))
 
 
 def _resume_state(ckpt: Path) -> dict:

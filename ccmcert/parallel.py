@@ -28,7 +28,7 @@ from concurrent.futures import ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 
@@ -37,13 +37,14 @@ from .loop import ClosedLoop
 from .metrics import make_metric
 from .nets import Controller
 from .obligations import Contraction, InProcess, Obligation
-from .search import INTERPRETER_BYTES, plan_batch, store_bytes
+from .search import DEFAULT_MAX_MEMORY, INTERPRETER_BYTES, plan_batch, store_bytes
 from .spec import loads_system
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
 WORKER_BYTES = 384 << 20    # one worker process: interpreter, torch, casadi, the rebuilt model (measured 260 MB)
 LOCAL_MIN_SECONDS = 0.05    # a call expected to take less than this here stays here (process pool)
+START_AFTER = 0.5           # seconds of bounds computed here after which the workers are started
 DASK_MIN_SECONDS = 0.25     # the same for a Dask cluster, whose round trip is longer
 EAGER = False               # True: every call of two batches or more goes to the workers, waited for (tests)
 CACHE = 4                   # descriptions a worker keeps rebuilt
@@ -262,7 +263,9 @@ def _check_worker(wanted: dict) -> str:
 
 class _Local:
     """Worker processes ('spawn': torch and fork do not mix), started on demand and in the
-    background: until they are ready the caller computes its batches itself."""
+    background: until they are ready the caller computes its batches itself. Once they are, the
+    caller is one of the computing processes: it takes batches from the end of a call while the
+    workers take them from the front (`map`)."""
 
     def __init__(self, processes: int, wanted: dict):
         self.processes, self.wanted = processes, wanted
@@ -287,10 +290,18 @@ class _Local:
             _result(f)  # a worker that could not start says why
         return len(done) == len(self._warming)
 
-    def map(self, key: str, payload: bytes, chunks: list) -> list:
+    def map(self, key: str, payload: bytes, chunks: list, here=None) -> list:
+        """`work` on every chunk, in order. With `here` (the same computation in this process) the
+        caller takes chunks from the end, each one no worker has started, until it meets one that
+        a worker has (the first `processes` chunks are the workers')."""
         futures = [self._ex.submit(work, key, payload, c, self.wanted) for c in chunks]
+        out, self.stolen = [None] * len(chunks), 0
         try:
-            return [_result(f) for f in futures]
+            for i in range(len(chunks) - 1, self.processes - 1 if here is not None else len(chunks) - 1, -1):
+                if not futures[i].cancel():
+                    break
+                out[i], self.stolen = here(chunks[i]), self.stolen + 1
+            return [o if f.cancelled() else _result(f) for o, f in zip(out, futures)]
         finally:
             for f in futures:
                 f.cancel()
@@ -353,7 +364,8 @@ class _Dask:
     def ready(self) -> bool:
         return True
 
-    def map(self, key: str, payload: bytes, chunks: list) -> list:
+    def map(self, key: str, payload: bytes, chunks: list, here=None) -> list:
+        """`work` on every chunk on the cluster, in order (`here` is not used: the caller waits)."""
         self.start(key, payload)
         futures = [self.client.submit(work, key, self._payload, c, self.wanted, pure=False) for c in chunks]
         try:
@@ -390,12 +402,12 @@ class _Spread:
         n_batches = sum(-(-s.shape[0] // self.batch) for s in sets)
         self.stats["calls"] += 1
         self.stats["batches"] += n_batches
-        boxes = sum(s.shape[0] for s in sets)
-        if n_batches >= 2 and (EAGER or (self._rate is not None and boxes * self._rate >= self.min_seconds)):
+        worth = EAGER or (self._rate is not None and sum(s.shape[0] for s in sets) * self._rate >= self.min_seconds)
+        if n_batches >= 2 and (worth or self.stats["local_seconds"] >= START_AFTER):
             key, payload = pack(obligations_description(obligations))
-            self.runner.start(key, payload)
-            if self.runner.ready():
-                return self._there(key, payload, len(obligations), sets)
+            self.runner.start(key, payload)  # in the background, for the calls to come
+            if worth and self.runner.ready():
+                return self._there(key, payload, obligations, sets)
         return self._here(obligations, sets)
 
     def _here(self, obligations, sets) -> list[Tensor]:
@@ -408,20 +420,24 @@ class _Spread:
             self._rate = dt / boxes
         return out
 
-    def _there(self, key: str, payload: bytes, k: int, sets) -> list[Tensor]:
+    def _one(self, obligations, chunk) -> Tensor:
+        with _threads(self.threads):
+            return InProcess(chunk[0]).bounds(obligations, chunk[1])
+
+    def _there(self, key: str, payload: bytes, obligations, sets) -> list[Tensor]:
         t = time.perf_counter()
         chunks, owner = [], []
         for i, s in enumerate(sets):
             for a in range(0, s.shape[0], self.batch):
                 chunks.append((self.batch, s[a:a + self.batch].clone()))  # a copy: a view would send all of s
                 owner.append(i)
-        parts = self.runner.map(key, payload, chunks)
+        parts = self.runner.map(key, payload, chunks, here=lambda c: self._one(obligations, c))
         out = [[] for _ in sets]
         for i, p in zip(owner, parts):
             out[i].append(p)
-        self.stats["remote_batches"] += len(chunks)
+        self.stats["remote_batches"] += len(chunks) - getattr(self.runner, "stolen", 0)
         self.stats["remote_seconds"] += time.perf_counter() - t
-        return [torch.cat(o) if o else torch.zeros(0, k, dtype=DTYPE) for o in out]
+        return [torch.cat(o) if o else torch.zeros(0, len(obligations), dtype=DTYPE) for o in out]
 
     def with_batch(self, batch: int):
         """The same workers with another batch size (another search's memory plan)."""
@@ -458,12 +474,14 @@ class _threads:
 
 @dataclass(frozen=True)
 class Workers:
-    """How a run spreads its batches: `count` processes of this machine, or the workers of the Dask
-    cluster whose scheduler listens at `scheduler`; torch `threads` in each."""
+    """How a run spreads its batches: `count` computing processes of this machine (this one and
+    count - 1 workers), or the workers of the Dask cluster whose scheduler listens at
+    `scheduler`; torch `threads` in each."""
 
     count: int = 1
     scheduler: str | None = None
     threads: int = 1
+    notice: Callable[[str], None] | None = None  # told, once each, where fewer workers run than asked
 
     def __post_init__(self):
         if not isinstance(self.count, int) or self.count < 1:
@@ -474,17 +492,24 @@ class Workers:
             raise ConfigError(f"--threads {self.threads!r}: must be at least 1")
 
 
+def run_bytes(obligations: Sequence[Obligation], n: int, max_boxes: int, batch: int, processes: int) -> int:
+    """The memory of a run on `processes` computing processes: this one's plan (the stored boxes,
+    the interpreter, one batch) plus, for each of the other processes-1 workers, an interpreter
+    with the model and one batch."""
+    per_batch = batch * sum(ob.bytes_per_box() for ob in obligations)
+    return store_bytes(n, max_boxes) + INTERPRETER_BYTES + per_batch + (processes - 1) * (WORKER_BYTES + per_batch)
+
+
 def processes_within(obligations: Sequence[Obligation], n: int, max_boxes: int, max_memory: int | None,
                      batch: int, wanted: int) -> int:
-    """The most worker processes (at most `wanted`) such that this process's plan (the stored
-    boxes, the interpreter, one batch) plus each worker's interpreter and batch stay within
-    `max_memory`: the limit holds for the run, and the batch is the one-process plan's."""
-    from .search import DEFAULT_MAX_MEMORY
-
-    per_batch = batch * sum(ob.bytes_per_box() for ob in obligations)
-    here = store_bytes(n, max_boxes) + INTERPRETER_BYTES + per_batch
-    free = (max_memory or DEFAULT_MAX_MEMORY) - here
-    return int(max(1, min(wanted, free // (WORKER_BYTES + per_batch))))
+    """The most computing processes (this one and its workers; at most `wanted`, at least 1)
+    whose run fits in `max_memory`: the limit holds for the run, and the batch stays the
+    one-process plan's."""
+    limit = max_memory or DEFAULT_MAX_MEMORY
+    p = wanted
+    while p > 1 and run_bytes(obligations, n, max_boxes, batch, p) > limit:
+        p -= 1
+    return p
 
 
 @dataclass
@@ -508,12 +533,15 @@ class Backend:
             return Dask(batch, self._runner, w.threads, DASK_MIN_SECONDS)
         p = processes_within(obligations, n, max_boxes, max_memory, batch, w.count)
         if p < w.count:
-            self._note(f"{w.count} workers asked for, {p} fit in --max-memory with batches of {batch} boxes")
+            need = run_bytes(obligations, n, max_boxes, batch, w.count)
+            self._note(f"--workers {w.count}: {p} fit in --max-memory {(max_memory or DEFAULT_MAX_MEMORY) >> 20} MiB "
+                       f"with batches of {batch} boxes and certificate.max_boxes = {max_boxes} ({w.count} need "
+                       f"{-(-need >> 20)} MiB: raise --max-memory for them)")
         if p <= 1:
             return InProcess(batch)
         if self._runner is None:
-            self._runner = _Local(p, self._wanted)
-        self._runner.resize(p)
+            self._runner = _Local(p - 1, self._wanted)
+        self._runner.resize(p - 1)
         return ProcessPool(batch, self._runner, w.threads, LOCAL_MIN_SECONDS)
 
     def grid_spread(self, plant, metric):
@@ -522,17 +550,25 @@ class Backend:
         if not w.scheduler and w.count <= 1:
             return None
         if self._runner is None:
-            self._runner = _Local(w.count, self._wanted)
+            self._runner = _Local(w.count - 1, self._wanted)
         key, payload = pack(grid_description(plant, metric))
+
+        def here(chunk: tuple):
+            from .gridbound import c2_batch
+            with _threads(w.threads):
+                return c2_batch(plant, metric, chunk[0], chunk[1])
 
         def spread(chunks: list) -> list:
             self._runner.start(key, payload)
-            return self._runner.map(key, payload, [(lo.clone(), hi.clone()) for lo, hi in chunks])
+            self._runner.ready()  # a worker that cannot start says why
+            return self._runner.map(key, payload, [(lo.clone(), hi.clone()) for lo, hi in chunks], here)
         return spread
 
     def _note(self, text: str) -> None:
         if text not in self.notes:
             self.notes.append(text)
+            if self.workers.notice is not None:
+                self.workers.notice(text)
 
     def close(self) -> None:
         if self._runner is not None:

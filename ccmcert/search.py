@@ -31,7 +31,7 @@ MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (measur
 REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have
 INTERPRETER_BYTES = 256 << 20  # the interpreter, torch and the model itself
-RECHECK_GROUP = 16384  # leaves the re-check hands an evaluator at once (levels kept apart: the same batches)
+RECHECK_GROUP = 4096  # leaves the re-check hands an evaluator at once (levels kept apart: the same batches)
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,9 @@ def eager(monkeypatch, one_thread):
 
 @pytest.fixture(scope="module")
 def pool():
-    """Two worker processes for the whole module (each test would otherwise start its own)."""
-    runner_ = parallel._Local(2, parallel.settings(1))
+    """One worker process for the whole module (each test would otherwise start its own): with
+    this process, the two computing processes of --workers 2."""
+    runner_ = parallel._Local(1, parallel.settings(1))
     yield runner_
     runner_.close()
 
@@ -58,9 +59,13 @@ class _Shared:
     def ready(self):
         return self.pool.ready()
 
-    def map(self, *args):
+    def map(self, *args, **kw):
         self.pool.calls = getattr(self.pool, "calls", 0) + 1
-        return self.pool.map(*args)
+        return self.pool.map(*args, **kw)
+
+    @property
+    def stolen(self):
+        return self.pool.stolen
 
     def resize(self, processes):
         pass
@@ -220,11 +225,12 @@ def test_memory_limit_holds_for_the_run_not_per_worker():
         assert be.notes and "fit in --max-memory" in be.notes[0]
         mid = 4 << 30
         ev = be.evaluator(obs, 10, 100_000, mid)
-        p = be._runner.processes
+        p = be._runner.processes + 1  # the workers and this process
         assert ev.batch == plan_batch(obs, 10, 100_000, mid) and 1 < p < 8
-        total = parallel.store_bytes(10, 100_000) + parallel.INTERPRETER_BYTES + (p + 1) * ev.batch * \
-            obs[0].bytes_per_box() + p * parallel.WORKER_BYTES
-        assert total <= mid and per_batch > 0
+        total = parallel.store_bytes(10, 100_000) + parallel.INTERPRETER_BYTES + p * ev.batch * \
+            obs[0].bytes_per_box() + (p - 1) * parallel.WORKER_BYTES
+        assert total <= mid < total + ev.batch * obs[0].bytes_per_box() + parallel.WORKER_BYTES
+        assert per_batch > 0
 
 
 def test_description_rebuilds_the_same_obligations():
