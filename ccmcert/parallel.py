@@ -313,9 +313,21 @@ class _Local:
             self.processes = processes
 
     def close(self) -> None:
-        if self._ex is not None:
+        """Workers that are still starting are stopped rather than waited for (a short run that
+        started them would otherwise wait seconds for their imports at its end)."""
+        if self._ex is None:
+            return
+        if not all(f.done() for f in self._warming):
+            stop = getattr(self._ex, "terminate_workers", None)  # Python 3.14
+            if stop is not None:
+                stop()
+            else:
+                for proc in list(getattr(self._ex, "_processes", {}).values()):
+                    proc.terminate()
+            self._ex.shutdown(wait=False, cancel_futures=True)
+        else:
             self._ex.shutdown(wait=True, cancel_futures=True)
-            self._ex, self._warming = None, []
+        self._ex, self._warming = None, []
 
 
 def _result(future):

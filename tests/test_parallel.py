@@ -302,3 +302,19 @@ def test_dask_local_cluster_is_the_single_process_run(pendulum_cert):
     one = verify_certificate(cert, Options(search=True)).report
     same_report(dataclass_without_time(one), dataclass_without_time(two))
     same_report(region_search(loop, loop.plant.domain, 1e-6, 600, 30, evaluator=InProcess(8)), dask_search)
+
+
+def test_a_short_run_does_not_wait_for_starting_workers():
+    import time
+
+    spec = load_system(ROOT / "systems/pendulum.yaml")
+    loop, _ = build_loop(spec)
+    local = parallel._Local(1, parallel.settings(1))
+    local.start(*parallel.pack(parallel.obligations_description([Contraction(loop, 1e-6)])))
+    procs = list(local._ex._processes.values())
+    t = time.perf_counter()
+    local.close()  # the worker is still importing torch
+    assert time.perf_counter() - t < 2.0
+    for p in procs:
+        p.join(timeout=10)
+        assert not p.is_alive()
