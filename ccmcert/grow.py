@@ -34,7 +34,7 @@ def _warm(result: TrainResult, spec) -> dict:
 
 
 def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
-         max_memory: int | None = None, scales: tuple = SCALES) -> Grown:
+         max_memory: int | None = None, scales: tuple = SCALES, workers=None) -> Grown:
     """Train on growing sub-boxes of X (module docstring) within `time_limit` seconds in all."""
     limit = spec.train.time_limit if time_limit is None else time_limit
     t0, last, steps = time.time(), None, []
@@ -45,7 +45,7 @@ def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, sh
         if left <= 0:
             break
         result = train(sub, seed=seed, time_limit=left, progress=progress, should_stop=should_stop,
-                       resume=None if last is None else _warm(last[2], sub), max_memory=max_memory)
+                       resume=None if last is None else _warm(last[2], sub), max_memory=max_memory, workers=workers)
         verdict = "interrupted" if result.interrupted else result.report.verdict
         steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds})
         if result.interrupted or not result.report.certified:
