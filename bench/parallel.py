@@ -17,6 +17,8 @@
    `dask worker --nworkers 4 --nthreads 1`, separate processes): the branch and bound of the
    manchester3d certificate on it, the batches and compute seconds of each worker (the
    scheduler's task stream), and the CPU seconds of the scheduler process and of the caller.
+5. the parallelism in the searches themselves: the batches of every call of the evaluator, and
+   from them the most that W workers could gain on the bounds (sum(b) / sum(ceil(b / W))).
 
     python3 bench/parallel.py            # about 15 minutes on 2 cores (the first run also trains
                                          # the certificates, about 8 minutes, kept under
@@ -262,6 +264,42 @@ def _timed_twice(ev, obs, sets, here) -> tuple[float, bool]:
     return time.perf_counter() - t, all(torch.equal(a, b) for a, b in zip(here, got))
 
 
+class _Never:
+    """A runner whose workers never start: the evaluator computes everything here and records
+    the batches of each call."""
+
+    def start(self, key, payload):
+        pass
+
+    def ready(self):
+        return False
+
+
+def available_rows(certs: dict) -> list[dict]:
+    """How far more workers can go on these searches: a call of b batches takes at least
+    ceil(b / W) batch times on W workers, so sum(b) / sum(ceil(b / W)) bounds the speed-up of the
+    bounds (the rest of the search, splitting and bookkeeping, is the caller's)."""
+    from ccmcert import artifact, parallel
+    from ccmcert.search import region_search
+
+    rows = []
+    for name, cert in certs.items():
+        c = artifact.load_certificate(cert)
+        ev = parallel.ProcessPool(1024, _Never(), 1, float("inf"))
+        t = time.perf_counter()
+        region_search(c.loop(), c.domain, c.delta, c.system.certificate.max_boxes, c.system.certificate.max_depth,
+                      evaluator=ev)
+        wall = time.perf_counter() - t
+        sizes = ev.stats["sizes"]
+        row = {"search": name, "calls": len(sizes), "batches": sum(sizes), "largest call": max(sizes),
+               "bounds share": f"{ev.stats['local_seconds'] / wall:.0%}"}
+        for w in (2, 4, 16, 64):
+            row[f"bound W={w}"] = f"{sum(sizes) / sum(-(-b // w) for b in sizes):.1f}"
+        rows.append(row)
+        print("  " + json.dumps(row), flush=True)
+    return rows
+
+
 def _free_port() -> int:
     import socket
 
@@ -356,13 +394,17 @@ def main() -> None:
     overhead = overhead_rows(certs["manchester3d [-4,4]^3 neural"])
     print("a cluster of 4 workers on this machine", flush=True)
     share = cluster_rows(certs["manchester3d [-4,4]^3 neural"])
+    print("the parallelism in the searches", flush=True)
+    available = available_rows({k: v for k, v in certs.items() if "x6" not in k})
     info["load after"] = os.getloadavg()
     cols = ["run", "verdict", "boxes/leaves", "1 process (s)", "2 processes (s)", "speed-up", "identical"]
     print("\n" + table(timing, cols))
     print("\n" + table(overhead, list(overhead[0])))
     print("\n" + table(share, list(share[0])))
+    print("\n" + table(available, list(available[0])))
     print(json.dumps({"load after": info["load after"]}))
-    print(write_json(out, {"machine": info, "timing": timing, "overhead": overhead, "cluster": share}))
+    print(write_json(out, {"machine": info, "timing": timing, "overhead": overhead, "cluster": share,
+                           "available": available}))
 
 
 if __name__ == "__main__":

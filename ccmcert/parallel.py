@@ -402,7 +402,8 @@ class _Spread:
 
     def __init__(self, batch: int, runner, threads: int = 1, min_seconds: float = LOCAL_MIN_SECONDS):
         self.batch, self.runner, self.threads, self.min_seconds = int(batch), runner, int(threads), min_seconds
-        self.stats = {"calls": 0, "batches": 0, "remote_batches": 0, "local_seconds": 0.0, "remote_seconds": 0.0}
+        self.stats = {"calls": 0, "batches": 0, "remote_batches": 0, "local_seconds": 0.0, "remote_seconds": 0.0,
+                      "sizes": []}  # sizes: the batches of each call, whose sum over ceil(size / W) bounds W workers
         self._rate: float | None = None  # seconds per box here, measured
 
     def bounds(self, obligations: Sequence[Obligation], boxes: Tensor) -> Tensor:
@@ -414,6 +415,7 @@ class _Spread:
         n_batches = sum(-(-s.shape[0] // self.batch) for s in sets)
         self.stats["calls"] += 1
         self.stats["batches"] += n_batches
+        self.stats["sizes"].append(n_batches)
         worth = EAGER or (self._rate is not None and sum(s.shape[0] for s in sets) * self._rate >= self.min_seconds)
         if n_batches >= 2 and (worth or self.stats["local_seconds"] >= START_AFTER):
             key, payload = pack(obligations_description(obligations))
