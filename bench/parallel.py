@@ -1,6 +1,8 @@
 """Issue 17, item 4: the verifier on 1 and 2 processes, and on Dask (docs/performance.md,
 "Parallel verification").
 
+0. the ceiling: one `verify --search --workers 1` alone, then two of them at once: on a machine
+   whose other processes take cores, two processes cannot gain more than this.
 1. verify: `ccmcert verify CERT [--search] --workers W --json` for W = 1, 2 (wall time of the
    command, start-up included, verify's own seconds, and the CPU seconds of the command and its
    workers), on the 10-state quadrotor's region (the hover box of systems/quadrotor10.yaml
@@ -139,6 +141,27 @@ def verify_rows(name: str, cert: Path, max_memory: int = 8192) -> list[dict]:
                      if ok else "", "identical": same})
         print("  " + json.dumps(rows[-1]), flush=True)
     return rows
+
+
+def ceiling_rows(name: str, cert: Path) -> list[dict]:
+    """What the machine gives two processes at the time: one `verify --search --workers 1` alone,
+    then two at once (no ccmcert code shared). 2 x alone / slower of the pair is the most two
+    processes could gain then."""
+    args = [sys.executable, "-m", "ccmcert.cli", "verify", str(cert), "--search", "--workers", "1", "--json"]
+    t = time.perf_counter()
+    subprocess.run(args, env=ENV, capture_output=True, check=True)
+    alone = time.perf_counter() - t
+    t = time.perf_counter()
+    pair = [subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
+    ends = []
+    for p in pair:
+        p.wait()
+        ends.append(time.perf_counter() - t)
+    row = {"run": f"two independent verify --search {name} at once", "verdict": "",
+           "boxes/leaves": "", "1 process (s)": f"{alone:.1f} alone", "2 processes (s)": f"{max(ends):.1f} the pair",
+           "speed-up": f"{2 * alone / max(ends):.2f} at most", "identical": ""}
+    print("  " + json.dumps(row), flush=True)
+    return [row]
 
 
 def library_search(cert: Path, workers, evaluator_stats: dict | None = None):
@@ -387,7 +410,8 @@ def main() -> None:
     certs = {"quadrotor10 x6": certificate("quadrotor10_x6", q6), "quadrotor10 x12": certificate("quadrotor10_x12", q12),
              "manchester3d [-4,4]^3 neural": certificate("manchester3d_4_neural", mn)}
     print("verify", flush=True)
-    timing = [r for name, cert in certs.items() for r in verify_rows(name, cert)]
+    timing = ceiling_rows("manchester3d [-4,4]^3 neural", certs["manchester3d [-4,4]^3 neural"])
+    timing += [r for name, cert in certs.items() for r in verify_rows(name, cert)]
     print("train", flush=True)
     timing += train_rows("quadrotor10_x12", q12) + train_rows("manchester3d_4_neural", mn)
     print("overhead per batch", flush=True)

@@ -45,6 +45,7 @@ Tensor = torch.Tensor
 WORKER_BYTES = 384 << 20    # one worker process: interpreter, torch, casadi, the rebuilt model (measured 260 MB)
 LOCAL_MIN_SECONDS = 0.05    # a call expected to take less than this here stays here (process pool)
 START_AFTER = 0.5           # seconds of bounds computed here after which the workers are started
+PROBE = 8                   # where sending did not pay, every PROBE-th call is sent again
 DASK_MIN_SECONDS = 0.25     # the same for a Dask cluster, whose round trip is longer
 EAGER = False               # True: every call of two batches or more goes to the workers, waited for (tests)
 CACHE = 4                   # descriptions a worker keeps rebuilt
@@ -88,14 +89,19 @@ def loop_description(loop: ClosedLoop) -> dict:
             "metric": module_record(loop.metric), "rho": float(loop.rho)}
 
 
+class NotDescribable(ConfigError):
+    """An obligation this module cannot describe to workers (the pool computes it in the caller)."""
+
+
 def obligations_description(obligations: Sequence[Obligation]) -> dict:
     """Plain data from which a worker rebuilds the obligations (loops shared by identity stay
-    shared). Fails closed on an obligation this module cannot describe."""
+    shared). Raises NotDescribable on an obligation this module does not know: the local pool
+    then computes everything in the caller, the Dask evaluator refuses."""
     loops, index, obs = [], {}, []
     for ob in obligations:
         if type(ob) is not Contraction:
-            raise ConfigError(f"the obligation {ob.name!r} ({type(ob).__name__}) cannot be sent to worker processes "
-                              "yet: run with --workers 1")
+            raise NotDescribable(f"the obligation {ob.name!r} ({type(ob).__name__}) cannot be sent to worker "
+                                 "processes yet: run with --workers 1")
         if id(ob.loop) not in index:
             index[id(ob.loop)] = len(loops)
             loops.append(loop_description(ob.loop))
@@ -405,6 +411,9 @@ class _Spread:
         self.stats = {"calls": 0, "batches": 0, "remote_batches": 0, "local_seconds": 0.0, "remote_seconds": 0.0,
                       "sizes": []}  # sizes: the batches of each call, whose sum over ceil(size / W) bounds W workers
         self._rate: float | None = None  # seconds per box here, measured
+        self._remote_rate: float | None = None  # seconds per box of a call sent to the workers
+        self._skipped = 0
+        self.described: str | None = None  # why the obligations cannot be sent, once known
 
     def bounds(self, obligations: Sequence[Obligation], boxes: Tensor) -> Tensor:
         """(N, n, 2) -> (N, K), exactly as InProcess(batch).bounds."""
@@ -416,13 +425,31 @@ class _Spread:
         self.stats["calls"] += 1
         self.stats["batches"] += n_batches
         self.stats["sizes"].append(n_batches)
-        worth = EAGER or (self._rate is not None and sum(s.shape[0] for s in sets) * self._rate >= self.min_seconds)
-        if n_batches >= 2 and (worth or self.stats["local_seconds"] >= START_AFTER):
-            key, payload = pack(obligations_description(obligations))
+        boxes = sum(s.shape[0] for s in sets)
+        worth = EAGER or (self._rate is not None and boxes * self._rate >= self.min_seconds and self._pays())
+        if n_batches >= 2 and self.described is None and (worth or self.stats["local_seconds"] >= START_AFTER):
+            try:
+                key, payload = pack(obligations_description(obligations))
+            except NotDescribable as exc:
+                if not self.computes_what_it_cannot_send:
+                    raise
+                self.described = str(exc)  # computed here: the same numbers
+                return self._here(obligations, sets)
             self.runner.start(key, payload)  # in the background, for the calls to come
             if worth and self.runner.ready():
-                return self._there(key, payload, obligations, sets)
+                return self._there(key, payload, obligations, sets, boxes)
         return self._here(obligations, sets)
+
+    def _pays(self) -> bool:
+        """Whether sending is faster than computing here, as last measured (on a machine whose other
+        processes hold the cores it is not); every PROBE-th call measures again."""
+        if self._remote_rate is None or self._remote_rate < self._rate:
+            return True
+        self._skipped += 1
+        if self._skipped >= PROBE:
+            self._skipped = 0
+            return True
+        return False
 
     def _here(self, obligations, sets) -> list[Tensor]:
         t = time.perf_counter()
@@ -438,7 +465,7 @@ class _Spread:
         with _threads(self.threads):
             return InProcess(chunk[0]).bounds(obligations, chunk[1])
 
-    def _there(self, key: str, payload: bytes, obligations, sets) -> list[Tensor]:
+    def _there(self, key: str, payload: bytes, obligations, sets, boxes: int) -> list[Tensor]:
         t = time.perf_counter()
         chunks, owner = [], []
         for i, s in enumerate(sets):
@@ -450,7 +477,9 @@ class _Spread:
         for i, p in zip(owner, parts):
             out[i].append(p)
         self.stats["remote_batches"] += len(chunks) - getattr(self.runner, "stolen", 0)
-        self.stats["remote_seconds"] += time.perf_counter() - t
+        dt = time.perf_counter() - t
+        self.stats["remote_seconds"] += dt
+        self._remote_rate = dt / boxes
         return [torch.cat(o) if o else torch.zeros(0, len(obligations), dtype=DTYPE) for o in out]
 
     def with_batch(self, batch: int):
@@ -461,9 +490,14 @@ class _Spread:
 class ProcessPool(_Spread):
     """The batches over worker processes of this machine (final)."""
 
+    computes_what_it_cannot_send = True
+
 
 class Dask(_Spread):
-    """The batches over the workers of a Dask cluster (final)."""
+    """The batches over the workers of a Dask cluster (final): asked for explicitly, it refuses
+    obligations it cannot send rather than compute them on the caller unannounced."""
+
+    computes_what_it_cannot_send = False
 
 
 class _threads:

@@ -318,3 +318,24 @@ def test_a_short_run_does_not_wait_for_starting_workers():
     for p in procs:
         p.join(timeout=10)
         assert not p.is_alive()
+
+
+class _Half:
+    """An obligation parallel cannot describe: half the first side's width."""
+
+    name, threshold, refuted_above = "half", 1.0, 0.0
+
+    def bounds(self, box):
+        return 0.5 * (box.hi[:, 0] - box.lo[:, 0])
+
+    def bytes_per_box(self):
+        return 64
+
+
+def test_obligations_the_pool_cannot_send_are_computed_here(pool):
+    boxes = torch.rand(40, 2, 1, dtype=torch.float64).sort(dim=-1).values.reshape(40, 1, 2).repeat(1, 2, 1)
+    ev = parallel.ProcessPool(4, pool)
+    assert torch.equal(ev.bounds([_Half()], boxes), InProcess(4).bounds([_Half()], boxes))
+    assert ev.described and "--workers 1" in ev.described and ev.stats["remote_batches"] == 0
+    with pytest.raises(parallel.NotDescribable):
+        parallel.Dask(4, pool).bounds([_Half()], boxes)
