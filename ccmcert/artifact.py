@@ -128,6 +128,18 @@ class Certificate:
         return None if U is None else torch.tensor(U, dtype=DTYPE)
 
     @property
+    def parameters(self) -> dict:
+        """Every parameter of the system as name -> (lo, hi), the box the claim holds for:
+        (v, v) for one known exactly (an outside checker samples parameters as well as states)."""
+        return dict(self.system.parameter_box)
+
+    @property
+    def disturbance(self) -> dict | None:
+        """{"matrix": E (n, q) float64, "bound": w} of xdot = f + g u + E w, |w|_2 <= w, or None."""
+        d = self.system.disturbance
+        return None if d is None else {"matrix": torch.tensor(d["matrix"], dtype=DTYPE), "bound": float(d["bound"])}
+
+    @property
     def region_of_attraction(self):
         """The region the file claims (ccmcert.region.Region: contains, volume, center, matrix,
         level), or None: the recorded ball radius and ellipsoid level about the certificate's own
@@ -303,7 +315,8 @@ def build_record(spec: SystemSpec, loop, report, *, L, U, du_L, du_U, c1: float,
         falsifier=plain(falsifier), versions=versions(), seed=int(seed),
         created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         training=None if training is None else plain(training),
-        domain_scale=None if domain_scale is None else float(domain_scale))
+        domain_scale=None if domain_scale is None else float(domain_scale),
+        parameters={k: [float(lo), float(hi)] for k, (lo, hi) in spec.uncertain.items()} or None)
 
 
 def _module_record(module: torch.nn.Module) -> dict:

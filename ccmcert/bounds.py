@@ -23,7 +23,7 @@ from . import affine as af
 from . import interval as iv
 from ._rounding import TINY, UNIT, gamma, up, up_sum
 from .definiteness import ROHN_MAX_N, majorant_lambda_max, rohn_lambda_max, sym_abs_terms
-from .enclosures import controller_jacobian_affine, intersect, jacobian_natural
+from .enclosures import controller_jacobian_affine, controller_value_box, intersect, jacobian_natural
 from .interval import Interval
 from .loop import ClosedLoop
 
@@ -38,11 +38,16 @@ INF = float("inf")
 def q_enclosure_at(loop: ClosedLoop, x: Tensor) -> Interval:
     """An enclosure of Q(x) at the points x (B, n): every term by outward-rounded interval
     arithmetic on the degenerate boxes [x, x]. A counterexample rests on it, not on the float
-    value of Q(x), which may cancel terms far larger than itself."""
+    value of Q(x), which may cancel terms far larger than itself. Uncertain parameters range
+    over their whole box: a positive lower bound then holds for every parameter value."""
     plant, ctrl = loop.plant, loop.controller
     box = Interval(x, x)
     du, _ = jacobian_natural(ctrl, box)
-    A = iv.add(plant.jacobian_box(box), iv.matmul_point(plant.g, du))
+    if plant.g_varies:
+        u = controller_value_box(ctrl, box)
+        A = iv.add(iv.add(plant.jacobian_box(box), plant.input_jacobian_box(box, u)), iv.matmul(plant.g_box(box), du))
+    else:
+        A = iv.add(plant.jacobian_box(box), iv.matmul_point(plant.g, du))
     me = loop.metric.enclose(box, loop.flow_box(box))
     return me.plus_mdot(iv.add(iv.sym(me.times(A)), iv.scale(2.0 * loop.rho, me.M)))
 
@@ -76,12 +81,15 @@ def lambda_max_lower(Q: Interval) -> Tensor:
 @dataclass(frozen=True)
 class _Enclosures:
     """df/dx and du/dx over the boxes: intervals (du intersected with its affine form) and the
-    affine forms (None where not used or, for df/dx, where f is not smooth)."""
+    affine forms (None where not used or, for df/dx, where f is not smooth); and the matrix g
+    that multiplies du/dx: the constant g, or, where g varies, its midpoint over each box
+    (B, n, m), the rest of A (sum_j u_j dg_j/dx + (g(x) - g) du/dx) then enclosed in df."""
 
     df: Interval
     du: Interval
     df_aff: af.Affine | None
     du_aff: af.Affine | None
+    g: Tensor
 
 
 @dataclass(frozen=True)
@@ -112,10 +120,29 @@ def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool)
     if df is None:
         df = plant.jacobian_box(box)  # (B, n, n)
     du, pres = jacobian_natural(ctrl, box)  # (B, m, n)
-    if not affine:
-        return _Enclosures(df, du, None, None)
-    du_aff = controller_jacobian_affine(ctrl, box, pres)
-    return _Enclosures(df, intersect(du, du_aff.interval()), plant.jacobian_affine(box), du_aff)
+    du_aff = controller_jacobian_affine(ctrl, box, pres) if affine else None
+    if du_aff is not None:
+        du = intersect(du, du_aff.interval())
+    df_aff = plant.jacobian_affine(box) if affine else None
+    if not plant.g_varies:
+        return _Enclosures(df, du, df_aff, du_aff, plant.g)
+    # A = df/dx + sum_j u_j dg_j/dx + g(x) du/dx = [df/dx + sum_j u_j dg_j/dx + (g(x) - g_c) du/dx] + g_c du/dx
+    G = plant.g_box(box)
+    g_c = torch.where(torch.isfinite(G.mid), G.mid, torch.zeros_like(G.mid))
+    rest = iv.add(plant.input_jacobian_box(box, controller_value_box(ctrl, box)),
+                  iv.matmul(iv.sub(G, iv.point(g_c)), du))
+    return _Enclosures(iv.add(df, rest), du, _plus_interval(df_aff, rest), du_aff, g_c)
+
+
+def _plus_interval(a: af.Affine | None, r: Interval) -> af.Affine | None:
+    """The affine form a + r for an interval r: the centre moves to c + mid(r) (its round-off and
+    r's radius go into the error term)."""
+    if a is None:
+        return None
+    c = a.c + r.mid
+    e = a.e + r.rad + UNIT * (c.abs() + a.c.abs() + r.mid.abs())
+    e = torch.where(torch.isfinite(e) & torch.isfinite(c), e, torch.full_like(e, INF))
+    return af.Affine(c, a.G, up(e))
 
 
 def _deviation(a: Interval, c: Tensor) -> Tensor:
@@ -145,7 +172,7 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     Rohn's test runs on the boxes whose bound is above `rohn_above` (the search passes its
     leaf threshold -delta; +inf never runs it)."""
     e = _enclose(loop, box, df, affine)
-    g = loop.plant.g
+    g = e.g
     # The metric at the centre; for a state-dependent metric the enclosed remainder
     # Sym[(M - Mc) A] + Mdot + 2 rho (M - Mc) goes into the radius (centred form).
     Mc, rem = loop.metric.centred(box, box.mid, lambda: iv.add(e.df, iv.matmul_point(g, e.du)), loop.rho,
@@ -153,10 +180,10 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     # Two centres, each box keeping the smaller bound: the intervals' midpoints (best on wide
     # boxes, where the value at the box centre may sit far from the middle of an interval),
     # and the affine forms' centres (best on small boxes, where the affine radius is second order).
-    best = _rotated_bound(loop, Mc, _Centre(e.df.mid, e.du.mid, e.df.rad, e.du.rad), rem)
+    best = _rotated_bound(loop, Mc, _Centre(e.df.mid, e.du.mid, e.df.rad, e.du.rad), rem, g)
     bad_all, tries = best.bad, [best]
     if e.du_aff is not None:
-        second = _rotated_bound(loop, Mc, _affine_centre(e), rem)
+        second = _rotated_bound(loop, Mc, _affine_centre(e), rem, g)
         best, other = _smaller(best, second)
         bad_all, tries = bad_all & second.bad, [best, other]
     ub = best.ub
@@ -187,10 +214,10 @@ def _rohn(ub: Tensor, tries: list[_Rotated], above: float) -> Tensor:
     return ub
 
 
-def _centre_matrix(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None):
+def _centre_matrix(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None, g: Tensor):
     """Q at the centre (symmetrised), the boxes with non-finite data, and the radii and
     remainder with those boxes zeroed (they fail closed at the end)."""
-    g, rho = loop.plant.g, loop.rho
+    rho = loop.rho
     A_c = c.df + g @ c.du
     MA = Mc @ A_c
     Q_c = MA + MA.transpose(-1, -2) + 2.0 * rho * Mc
@@ -208,12 +235,13 @@ def _centre_matrix(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | Non
     return Q_c, bad, df_r, du_r, rem
 
 
-def _rotated_bound(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None) -> _Rotated:
+def _rotated_bound(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None, g: Tensor) -> _Rotated:
     """The rotated centre-radius test about the centre c of df/dx and du/dx, whose deviations
-    over the box are at most c.df_r, c.du_r (and, with c.aff, also as the affine forms say)."""
-    g, rho = loop.plant.g, loop.rho
+    over the box are at most c.df_r, c.du_r (and, with c.aff, also as the affine forms say);
+    g multiplies du/dx (n, m), or (B, n, m) per box."""
+    rho = loop.rho
     n = c.df.shape[-1]
-    Q_c, bad, df_r, du_r, rem = _centre_matrix(loop, Mc, c, rem)
+    Q_c, bad, df_r, du_r, rem = _centre_matrix(loop, Mc, c, rem, g)
     _, V = torch.linalg.eigh(Q_c.detach())  # any invertible V: congruence keeps definiteness
     Vt = V.transpose(-1, -2)
     C = Vt @ Q_c @ V
@@ -254,7 +282,7 @@ def _affine_radius(Mc: Tensor, g: Tensor, V: Tensor, VtM: Tensor, VtMg: Tensor, 
     so |V^T (Q(x) - Q_c) V| <= sum_k |V^T Q_k V| + the interval terms of the errors, plus
     the round-off of forming and rotating the Q_k. Without an affine form of df/dx (a
     non-smooth f) its interval radius stands in as the error and G_df = 0."""
-    Gdu = g @ du_aff.G.movedim(-1, 1)  # (B, k, n, n): g G_du,k
+    Gdu = (g.unsqueeze(1) if g.dim() == 3 else g) @ du_aff.G.movedim(-1, 1)  # (B, k, n, n): g G_du,k
     A_k = Gdu if df_aff is None else df_aff.G.movedim(-1, 1) + Gdu
     MA = Mc.unsqueeze(1) @ A_k
     Q_k = MA + MA.transpose(-1, -2)

@@ -28,10 +28,12 @@ Tensor = torch.Tensor
 EQUILIBRIUM_TOL = 1e-6  # the largest |f(x*) + g u(x*)|_2 (sound bound) taken as an equilibrium
 
 
-def residual_bound(f_star: Interval, g: Tensor, u: Interval) -> float:
-    """An upper bound of |f(x*) + g u|_2 for every f(x*) in `f_star` (n,) and u in `u` (m,), by
-    outward-rounded interval arithmetic (the float value of f(x*) + g u may have cancelled)."""
-    gu = iv.matmul_point(g, Interval(u.lo.unsqueeze(-1), u.hi.unsqueeze(-1)))
+def residual_bound(f_star: Interval, g: Tensor | Interval, u: Interval) -> float:
+    """An upper bound of |f(x*) + g u|_2 for every f(x*) in `f_star` (n,), g in `g` (n, m; a
+    matrix or an enclosure) and u in `u` (m,), by outward-rounded interval arithmetic (the float
+    value of f(x*) + g u may have cancelled)."""
+    uc = Interval(u.lo.unsqueeze(-1), u.hi.unsqueeze(-1))
+    gu = iv.matmul(g, uc) if isinstance(g, Interval) else iv.matmul_point(g, uc)
     r = iv.add(f_star, Interval(gu.lo[..., 0], gu.hi[..., 0]))
     mag = r.mag
     if not bool(torch.isfinite(mag).all()):

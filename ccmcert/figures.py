@@ -158,7 +158,7 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     grid = torch.tensor(np.stack([g0.ravel(), g1.ravel()], 1), dtype=DTYPE)
     dyn = cert.system.plant
     with torch.no_grad():
-        v = (dyn.f(grid) + cert.controller(grid) @ dyn.g.T).numpy()
+        v = dyn.closed_loop(grid, cert.controller(grid)).numpy()
     ax.streamplot(g0, g1, v[:, 0].reshape(g0.shape), v[:, 1].reshape(g0.shape), color="0.75", density=1.1,
                   linewidth=0.6, arrowsize=0.7)
     if np.isfinite(dom).all():

@@ -27,9 +27,11 @@ def weights(spec) -> tuple[np.ndarray, np.ndarray]:
 
 
 def linearization(spec) -> tuple[np.ndarray, np.ndarray]:
-    """A = df/dx(x*) and B = g(x*)."""
+    """A = df/dx(x*) + sum_j u*_j dg_j/dx(x*) and B = g(x*), at the nominal parameters."""
     plant = spec.plant
-    return plant.jacobian(plant.x_star[None])[0].numpy(), np.asarray(spec.g, dtype=float)
+    xs, us = plant.x_star[None], plant.u_star[None]
+    A = plant.jacobian(xs)[0] + plant.input_jacobian(xs, us)[0]
+    return A.numpy(), np.asarray(spec.g, dtype=float)
 
 
 def prestabilizing(spec, rho: float) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -34,7 +34,7 @@ class FlowBox:
     enclosure on demand (only when V^T g is not exactly 0)."""
 
     f: Interval                              # (B, n)
-    g: Tensor                                # (n, m)
+    g: Tensor | Interval                     # (n, m), or its enclosure (B, n, m) where g varies
     u: Callable[[], Interval] | None = None  # () -> (B, m)
 
 
@@ -266,7 +266,10 @@ class NeuralMetric(Metric):
         enclosure where V^T g is not exactly 0, and is the whole line without one (fail closed)."""
         f_box = flow.f
         ydot = iv.matmul_point(self.kernel.T, Interval(f_box.lo.unsqueeze(-1), f_box.hi.unsqueeze(-1)))  # (B, r, 1)
-        res = self.kernel_residual(flow.g)
+        if isinstance(flow.g, Interval):  # g varies: V^T g(x) is not 0 away from x*
+            res = iv.matmul_point(self.kernel.T, flow.g).mag  # (B, r, m), >= |V^T g|
+        else:
+            res = self.kernel_residual(flow.g)
         if bool((res > 0).any()):
             if flow.u is None:
                 ydot = iv.whole(ydot.lo)

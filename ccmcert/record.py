@@ -35,7 +35,7 @@ _TYPES = {  # field: (type or types, required)
     "roa": ((dict, type(None)), True), "versions": (dict, True), "seed": (int, True),
     "du_L": (Tensor, False), "du_U": (Tensor, False), "falsifier": ((dict, type(None)), False),
     "training": (dict, False), "created": (str, False), "system_name": (str, False),
-    "domain_scale": (float, False),
+    "domain_scale": (float, False), "parameters": (dict, False),
 }
 
 
@@ -148,6 +148,7 @@ class CertificateRecord:
     created: str | None = None
     system_name: str | None = None
     domain_scale: float | None = None  # certificate.region grow: the claim is on x* + s (X - x*)
+    parameters: dict | None = None     # the uncertain parameters' box the proof covers: name -> [lo, hi]
 
     @property
     def verdict_name(self) -> str:

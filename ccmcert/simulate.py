@@ -237,7 +237,9 @@ def default_step(cert, ctrls: dict) -> float:
     lam = 1.0
     for ctrl in ctrls.values():
         J = torch.autograd.functional.jacobian(lambda x: ctrl(x)[0], xs)[:, 0, :]  # (m, n)
-        ev = torch.linalg.eigvals(A + dyn.g @ J.detach())
+        with torch.no_grad():
+            Ac = A + dyn.g @ J.detach() + dyn.input_jacobian(dyn.x_star[None], ctrl(dyn.x_star[None]))[0]
+        ev = torch.linalg.eigvals(Ac)
         if bool(torch.isfinite(ev.abs()).all()):
             lam = max(lam, float(ev.abs().max()))
     return min(0.01, _nice_step(0.1 / lam))
@@ -439,7 +441,7 @@ def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int):
             u = torch.empty(x.shape[0], m, dtype=DTYPE)
             for k, idx in idx_groups:
                 u[idx] = ctrls[names[k]](x[idx])
-            return plant.f(x) + u @ plant.g.T
+            return plant.closed_loop(x, u)
         return rhs
     C = len(names)
     return rhs_for([(k, groups[k]) for k in range(C)]), rhs_for([(k, torch.cat([groups[k], groups[k] + B])) for k in range(C)])

@@ -8,6 +8,7 @@ error names the file, the key and the bad value (docs/systems.md).
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import keyword
 import math
@@ -189,7 +190,7 @@ class SystemSpec:
     parameters: dict
     x: ca.SX                   # state symbols (n,)
     f: ca.SX                   # (n, 1)
-    g: np.ndarray              # (n, m), constant
+    g: np.ndarray              # (n, m): g(x*) at the nominal parameters (LQR's B, the metric's Ker(g^T))
     x_star: np.ndarray         # (n,)
     u_star: np.ndarray         # (m,)
     domain: np.ndarray         # (n, 2), +-inf allowed
@@ -200,6 +201,11 @@ class SystemSpec:
     source: str
     path: str
     input_bounds: np.ndarray | None = None  # (m, 2) actuator limits [lo, hi], or None (unbounded)
+    uncertain: dict = field(default_factory=dict)  # name -> (lo, hi): the parameters known to an interval
+    p: ca.SX = field(default_factory=lambda: ca.SX.sym("p", 0))  # their symbols (P,)
+    f_p: ca.SX | None = None   # f of (x, p) (None: f itself, no uncertain parameter)
+    g_p: ca.SX | None = None   # g of (x, p), (n, m) (None: the constant g)
+    disturbance: dict | None = None  # {"matrix": (n, q) array E, "bound": w}: xdot = f + g u + E w, |w|_2 <= w
 
     @property
     def n(self) -> int:
@@ -212,6 +218,26 @@ class SystemSpec:
     @cached_property
     def jacobian(self) -> ca.SX:
         return ca.jacobian(self.f, self.x)
+
+    @property
+    def f_xp(self) -> ca.SX:
+        """f as an expression of the states and the uncertain parameters (n, 1)."""
+        return self.f if self.f_p is None else self.f_p
+
+    @property
+    def g_xp(self) -> ca.SX:
+        """g as an expression of the states and the uncertain parameters (n, m)."""
+        return ca.SX(ca.DM(self.g)) if self.g_p is None else self.g_p
+
+    @property
+    def g_constant(self) -> bool:
+        """g depends neither on the state nor on an uncertain parameter."""
+        return self.g_p is None
+
+    @property
+    def parameter_box(self) -> dict:
+        """Every parameter as name -> (lo, hi): (v, v) for a parameter known exactly."""
+        return {k: self.uncertain.get(k, (v, v)) for k, v in self.parameters.items()}
 
     @cached_property
     def plant(self):
@@ -242,7 +268,7 @@ def scaled_domain(domain: np.ndarray, x_star: np.ndarray, scale: float) -> np.nd
 
 
 _TOP_KEYS = {"name", "description", "states", "inputs", "parameters", "f", "g", "equilibrium",
-             "domain", "input_bounds", "certificate", "controller", "train"}
+             "domain", "input_bounds", "disturbance", "certificate", "controller", "train"}
 _REQUIRED = ("name", "states", "inputs", "f", "g", "equilibrium", "domain")
 
 
@@ -264,28 +290,75 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     f and g, the domain, the equilibrium (a sound residual bound), and the settings."""
     data = _read_yaml(text, path)
     name, description = _name_and_description(data, path)
+    states, inputs = _states_and_inputs(data, path)
+    n, m = len(states), len(inputs)
+    params, uncertain = _parameters(data.get("parameters") or {}, states, inputs, path)
+    x = ca.SX.sym("x", n)
+    consts = {p: ca.SX(v) for p, v in params.items()}  # the nominal values
+    domain = _domain(data["domain"], states, consts, path)
+    dyn = _dynamics(data, x, states, m, params, uncertain, domain, path)
+    x_star, u_star, g_star = _equilibrium(data["equilibrium"], dyn.f, dyn.g, x, domain, consts, path)
+    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path)
+    disturbance = _disturbance(data.get("disturbance"), n, params, consts, path)
+    kernel = _left_kernel(g_star)
+    certificate, controller, train = _settings(data, n, m, domain, kernel, path)
+    if certificate.method == "thm2" and dyn.g_p is not None:
+        raise SpecError(path, "certificate.method", "thm2 needs a constant g (its bound of M g du/dx takes g as "
+                        "one matrix); g here depends on the state or on an uncertain parameter: use box")
+    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
+                      x=x, f=dyn.f, g=g_star, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
+                      certificate=certificate, controller=controller, train=train, source=text, path=str(path),
+                      input_bounds=limits, uncertain=uncertain, p=dyn.p, f_p=dyn.f_p, g_p=dyn.g_p,
+                      disturbance=disturbance)
+
+
+def _states_and_inputs(data: dict, path: str) -> tuple[tuple, tuple]:
     states = _names(data["states"], path, "states")
     inputs = _names(data["inputs"], path, "inputs")
     clash = set(states) & set(inputs)
     if clash:
         raise SpecError(path, "inputs", f"names also used as states: {sorted(clash)}")
-    n, m = len(states), len(inputs)
-    params = _parameters(data.get("parameters") or {}, states, inputs, path)
-    x = ca.SX.sym("x", n)
-    consts = {p: ca.SX(v) for p, v in params.items()}
-    names = {**consts, **{s: x[i] for i, s in enumerate(states)}}
-    domain = _domain(data["domain"], states, consts, path)
-    faithful = _Faithful(x, states, params, _sample_points(domain), path)
-    f = _vector_field(data["f"], names, n, path, faithful)
-    g = _input_matrix(data["g"], names, x, n, m, path, faithful)
-    x_star, u_star = _equilibrium(data["equilibrium"], f, g, x, domain, consts, path)
-    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path)
-    kernel = _left_kernel(g)
-    certificate, controller, train = _settings(data, n, m, domain, kernel, path)
-    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
-                      x=x, f=f, g=g, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
-                      certificate=certificate, controller=controller, train=train, source=text, path=str(path),
-                      input_bounds=limits)
+    return states, inputs
+
+
+@dataclass(frozen=True)
+class _Dynamics:
+    f: ca.SX            # (n, 1) at the nominal parameters
+    g: ca.SX            # (n, m) at the nominal parameters, may depend on x
+    p: ca.SX            # the uncertain parameters' symbols (P,)
+    f_p: ca.SX | None   # f of (x, p), None without uncertain parameters
+    g_p: ca.SX | None   # g of (x, p), None where g is constant
+
+
+def _dynamics(data: dict, x: ca.SX, states: tuple, m: int, params: dict, uncertain: dict,
+              domain: np.ndarray, path: str) -> _Dynamics:
+    """f and g, each checked to be the file's expression (ccmcert.expressions): at the nominal
+    parameters, and, with uncertain parameters, as expressions of the states and of them."""
+    n = x.numel()
+    names = {**{p: ca.SX(v) for p, v in params.items()}, **{s: x[i] for i, s in enumerate(states)}}
+    points = _sample_points(domain)
+    nominal = _Faithful(x, states, params, points, path)
+    f = _vector_field(data["f"], names, n, path, nominal)
+    g = _input_matrix(data["g"], names, n, m, path, nominal)
+    p = ca.SX.sym("p", len(uncertain))
+    if not uncertain:
+        return _Dynamics(f, g, p, None, None if _is_constant(g, x) else g)
+    unames = tuple(uncertain)
+    exact = {k: v for k, v in params.items() if k not in uncertain}
+    names_p = {**{k: ca.SX(v) for k, v in exact.items()}, **{k: p[i] for i, k in enumerate(unames)},
+               **{s: x[i] for i, s in enumerate(states)}}
+    rng = np.random.default_rng(1)
+    lo, hi = np.array([uncertain[k][0] for k in unames]), np.array([uncertain[k][1] for k in unames])
+    aug = [np.concatenate([pt, [params[k] for k in unames] if i == 0 else lo + rng.random(lo.shape) * (hi - lo)])
+           for i, pt in enumerate(points)]
+    checked = _Faithful(ca.vertcat(x, p), states + unames, exact, aug, path)
+    f_p = _vector_field(data["f"], names_p, n, path, checked)
+    g_p = _input_matrix(data["g"], names_p, n, m, path, checked)
+    return _Dynamics(f, g, p, f_p, None if _is_constant(g_p, ca.vertcat(x, p)) else g_p)
+
+
+def _is_constant(expr: ca.SX, symbols: ca.SX) -> bool:
+    return symbols.numel() == 0 or not ca.depends_on(ca.vec(ca.densify(expr)), symbols)
 
 
 def _read_yaml(text: str, path: str) -> dict:
@@ -318,24 +391,76 @@ def _name_and_description(data: dict, path: str) -> tuple[str, str]:
     return name, description
 
 
-def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> dict[str, float]:
-    """Numbers or expressions of earlier parameters, pi and e."""
+def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> tuple[dict[str, float], dict]:
+    """The parameters' nominal values, and the intervals of those known to a tolerance.
+
+    A parameter is a number or an expression of earlier exact parameters, pi and e; or uncertain:
+    [lo, hi] (nominal: the midpoint) or {range: [lo, hi], nominal: v}. Interval bounds are the
+    exact values of their expressions rounded outwards, so that the box enclosed is never
+    smaller than the file's."""
     if not isinstance(raw, dict):
         raise SpecError(path, "parameters", f"expected a mapping name: value, got {shown(raw)}")
     params: dict[str, float] = {}
+    uncertain: dict[str, tuple[float, float]] = {}
     for k, v in raw.items():
         key = f"parameters.{k}"
         if (not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs
                 or k.startswith("_") or keyword.iskeyword(k)):
             raise SpecError(path, key, f"{shown(k)} is not a usable parameter name")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise SpecError(path, key, f"value {shown(v)} is not finite")
-        checked = _Faithful(ca.SX.sym("x", 0), (), dict(params), [[]], path)
-        val = _constant(checked.parse(v, {p: ca.SX(q) for p, q in params.items()}, key), path, key)
-        if not math.isfinite(val):
-            raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
-        params[k] = val
-    return params
+        exact = {p: q for p, q in params.items() if p not in uncertain}
+        if isinstance(v, (list, dict)):
+            uncertain[k], params[k] = _uncertain_parameter(v, exact, uncertain, path, key)
+            continue
+        params[k] = _exact_parameter(v, exact, uncertain, path, key)
+    return params, uncertain
+
+
+def _refuse_uncertain_names(v: Any, uncertain: dict, path: str, key: str) -> None:
+    used = {node.id for node in ast.walk(parse_tree(v, path, key)) if isinstance(node, ast.Name)}
+    hit = sorted(used & set(uncertain))
+    if hit:
+        raise SpecError(path, key, f"{shown(v)} uses the uncertain parameter {hit[0]}: only exact parameters "
+                        "may enter another parameter, a domain or a bound (write the expression into f and g)")
+
+
+def _exact_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> float:
+    if isinstance(v, float) and not math.isfinite(v):
+        raise SpecError(path, key, f"value {shown(v)} is not finite")
+    _refuse_uncertain_names(v, uncertain, path, key)
+    checked = _Faithful(ca.SX.sym("x", 0), (), dict(exact), [[]], path)
+    val = _constant(checked.parse(v, {p: ca.SX(q) for p, q in exact.items()}, key), path, key)
+    if not math.isfinite(val):
+        raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
+    return val
+
+
+def _uncertain_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> tuple[tuple, float]:
+    """([lo, hi] rounded outwards, the nominal value) of an uncertain parameter."""
+    nominal_raw = None
+    if isinstance(v, dict):
+        for kk in v:
+            if kk not in ("range", "nominal"):
+                raise SpecError(path, f"{key}.{kk}", "unknown key; allowed: range, nominal")
+        if "range" not in v:
+            raise SpecError(path, key, f"expected {{range: [lo, hi], nominal: v}}, got {shown(v)}")
+        nominal_raw, v = v.get("nominal"), v["range"]
+    if not isinstance(v, list) or len(v) != 2:
+        raise SpecError(path, key, f"expected a number, [lo, hi] or {{range: [lo, hi], nominal: v}}, got {shown(v)}")
+    bounds = []
+    for j, e in enumerate(v):
+        if isinstance(e, float) and not math.isfinite(e):
+            raise SpecError(path, key, f"bound {shown(e)} is not a finite number")
+        _exact_parameter(e, exact, uncertain, path, key)  # named errors first
+        bounds.append(inner_float(exact_constant(e, exact, path, key), upward=(j == 1)))
+    lo, hi = bounds
+    if not lo < hi:
+        raise SpecError(path, key, f"empty or inverted interval [{lo}, {hi}] (a parameter known exactly is "
+                        "written as one number)")
+    nominal = 0.5 * (lo + hi) if nominal_raw is None else _exact_parameter(nominal_raw, exact, uncertain, path,
+                                                                            f"{key}.nominal")
+    if not lo <= nominal <= hi:
+        raise SpecError(path, f"{key}.nominal", f"{nominal} lies outside the range [{lo}, {hi}]")
+    return (lo, hi), nominal
 
 
 def _sample_points(domain: np.ndarray) -> list:
@@ -372,26 +497,18 @@ def _vector_field(raw: Any, names: dict, n: int, path: str, faithful: _Faithful)
     return ca.vertcat(*[faithful.parse(e, names, f"f[{i}]") for i, e in enumerate(raw)])
 
 
-def _input_matrix(raw: Any, names: dict, x: ca.SX, n: int, m: int, path: str, faithful: _Faithful) -> np.ndarray:
-    """g: n rows of m constant entries, of full column rank."""
+def _input_matrix(raw: Any, names: dict, n: int, m: int, path: str, faithful: _Faithful) -> ca.SX:
+    """g: n rows of m entries, expressions of the states and parameters (n, m)."""
     if not isinstance(raw, list) or len(raw) != n:
         raise SpecError(path, "g", f"expected {n} rows (one per state) of {m} entries, got {shown(raw)}")
-    g = np.zeros((n, m))
+    rows = []
     for i, row in enumerate(raw):
         if not isinstance(row, list):
             row = [row] if m == 1 else row
         if not isinstance(row, list) or len(row) != m:
             raise SpecError(path, f"g[{i}]", f"expected {m} entries (one per input), got {shown(row)}")
-        for j, e in enumerate(row):
-            key = f"g[{i}][{j}]"
-            ex = faithful.parse(e, names, key)
-            if ca.depends_on(ex, x):
-                raise SpecError(path, key, f"{shown(e)} depends on the state; g must be constant "
-                                f"(state-dependent input matrices are out of scope)")
-            g[i, j] = _constant(ex, path, key)
-    if np.linalg.matrix_rank(g) < m:
-        raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g)} < {m} inputs; g must have full column rank")
-    return g
+        rows.append(ca.horzcat(*[faithful.parse(e, names, f"g[{i}][{j}]") for j, e in enumerate(row)]))
+    return ca.vertcat(*rows)
 
 
 def _domain(raw: Any, states: tuple, consts: dict, path: str) -> np.ndarray:
@@ -428,10 +545,11 @@ def _constants(raw: Any, size: int, consts: dict, path: str, key: str) -> np.nda
                      for i, e in enumerate(raw)])
 
 
-def _equilibrium(raw: Any, f: ca.SX, g: np.ndarray, x: ca.SX, domain: np.ndarray, consts: dict,
-                 path: str) -> tuple[np.ndarray, np.ndarray]:
-    """x* inside the domain and u* (given, or by least squares), with a sound bound of
-    |f(x*) + g u*| that must be negligible (ccmcert.equilibrium, docs/theory.md section 6)."""
+def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, consts: dict,
+                 path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x* inside the domain, u* (given, or by least squares) and g(x*) of full column rank, with
+    a sound bound of |f(x*) + g(x*) u*| that must be negligible at the nominal parameters
+    (ccmcert.equilibrium, docs/theory.md section 6)."""
     if not isinstance(raw, dict) or "x" not in raw:
         raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {shown(raw)}")
     for k in raw:
@@ -442,21 +560,26 @@ def _equilibrium(raw: Any, f: ca.SX, g: np.ndarray, x: ca.SX, domain: np.ndarray
     if not np.all((domain[:, 0] <= x_star) & (x_star <= domain[:, 1])):
         raise SpecError(path, "equilibrium.x", f"{x_star.tolist()} lies outside the domain {domain.tolist()}")
     f_star = np.array(ca.evalf(ca.substitute(f, x, ca.DM(x_star)))).reshape(n)
-    if not np.all(np.isfinite(f_star)):
-        raise SpecError(path, "equilibrium.x", f"f is not finite at x* = {x_star.tolist()}: {f_star.tolist()}")
+    g_star = np.array(ca.evalf(ca.substitute(g, x, ca.DM(x_star)))).reshape(n, m)
+    if not np.all(np.isfinite(f_star)) or not np.all(np.isfinite(g_star)):
+        raise SpecError(path, "equilibrium.x", f"f or g is not finite at x* = {x_star.tolist()}")
+    if np.linalg.matrix_rank(g_star) < m:
+        raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g_star)} < {m} inputs at x*; g(x*) must have "
+                        "full column rank")
     if "u" in raw:
         u_star = _constants(raw["u"], m, consts, path, "equilibrium.u")
     else:
-        u_star = np.linalg.lstsq(g, -f_star, rcond=None)[0]
+        u_star = np.linalg.lstsq(g_star, -f_star, rcond=None)[0]
     xs = torch.tensor(x_star, dtype=torch.float64)[None]
     f_box = CompiledExpr(f, x, f"{path}: f").interval(Interval(xs, xs))
+    g_box = CompiledExpr(g, x, f"{path}: g").interval(Interval(xs, xs))
     us = torch.tensor(u_star, dtype=torch.float64)
-    r = equilibrium.residual_bound(Interval(f_box.lo[0, :, 0], f_box.hi[0, :, 0]), torch.tensor(g), Interval(us, us))
+    r = equilibrium.residual_bound(Interval(f_box.lo[0, :, 0], f_box.hi[0, :, 0]), g_box[0], Interval(us, us))
     if not equilibrium.negligible(r):
         raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: with u* = "
                         f"{u_star.tolist()}, " + equilibrium.not_an_equilibrium(r, float(np.abs(f_star).max()),
                                                                               "|f(x*) + g u*|"))
-    return x_star, u_star
+    return x_star, u_star, g_star
 
 
 def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, consts: dict,
@@ -492,6 +615,37 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
     finite = np.isfinite(out)
     out[finite] += (np.abs(out) * 2.0**-50 * np.array([1.0, -1.0]))[finite]
     return out
+
+
+def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str) -> dict | None:
+    """disturbance: {matrix: E (n rows of q entries), bound: w}: xdot = f + g u + E w, |w|_2 <= w.
+    w is rounded upwards (the tube then covers every disturbance the file allows)."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise SpecError(path, "disturbance", f"expected a mapping {{matrix: [[...]], bound: w}}, got {shown(raw)}")
+    for k in raw:
+        if k not in ("matrix", "bound"):
+            raise SpecError(path, f"disturbance.{k}", "unknown key; allowed: matrix, bound")
+    for k in ("matrix", "bound"):
+        if k not in raw:
+            raise SpecError(path, f"disturbance.{k}", "missing required key")
+    E = raw["matrix"]
+    if not isinstance(E, list) or len(E) != n or not all(isinstance(r, list) and r for r in E) or \
+            len({len(r) for r in E}) != 1:
+        raise SpecError(path, "disturbance.matrix", f"expected {n} rows (one per state) of equally many entries, "
+                        f"got {shown(E)}")
+    matrix = np.array([[_constant(parse_expr(e, consts, path, f"disturbance.matrix[{i}][{j}]"), path,
+                                  f"disturbance.matrix[{i}][{j}]") for j, e in enumerate(row)]
+                       for i, row in enumerate(E)])
+    w = raw["bound"]
+    if isinstance(w, float) and not math.isfinite(w):
+        raise SpecError(path, "disturbance.bound", f"{shown(w)} is not a finite number")
+    value = _constant(parse_expr(w, consts, path, "disturbance.bound"), path, "disturbance.bound")
+    if value < 0:
+        raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(w)}")
+    bound = inner_float(exact_constant(w, params, path, "disturbance.bound"), upward=True)
+    return {"matrix": matrix, "bound": bound}
 
 
 def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray, path: str):

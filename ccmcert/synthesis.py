@@ -59,16 +59,28 @@ class JacobianSamples:
     covers: bool
 
 
-def jacobian_dependencies(spec) -> tuple[int, ...]:
-    """Indices k of the states that df/dx depends on, read from the CasADi graph."""
+def _open_loop_jacobian(spec) -> ca.SX:
+    """df/dx + sum_j u*_j dg_j/dx at the nominal parameters: the Jacobian the samples take."""
     J = ca.densify(spec.jacobian)
+    if spec.g_constant:
+        return J
+    g = spec.g_xp if spec.p.numel() == 0 else ca.substitute(spec.g_xp, spec.p, ca.DM(spec.plant.p_nominal.numpy()))
+    for j in range(spec.m):
+        J = J + float(spec.u_star[j]) * ca.densify(ca.jacobian(g[:, j], spec.x))
+    return J
+
+
+def jacobian_dependencies(spec) -> tuple[int, ...]:
+    """Indices k of the states that df/dx (and, where g varies, u* dg/dx) depends on, read from
+    the CasADi graph."""
+    J = _open_loop_jacobian(spec)
     return tuple(k for k in range(spec.n) if ca.depends_on(J, spec.x[k]))
 
 
 def affine_coordinates(spec) -> tuple[int, ...]:
     """The coordinates k that df/dx depends on affinely: d(df/dx)/dx_k has no x_k in it
     (the other coordinates may appear: x_k x_j is affine in each)."""
-    J = ca.vec(ca.densify(spec.jacobian))
+    J = ca.vec(_open_loop_jacobian(spec))
     return tuple(k for k in jacobian_dependencies(spec)
                  if not ca.depends_on(ca.jacobian(J, spec.x[k]), spec.x[k]))
 
@@ -111,9 +123,11 @@ def _unique_rows(x: np.ndarray) -> np.ndarray:
 
 
 def jacobians_at(spec, x: np.ndarray) -> np.ndarray:
-    """df/dx at the states x (G, n): (G, n, n) float64."""
+    """df/dx + sum_j u*_j dg_j/dx at the states x (G, n): (G, n, n) float64, nominal parameters."""
     xt = torch.as_tensor(np.asarray(x, dtype=np.float64).reshape(-1, spec.n))
-    return spec.plant.jacobian(xt).detach().numpy().astype(np.float64)
+    plant = spec.plant
+    J = plant.jacobian(xt) + plant.input_jacobian(xt, plant.u_star.expand(xt.shape[0], -1))
+    return J.detach().numpy().astype(np.float64)
 
 
 def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int = 6) -> np.ndarray | None:
@@ -152,12 +166,13 @@ def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, ver
     if extra is not None:
         x = np.vstack([x, np.asarray(extra, dtype=np.float64).reshape(-1, spec.n)])
     A = jacobians_at(spec, x)
-    V = enclosure_vertices(spec, domain, max_vertex_params) if vertices else None
+    # where g varies, B = g(x*) of the design is itself a sample: no set of A's covers X
+    V = enclosure_vertices(spec, domain, max_vertex_params) if vertices and spec.g_constant else None
     if V is not None:
         A = np.concatenate([A, V])
     coords, affine = jacobian_dependencies(spec), affine_coordinates(spec)
     return JacobianSamples(A=A, coords=coords, affine=affine, points=points, n_vertices=0 if V is None else len(V),
-                           covers=affine == coords or V is not None)
+                           covers=spec.g_constant and (affine == coords or V is not None))
 
 
 def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = None) -> JacobianSamples:

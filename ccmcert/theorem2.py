@@ -35,8 +35,9 @@ def theorem2_numbers(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 2
     dyn, ctrl, metric = loop.plant, loop.controller, loop.metric
     with torch.no_grad():
         du = algorithm1(ctrl)
-        gdu = iv.matmul_point(dyn.g, du)
         whole = Interval(domain[None, :, 0], domain[None, :, 1])
+        # where g varies, its enclosure over X (the numbers are then reported, never a proof: theorem2 refuses)
+        gdu = iv.matmul(dyn.g_box(whole)[0], du) if dyn.g_varies else iv.matmul_point(dyn.g, du)
         me = metric.enclose(whole, loop.flow_box(whole))
         Y = me.plus_mdot(me.times(gdu), 0.5)
         gb = grid_bound(dyn, metric, loop.rho, domain, resolution, max_points=max_points)
@@ -49,6 +50,9 @@ def theorem2(loop: ClosedLoop, domain: torch.Tensor, resolution: int = 201, numb
     2 U_ii + sum_{j != i} max(|L_ij + L_ji|, |U_ij + U_ji|) + c1 + c2 < 0."""
     t0 = time.time()
     n, m = loop.plant.n, loop.plant.m
+    if loop.plant.g_varies:
+        return Report(UNKNOWN, "thm2", loop.rho, "Theorem 2 needs a constant g (its bound of M g du/dx takes g as one "
+                      "matrix, and A has no sum_j u_j dg_j/dx term); use certificate.method: box")
     nums = numbers or theorem2_numbers(loop, domain, resolution)
     L, U, c1, c2, gb = nums["L"], nums["U"], nums["c1"], nums["c2"], nums["grid_bound"]
     sL, sU = L + L.T, U + U.T

@@ -90,7 +90,7 @@ def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch
     stats = {"sampled_max": float(lam.detach().max()), "sampled_ok": float((lam.detach() < 0).double().mean())}
     if not loop.controller.anchor:  # the paper's l1: without the anchor, training must hold x*
         xs = loop.plant.x_star[None]
-        l1 = (loop.plant.f(xs) + loop.controller(xs) @ loop.plant.g.T).norm()
+        l1 = loop.plant.closed_loop(xs, loop.controller(xs)).norm()
         loss = loss + l1
         stats["equilibrium_residual"] = float(l1.detach())
     if hard_boxes is not None and hard_boxes.shape[0]:
@@ -112,7 +112,7 @@ def thm2_loss(loop: ClosedLoop, c12: float, margin: float, nu: float) -> tuple[t
     rows = 2.0 * U.diagonal() + off.sum(1) + c12
     l2 = torch.relu(rows + margin).sum()  # summed over rows, never averaged
     x_star = dyn.x_star[None]
-    l1 = (dyn.f(x_star) + ctrl(x_star) @ dyn.g.T).norm()
+    l1 = dyn.closed_loop(x_star, ctrl(x_star)).norm()
     return l1 + nu * l2, {"rows_max": float(rows.detach().max()), "rows_ok": int((rows < 0).sum())}
 
 

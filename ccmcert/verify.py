@@ -132,6 +132,10 @@ def _check_consistency(st: _State) -> tuple:
         st.disagreements.append("method (differs from the embedded system file's certificate.method)")
     elif cert.rho != spec.certificate.rho:
         st.disagreements.append("rho (differs from the embedded system file's certificate.rho)")
+    claimed = {k: [float(lo), float(hi)] for k, (lo, hi) in spec.uncertain.items()}
+    if (cert.record.parameters or {}) != claimed:
+        st.disagreements.append(f"parameters (the proof covers {cert.record.parameters}, the embedded system file "
+                                f"claims {claimed or 'no uncertain parameter'})")
     if st.disagreements:
         return FAILED, f"disagree: {', '.join(st.disagreements)}", _altered(st)
     s = cert.record.domain_scale
@@ -176,8 +180,12 @@ def _check_falsifier(st: _State) -> tuple:
 
 
 def _check_equilibrium(st: _State) -> tuple:
-    st.residual = r = st.loop.residual()
+    st.residual = st.loop.residual()  # over the parameter box: the region allows for its offset
+    r = st.loop.nominal_residual() if st.loop.plant.uncertain else st.residual
     if equilibrium.negligible(r):
+        if st.loop.plant.uncertain:
+            return PASSED, (f"|f(x*) + g u(x*)| <= {r:.3g} at the nominal parameters, <= {st.residual:.3g} "
+                            "over the parameter box"), None
         return PASSED, f"|f(x*) + g u(x*)| <= {r:.3g}", None
     scale = float(st.loop.plant.f(st.loop.plant.x_star[None]).abs().max())
     why = equilibrium.not_an_equilibrium(r, scale, "|f(x*) + g u(x*)| for the certificate's controller")

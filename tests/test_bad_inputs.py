@@ -48,7 +48,6 @@ CASES = [
     ("attribute_dunder_class.yaml", ["f[0]", "().__class__", "attribute"], {}),
     ("function_abs.yaml", ["f[0]", "'abs'", "not allowed"], {}),
     ("function_eval.yaml", ["f[0]", "'eval'", "not allowed"], {}),
-    ("g_depends_on_x.yaml", ["g[1][0]", "theta/(m*l**2)", "depends on the state"], {}),
     ("f_wrong_rows.yaml", ["f:", "3 entries", "2 states"], {}),
     ("g_wrong_rows.yaml", ["g:", "2 rows", "[[0], ['1/(m*l**2)'], [1]]"], {}),
     ("g_row_wrong_entries.yaml", ["g[1]", "1 entries", "['1/(m*l**2)', 1]"], {}),

@@ -183,10 +183,10 @@ def raises_key(text, key, match=None):
     return e.value
 
 
-def test_g_depending_on_state():
-    err = raises_key(variant(lambda d: d.update(g=[[0], ["1 + theta"]])), "g[1][0]", "depends on the state")
-    assert "g[1][0]" in str(err)
-    raises_key(variant(lambda d: d.update(g=[["omega"], [1]])), "g[0][0]")
+def test_g_depending_on_state_is_accepted_and_g_at_x_star_must_have_full_rank():
+    spec = loads_system(variant(lambda d: d.update(g=[[0], ["1 + theta"]])))
+    assert not spec.g_constant and abs(spec.g[1, 0] - (1 + math.pi / 4)) < 1e-12
+    raises_key(variant(lambda d: d.update(g=[[0], ["theta - pi/4"]])), "g", "full column rank")
 
 
 def test_not_an_equilibrium():
