@@ -35,20 +35,22 @@ INF = float("inf")
 # ------------------------------------------------------------- Q at points
 
 
-def q_enclosure_at(loop: ClosedLoop, x: Tensor) -> Interval:
+def q_enclosure_at(loop: ClosedLoop, x: Tensor, p: Interval | None = None) -> Interval:
     """An enclosure of Q(x) at the points x (B, n): every term by outward-rounded interval
     arithmetic on the degenerate boxes [x, x]. A counterexample rests on it, not on the float
-    value of Q(x), which may cancel terms far larger than itself. Uncertain parameters range
-    over their whole box: a positive lower bound then holds for every parameter value."""
+    value of Q(x), which may cancel terms far larger than itself. The uncertain parameters range
+    over `p` (B, P), or without it over their whole box (a positive lower bound then holds for
+    every parameter value)."""
     plant, ctrl = loop.plant, loop.controller
     box = Interval(x, x)
     du, _ = jacobian_natural(ctrl, box)
     if plant.g_varies:
         u = controller_value_box(ctrl, box)
-        A = iv.add(iv.add(plant.jacobian_box(box), plant.input_jacobian_box(box, u)), iv.matmul(plant.g_box(box), du))
+        A = iv.add(iv.add(plant.jacobian_box(box, p), plant.input_jacobian_box(box, u, p)),
+                   iv.matmul(plant.g_box(box, p), du))
     else:
-        A = iv.add(plant.jacobian_box(box), iv.matmul_point(plant.g, du))
-    me = loop.metric.enclose(box, loop.flow_box(box))
+        A = iv.add(plant.jacobian_box(box, p), iv.matmul_point(plant.g, du))
+    me = loop.metric.enclose(box, loop.flow_box(box, p))
     return me.plus_mdot(iv.add(iv.sym(me.times(A)), iv.scale(2.0 * loop.rho, me.M)))
 
 

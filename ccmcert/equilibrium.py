@@ -28,13 +28,30 @@ Tensor = torch.Tensor
 EQUILIBRIUM_TOL = 1e-6  # the largest |f(x*) + g u(x*)|_2 (sound bound) taken as an equilibrium
 
 
+def residual_enclosure(f_star: Interval, g: Tensor | Interval, u: Interval) -> Interval:
+    """An enclosure of f(x*) + g u for every f(x*) in `f_star` (n,), g in `g` (n, m; a matrix or
+    an enclosure) and u in `u` (m,), by outward-rounded interval arithmetic."""
+    uc = Interval(u.lo.unsqueeze(-1), u.hi.unsqueeze(-1))
+    gu = iv.matmul(g, uc) if isinstance(g, Interval) else iv.matmul_point(g, uc)
+    return iv.add(f_star, Interval(gu.lo[..., 0], gu.hi[..., 0]))
+
+
+def metric_norm_bound(r: Interval, M: Tensor) -> float:
+    """An upper bound of |v|_M = sqrt(v' M v) over v in the enclosure r (n,), M SPD (n, n)."""
+    v = Interval(r.lo.unsqueeze(-1), r.hi.unsqueeze(-1))
+    Mv = iv.matmul_point(M, v)  # (n, 1)
+    vMv = iv.mul(Interval(r.lo, r.hi), Interval(Mv.lo[:, 0], Mv.hi[:, 0]))
+    total = float(vMv.hi.sum()) + gamma(r.lo.numel() + 1) * float(vMv.hi.abs().sum()) + TINY
+    if not math.isfinite(total):
+        return math.inf
+    return math.sqrt(max(total, 0.0)) * (1.0 + 2 * gamma(1))
+
+
 def residual_bound(f_star: Interval, g: Tensor | Interval, u: Interval) -> float:
     """An upper bound of |f(x*) + g u|_2 for every f(x*) in `f_star` (n,), g in `g` (n, m; a
     matrix or an enclosure) and u in `u` (m,), by outward-rounded interval arithmetic (the float
     value of f(x*) + g u may have cancelled)."""
-    uc = Interval(u.lo.unsqueeze(-1), u.hi.unsqueeze(-1))
-    gu = iv.matmul(g, uc) if isinstance(g, Interval) else iv.matmul_point(g, uc)
-    r = iv.add(f_star, Interval(gu.lo[..., 0], gu.hi[..., 0]))
+    r = residual_enclosure(f_star, g, u)
     mag = r.mag
     if not bool(torch.isfinite(mag).all()):
         return math.inf

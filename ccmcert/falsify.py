@@ -9,24 +9,26 @@ import math
 import torch
 
 from .bounds import lambda_max_lower, q_enclosure_at
+from .interval import Interval
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
 
 
-def _lambda_chunked(loop: ClosedLoop, x: torch.Tensor, batch: int = 65536) -> torch.Tensor:
+def _lambda_chunked(loop: ClosedLoop, x: torch.Tensor, p: torch.Tensor | None, batch: int = 65536) -> torch.Tensor:
     out = []
     with torch.no_grad():
         for s in range(0, x.shape[0], batch):
-            out.append(loop.lambda_max(x[s:s + batch]))
+            out.append(loop.lambda_max(x[s:s + batch], None if p is None else p[s:s + batch]))
     return torch.cat(out) if out else torch.zeros(0, dtype=DTYPE)
 
 
-def confirmed_lower(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
-    """A sound lower bound of lambda_max(Q(x)) at the points x (B, n): where it is > 0, x is a
-    counterexample proven by interval arithmetic, not a float evaluation that may have cancelled."""
+def confirmed_lower(loop: ClosedLoop, x: torch.Tensor, p: torch.Tensor | None = None) -> torch.Tensor:
+    """A sound lower bound of lambda_max(Q(x)) at the points x (B, n) and parameters p (B, P; None:
+    every parameter of the box at once): where it is > 0, x is a counterexample proven by
+    interval arithmetic, not a float evaluation that may have cancelled."""
     with torch.no_grad():
-        return lambda_max_lower(q_enclosure_at(loop, x))
+        return lambda_max_lower(q_enclosure_at(loop, x, None if p is None else Interval(p, p)))
 
 
 def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch.Generator) -> torch.Tensor:
@@ -43,45 +45,54 @@ def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch
 
 def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int, seed: int = 0,
             ascent_steps: int = 60, top: int = 256) -> dict:
-    """Sample N points of X, then gradient ascent on the exact lambda_max(Q(x)) from the
-    worst `top` of them, projected onto X. Returns the worst point found."""
+    """Sample N points of X (and of the parameter box, its corners first), then gradient ascent
+    on the exact lambda_max(Q(x)) from the worst `top` of them, projected onto X. Returns the
+    worst point found (and its parameters, `worst_p`, where some are uncertain)."""
     gen = torch.Generator().manual_seed(seed)
     x = sample_domain(domain, x_star, max(N, 1), gen)
-    lam = _lambda_chunked(loop, x)
+    p = loop.plant.sample_parameters(x.shape[0], gen)
+    lam = _lambda_chunked(loop, x, p)
     k = min(top, x.shape[0])
     idx = torch.topk(lam, k).indices
-    z = x[idx].clone().requires_grad_(True)
+    p_top = None if p is None else p[idx]
+    z = _ascent(loop, x[idx].clone(), p_top, domain, ascent_steps)
+    cand = torch.cat([x[idx], z])
+    p_c = None if p_top is None else torch.cat([p_top, p_top])
+    lam_c = _lambda_chunked(loop, cand, p_c)
+    # the float values rank the candidates; the best few are then bounded soundly from below
+    order = torch.argsort(lam_c, descending=True)[:64]
+    order = order[lam_c[order] > 0]  # a float value <= 0 is never a counterexample (a second guard)
+    pick = lambda j: None if p_c is None else p_c[j].tolist()  # noqa: E731
+    if order.numel() == 0:
+        j = int(lam_c.argmax())
+        return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_p": pick(j),
+                "worst_lambda": float(lam_c[j]), "lambda_lower": -math.inf, "counterexample": False}
+    low = confirmed_lower(loop, cand[order], None if p_c is None else p_c[order])
+    j = int(order[int(low.argmax())]) if bool((low > 0).any()) else int(order[0])
+    lower = float(low.max()) if bool((low > 0).any()) else float(low[0])
+    return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_p": pick(j), "worst_lambda": float(lam_c[j]),
+            "lambda_lower": lower, "counterexample": lower > 0}
+
+
+def _ascent(loop: ClosedLoop, z: torch.Tensor, p: torch.Tensor | None, domain: torch.Tensor, steps: int) -> torch.Tensor:
+    """Projected gradient ascent on lambda_max(Q(x)) from the points z (the parameters held)."""
+    z.requires_grad_(True)
     lo, hi = domain[:, 0], domain[:, 1]
     span = torch.where(torch.isfinite(hi - lo), hi - lo, torch.full_like(lo, 20.0))
     opt = torch.optim.Adam([z], lr=1e-2)
-    params = [p for p in list(loop.controller.parameters()) + list(loop.metric.parameters())]
-    req = [p.requires_grad for p in params]
-    for p in params:
-        p.requires_grad_(False)
+    params = [q for q in list(loop.controller.parameters()) + list(loop.metric.parameters())]
+    req = [q.requires_grad for q in params]
+    for q in params:
+        q.requires_grad_(False)
     try:
-        for _ in range(ascent_steps):
+        for _ in range(steps):
             opt.zero_grad()
-            (-loop.lambda_max(z).sum()).backward()
+            (-loop.lambda_max(z, p).sum()).backward()
             z.grad = z.grad * span  # scale-free steps
             opt.step()
             with torch.no_grad():
                 z.copy_(torch.minimum(torch.maximum(z, lo), hi))
     finally:
-        for p, r in zip(params, req):
-            p.requires_grad_(r)
-    cand = torch.cat([x[idx], z.detach()])
-    lam_c = _lambda_chunked(loop, cand)
-    # the float values rank the candidates; the best few are then bounded soundly from below
-    order = torch.argsort(lam_c, descending=True)[:64]
-    order = order[lam_c[order] > 0]  # a float value <= 0 is never a counterexample (a second guard)
-    if order.numel() == 0:
-        j = int(lam_c.argmax())
-        return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_lambda": float(lam_c[j]),
-                "lambda_lower": -math.inf, "counterexample": False}
-    low = confirmed_lower(loop, cand[order])
-    j = int(order[int(low.argmax())]) if bool((low > 0).any()) else int(order[0])
-    lower = float(low.max()) if bool((low > 0).any()) else float(low[0])
-    return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_lambda": float(lam_c[j]),
-            "lambda_lower": lower, "counterexample": lower > 0}
-
-
+        for q, r in zip(params, req):
+            q.requires_grad_(r)
+    return z.detach()

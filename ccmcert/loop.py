@@ -63,15 +63,48 @@ class ClosedLoop:
     def residual(self, p: Interval | None = None) -> float:
         """A sound bound of |f(x*) + g(x*) u(x*)|_2 over the parameter box `p` (None: all of it;
         ccmcert.equilibrium)."""
-        xs = self.plant.x_star[None]
-        box = Interval(xs, xs)
-        with torch.no_grad():
-            f_star = self.plant.f_box(box, p)
-            u_star = controller_value_box(self.controller, box)
-            g = self.plant.g_box(box, p)[0] if self.plant.g_varies else self.plant.g
-        return equilibrium.residual_bound(f_star[0], g, u_star[0])
+        return equilibrium.residual_bound(*self._at_x_star(p))
+
+    def residual_vector(self, p: Interval | None = None) -> Interval:
+        """An enclosure of F(x*) = f(x*) + g(x*) u(x*) over the parameter box (n,)."""
+        return equilibrium.residual_enclosure(*self._at_x_star(p))
 
     def nominal_residual(self) -> float:
         """The residual at the nominal parameters (the one that must be negligible)."""
         pn = self.plant.p_nominal[None]
         return self.residual(Interval(pn, pn) if self.plant.uncertain else None)
+
+    def _at_x_star(self, p: Interval | None):
+        """f(x*), g(x*) and u(x*) enclosed, each as the hull over a partition of the parameter box
+        (PARAMETER_PIECES pieces in all), which keeps the dependency effect of interval
+        arithmetic (m in both numerator and denominator, say) from inflating the residual."""
+        plant = self.plant
+        pb = _parameter_pieces(plant.p_box) if p is None and plant.uncertain else p
+        k = 1 if pb is None else pb.lo.shape[0]
+        xs = plant.x_star[None].expand(k, -1)
+        box = Interval(xs, xs)
+        with torch.no_grad():
+            f_star = _hull(plant.f_box(box, pb))
+            u_star = controller_value_box(self.controller, box[:1])[0]
+            g = _hull(plant.g_box(box, pb)) if plant.g_varies else plant.g
+        return f_star, g, u_star
+
+
+PARAMETER_PIECES = 4096  # sub-boxes of the parameter box behind the residual at x*
+
+
+def _parameter_pieces(p_box: Tensor) -> Interval:
+    """An equal partition of the parameter box (P, 2) into at most PARAMETER_PIECES sub-boxes."""
+    P = p_box.shape[0]
+    per = max(1, int(PARAMETER_PIECES ** (1.0 / P)))
+    edges = [p_box[i, 0] + (p_box[i, 1] - p_box[i, 0]) * torch.arange(per + 1, dtype=p_box.dtype) / per for i in range(P)]
+    for e, i in zip(edges, range(P)):  # the end points exactly the box's
+        e[0], e[-1] = p_box[i, 0], p_box[i, 1]
+    lo = torch.cartesian_prod(*[e[:-1] for e in edges]).reshape(-1, P)
+    hi = torch.cartesian_prod(*[e[1:] for e in edges]).reshape(-1, P)
+    return Interval(lo, hi)
+
+
+def _hull(r: Interval) -> Interval:
+    """The hull over the first (pieces) axis."""
+    return Interval(r.lo.min(0).values, r.hi.max(0).values)

@@ -73,9 +73,10 @@ def _domain_level(M: Tensor, dist: Tensor) -> float:
     return float((dist.square() / inverse_diagonal_upper(M)).min()) * (1.0 - 8 * UNIT)
 
 
-def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist: Tensor, r: float) -> dict | None:
+def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist: Tensor, r_m: float) -> dict | None:
     """The largest M-ellipsoid about x* inside the box on which u(x) lies in U, if it is large
-    enough to be invariant."""
+    enough to be invariant: sqrt(level) >= r_m, the M-radius |F(x*)|_M / rho that holds the
+    closed loop's equilibrium (which the ellipsoid then contains)."""
     c_domain = _domain_level(M, dist)
     c, search = c_domain, None
     U = loop.plant.input_bounds
@@ -84,8 +85,7 @@ def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist
             return None  # input limits on an unbounded side: no finite box to search (docs/theory.md 6.2)
         found = input_level(loop.controller, M, x_star, _bounding_box(M, c_domain, x_star, domain), U, c_domain)
         c, search = found.level, {"boxes": found.boxes, "closed": found.closed, "estimate": found.estimate}
-    lam_max = float(torch.linalg.eigvalsh(M)[-1] + eig_slack(M))
-    needed = (math.sqrt(lam_max) * r / loop.rho) ** 2 * (1.0 + 8 * UNIT)
+    needed = r_m ** 2 * (1.0 + 8 * UNIT)
     if not (c > 0 and c >= needed):
         return None
     semi = (c / torch.linalg.eigvalsh(M)).sqrt().tolist() if math.isfinite(c) else None
@@ -114,6 +114,13 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     if not (m_lo > 0 and math.isfinite(m_hi)):
         return None
     offset = equilibrium.offset_bound(residual, m_lo, m_hi, loop.rho)
+    M = loop.metric.fixed()
+    # r_p: the M-distance from x* within which the closed loop's equilibrium lies, for every
+    # parameter value (docs/theory.md 6.1): |F(x*)|_M / rho, bounded over the parameter box
+    r_m = math.inf if M is None else equilibrium.metric_norm_bound(loop.residual_vector(), M.detach()) / loop.rho
+    r_m = min(r_m * (1.0 + 4 * UNIT), math.sqrt(m_hi) * residual / loop.rho * (1.0 + 8 * UNIT))
+    if M is not None and math.isfinite(r_m):
+        offset = min(offset, r_m / math.sqrt(m_lo) * (1.0 + 4 * UNIT))
     dist = _distances(domain, x_star)
     d_min = float(dist.min())
     kappa = math.sqrt(m_hi / m_lo) * (1.0 + 4 * UNIT)
@@ -122,11 +129,10 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
     U = loop.plant.input_bounds
     out = {"m_lower": m_lo, "m_upper": m_hi, "overshoot": kappa, "rate": loop.rho,
            "ball_radius": radius, "x_star": x_star.tolist(),
-           "equilibrium_residual": residual, "equilibrium_offset": offset,
+           "equilibrium_residual": residual, "equilibrium_offset": offset, "equilibrium_radius_M": r_m,
            "input_bounds": None if U is None else U.tolist(), "envelope_radius": envelope}
-    M = loop.metric.fixed()
     if M is not None:  # a metric that does not depend on x: its sub-level ellipsoids
-        ell = _ellipsoid(loop, M.detach(), domain, x_star, dist, residual)
+        ell = _ellipsoid(loop, M.detach(), domain, x_star, dist, r_m)
         if ell is not None:
             out["ellipsoid"] = ell
     if not radius > 0:
@@ -188,7 +194,7 @@ def unit_ball_volume(n: int) -> float:
 # ------------------------------------------------------- the recorded claim against the recomputed one
 
 SIZES = ("ball_radius", "envelope_radius", "m_lower")         # the file may only claim less
-BOUNDS = ("overshoot", "m_upper", "equilibrium_residual", "equilibrium_offset")  # ... may only claim more
+BOUNDS = ("overshoot", "m_upper", "equilibrium_residual", "equilibrium_offset", "equilibrium_radius_M")  # ... may only claim more
 SHADE = 1e-9    # train records sizes this much smaller and bounds this much larger than computed
 ACCEPT = 1e-6   # verify accepts a recorded size within this below the recomputed one (bounds: above)
 

@@ -419,8 +419,8 @@ def _refuse_uncertain_names(v: Any, uncertain: dict, path: str, key: str) -> Non
     used = {node.id for node in ast.walk(parse_tree(v, path, key)) if isinstance(node, ast.Name)}
     hit = sorted(used & set(uncertain))
     if hit:
-        raise SpecError(path, key, f"{shown(v)} uses the uncertain parameter {hit[0]}: only exact parameters "
-                        "may enter another parameter, a domain or a bound (write the expression into f and g)")
+        raise SpecError(path, key, f"{shown(v)} uses the uncertain parameter {hit[0]}: another parameter may "
+                        "use only exact ones (write the expression into f and g)")
 
 
 def _exact_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> float:

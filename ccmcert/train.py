@@ -445,9 +445,15 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     """The falsifier's last word on the report (only a confirmed counterexample changes it)."""
     fals = falsify(s.loop, s.loop.plant.domain, s.loop.plant.x_star, s.spec.train.falsify, seed=s.seed + 17)
     if fals["counterexample"]:
+        p = fals.get("worst_p")
+        names = s.loop.plant.parameters
+        at = "" if p is None else f" with the parameters {dict(zip(names, p))}"
+        evidence = dict(report.evidence)
+        if p is not None:
+            evidence["counterexample_parameters"] = dict(zip(names, p))
         report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
                         f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
-                        f"at x = {fals['worst_x']}", evidence=report.evidence, counterexample=fals["worst_x"],
+                        f"at x = {fals['worst_x']}{at}", evidence=evidence, counterexample=fals["worst_x"],
                         counterexample_lambda=fals["worst_lambda"])
     return s.result(report, fals, rounds, False)
 

@@ -116,11 +116,31 @@ def _close(a, b, tol: float) -> bool:
     return bool(ok.all())
 
 
-def _falsified(st: _State, x: list, lam: float, low: float, source: str) -> Report:
+def _falsified(st: _State, x: list, lam: float, low: float, source: str, p: list | None = None) -> Report:
+    names = st.loop.plant.parameters
+    at = "" if p is None else f" with the parameters {dict(zip(names, p))}"
+    evidence = {"lambda_lower": low}
+    if p is not None:
+        evidence["counterexample_parameters"] = dict(zip(names, p))
     return Report(FALSIFIED, st.cert.method, st.cert.rho,
                   f"{source}: lambda_max(Q(x)) >= {low:.6g} > 0 (a sound lower bound; float value {lam:.6g}) at "
-                  f"x = {x}: the closed loop does not contract at rate {st.cert.rho} there",
-                  counterexample=x, counterexample_lambda=lam, evidence={"lambda_lower": low})
+                  f"x = {x}{at}: the closed loop does not contract at rate {st.cert.rho} there",
+                  counterexample=x, counterexample_lambda=lam, evidence=evidence)
+
+
+def _recorded_parameters(st: _State) -> torch.Tensor | None:
+    """The parameters a recorded counterexample names, (1, P), if they lie in the box; else None
+    (the counterexample is then confirmed over the whole box, which is stricter)."""
+    plant = st.loop.plant
+    given = (st.cert.record.verdict.get("evidence") or {}).get("counterexample_parameters")
+    if not plant.uncertain or not isinstance(given, dict):
+        return None
+    try:
+        p = torch.tensor([[float(given[k]) for k in plant.parameters]], dtype=DTYPE)
+    except (KeyError, TypeError, ValueError):
+        return None
+    inside = bool(((p >= plant.p_box[:, 0]) & (p <= plant.p_box[:, 1])).all())
+    return p if inside else None
 
 
 def _check_consistency(st: _State) -> tuple:
@@ -158,10 +178,12 @@ def _check_counterexample(st: _State) -> tuple:
     if xt.shape != (1, dom.shape[0]) or not bool(((xt >= dom[:, 0]) & (xt <= dom[:, 1])).all()):
         st.disagreements.append("verdict.counterexample (not a point of X)")
         return FAILED, f"the recorded counterexample {x} is not a point of X", None
-    low = float(confirmed_lower(st.loop, xt)[0])
+    p = _recorded_parameters(st)
+    low = float(confirmed_lower(st.loop, xt, p)[0])
     if low > 0:
-        lam = float(st.loop.lambda_max(xt)[0])
-        return FAILED, f"confirmed: lambda_max(Q(x)) >= {low:.4g}", _falsified(st, x, lam, low, "the counterexample")
+        lam = float(st.loop.lambda_max(xt, p)[0])
+        return FAILED, f"confirmed: lambda_max(Q(x)) >= {low:.4g}", _falsified(
+            st, x, lam, low, "the counterexample", None if p is None else p[0].tolist())
     st.disagreements.append("verdict.counterexample (not confirmed)")
     return PASSED, f"the recorded counterexample is not confirmed (lower bound {low:.4g})", None
 
@@ -174,7 +196,8 @@ def _check_falsifier(st: _State) -> tuple:
     st.falsifier = fals
     if fals["counterexample"]:
         return (FAILED, f"{fals['samples']} samples: counterexample confirmed",
-                _falsified(st, fals["worst_x"], fals["worst_lambda"], fals["lambda_lower"], "the falsifier"))
+                _falsified(st, fals["worst_x"], fals["worst_lambda"], fals["lambda_lower"], "the falsifier",
+                           fals.get("worst_p")))
     return PASSED, (f"{fals['samples']} samples, worst lambda_max(Q) = {fals['worst_lambda']:.4g} at "
                     f"{[round(v, 4) for v in fals['worst_x']]}"), None
 
