@@ -417,6 +417,8 @@ def simulate(
     csv_path: Optional[Path] = typer.Option(None, "--csv", help="Write the trajectories as CSV: traj, controller, "
                                             "t, x_1..x_n, u_1..u_m."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled initial states."),
+    disturbance: bool = typer.Option(False, "--disturbance", help="Add the system file's disturbance E w at its "
+                                     "bound, pushing |x - x*|_M up as fast as it can, and check the certified tube."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Simulate the certified closed loop and check the certified bound along each trajectory.
@@ -434,7 +436,7 @@ def simulate(
         cert = artifact.load_certificate(certificate)
         points = [sim.parse_point(p, cert.system.n) for p in (x0 or [])]
         res = sim.simulate(cert, x0=points, n=n, source=source, t_final=t_final, compare=compare, seed=seed,
-                           dt=dt, progress=RichProgress(err if as_json else out))
+                           dt=dt, progress=RichProgress(err if as_json else out), disturbance=disturbance)
         if output is not None:
             figures.plot(cert, res, output)
         rows = sim.write_csv(res, csv_path) if csv_path is not None else None

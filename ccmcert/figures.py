@@ -57,7 +57,11 @@ def plot(cert, result: SimulationResult, path: str | Path) -> None:
     axes0: list = []
     for c, (title, trajs) in enumerate(cols):
         _state_panels(fig, gs, c, title, trajs, result, colour, axes0)
-        _distance_panel(fig.add_subplot(gs[n, c], sharex=axes0[0], sharey=None), trajs, result, colour, c == 0)
+        ax = fig.add_subplot(gs[n, c], sharex=axes0[0], sharey=None)
+        if result.disturbance is not None and result.region and result.region.get("ellipsoid"):
+            _tube_panel(ax, trajs, result, colour)
+        else:
+            _distance_panel(ax, trajs, result, colour, c == 0)
     if phase:
         _phase_portrait(fig.add_subplot(gs[:, len(cols)]), cert, result, colour)
     _legend(fig, result)
@@ -125,6 +129,22 @@ def _distance_panel(ax, trajs: list, result: SimulationResult, colour: list, wit
         ax.legend(fontsize=7, loc="lower left")
     ax.set_ylim(bottom=max(lowest * 0.5, 1e-12))
     ax.set_ylabel(r"$|x - x^*| \,/\, |x_0 - x^*|$")
+    ax.set_xlabel("t [s]")
+
+
+def _tube_panel(ax, trajs: list, result: SimulationResult, colour: list) -> None:
+    """Under a disturbance: |x - x*|_M against the certified tube and the region's level."""
+    ell, tube = result.region["ellipsoid"], result.disturbance
+    M, xs = np.asarray(ell["M"]), np.asarray(result.x_star)
+    for tr in trajs:
+        d = tr.x - xs
+        v = np.sqrt(np.maximum(np.einsum("ti,ij,tj->t", d, M, d), 0.0))
+        ax.plot(tr.t, v, color=colour[tr.index], lw=1.1, ls="-" if tr.started_in_region else (0, (4, 1.5)))
+    ax.axhline(tube["tube_radius_M"], color="k", ls="--", lw=1.2,
+               label=rf"tube $r_p + \sigma \bar w / \rho$ = {tube['tube_radius_M']:.3g}")
+    ax.axhline(np.sqrt(ell["level"]), color="tab:blue", ls=":", lw=1.2, label=r"region $\sqrt{c}$")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_ylabel(rf"$|x - x^*|_M$, $|w| \leq {tube['bound']:.3g}$")
     ax.set_xlabel("t [s]")
 
 

@@ -32,6 +32,7 @@ from . import equilibrium
 from . import interval as iv
 from ._rounding import UNIT, eig_slack, gamma
 from .limits import input_level
+from .tube import GROW, SHRINK, shaded, tube
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
@@ -135,6 +136,10 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
         ell = _ellipsoid(loop, M.detach(), domain, x_star, dist, r_m)
         if ell is not None:
             out["ellipsoid"] = ell
+    dist_spec = loop.plant.spec.disturbance
+    if dist_spec is not None and "ellipsoid" in out:
+        E = torch.tensor(dist_spec["matrix"], dtype=DTYPE)
+        out["disturbance"] = tube(out["ellipsoid"]["level"], r_m, loop.rho, M.detach(), E, dist_spec["bound"])
     if not radius > 0:
         if "ellipsoid" not in out:
             return None
@@ -216,6 +221,8 @@ def conservative(roa: dict | None) -> dict | None:
         if ell.get("semi_axes") is not None:
             ell["semi_axes"] = [a * (1.0 - SHADE) for a in ell["semi_axes"]]
         out["ellipsoid"] = ell
+    if roa.get("disturbance") is not None:
+        out["disturbance"] = shaded(roa["disturbance"], SHADE)
     return out
 
 
@@ -270,6 +277,21 @@ def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
             bad.append("ellipsoid.semi_axes")
         if not _same_matrix(ell["M"], rec_ell.get("M")):
             bad.append("ellipsoid.M")
+    return bad + _tube_disagreements(new.get("disturbance"), rec.get("disturbance"))
+
+
+def _tube_disagreements(new: dict | None, rec) -> list[str]:
+    """The recorded disturbance tube against the recomputed one (ccmcert.tube)."""
+    if new is None or rec is None:
+        return [] if new is None and rec is None else ["disturbance"]
+    if not isinstance(rec, dict):
+        return ["disturbance"]
+    bad = [f"disturbance.{k}" for k in GROW if not _bound_ok(new[k], rec.get(k))]
+    bad += [f"disturbance.{k}" for k in SHRINK if not _size_ok(new[k], rec.get(k))]
+    if rec.get("bound") != new["bound"]:
+        bad.append("disturbance.bound")
+    if rec.get("fits") is not False and not (rec.get("fits") is True and new["fits"]):
+        bad.append("disturbance.fits")
     return bad
 
 

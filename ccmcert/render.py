@@ -4,6 +4,8 @@ Nothing here computes; every function takes a result and returns or prints its r
 
 from __future__ import annotations
 
+import math
+
 from rich import box
 from rich.console import Console
 from rich.markup import escape
@@ -38,8 +40,23 @@ def roa_table(roa: dict | None) -> Table | None:
     if "equilibrium_offset" in roa:
         t.add_row("trajectories converge to an equilibrium within", f"{roa['equilibrium_offset']:.3g} of x* "
                   f"(|f(x*) + g u(x*)| <= {roa['equilibrium_residual']:.3g})")
+    r_p = roa.get("equilibrium_radius_M")
+    if r_p is not None and math.isfinite(r_p) and roa.get("equilibrium_residual", 0.0) > 1e-6:
+        t.add_row("equilibrium ball (every parameter value)", f"d_M(x, x*) <= r_p = {r_p:.4g}")
+    if roa.get("disturbance") is not None:
+        _tube_rows(t, roa["disturbance"])
     t.add_row("rate rho", f"{roa['rate']:g}")
     return t
+
+
+def _tube_rows(t: Table, d: dict) -> None:
+    """The certified tube under the file's disturbance bound (ccmcert.tube)."""
+    t.add_row("disturbance |w| <= w", f"{d['bound']:.4g} (gain max |E w|_M = {d['gain']:.4g} w)")
+    if d["fits"]:
+        t.add_row("tube: trajectories end in", f"d_M(x, x*) <= {d['tube_radius_M']:.4g}, never leaving the region")
+    else:
+        t.add_row("tube", "[bold red]does not fit[/]: the disturbance may push trajectories out of the region")
+    t.add_row("largest w the region tolerates", f"{d['w_max']:.4g}")
 
 
 CHECK_STYLE = {"passed": "green", "failed": "bold red", "skipped": "dim"}

@@ -14,6 +14,11 @@ from the same states gives the error estimate e(t) = |x_dt(t) - x_2dt(t)|, which
 fourth-order method over-estimates the error of the dt solution about 15-fold. The
 bound is checked at every step time with tolerance 1e-6 relative + e(t) + 1e-12.
 
+With `disturbance=True` (`--disturbance`) the system file's disturbance E w, |w| <= w_bar, acts
+at its bound in the direction that pushes |x - x*|_M up fastest, w = w_bar E'M d / |E'M d|
+(d = x - x*: the worst case of the tube's argument, ccmcert.tube), and the claim checked is the
+tube's: |x(t) - x*|_M <= exp(-rho t) |x(0) - x*|_M + the tube radius.
+
 Baselines: `lqr`, u = u* - K (x - x*) with K from the (unshifted) Riccati equation of the
 linearization at x* (Q, R from controller.lqr, else identity); `open-loop`, u = u*.
 
@@ -120,6 +125,7 @@ class SimulationResult:
     baseline_gain: list | None
     warnings: list = field(default_factory=list)
     seconds: float = 0.0
+    disturbance: dict | None = None  # the certified tube the runs were checked against (ccmcert.tube)
 
     @property
     def violations(self) -> list:
@@ -138,7 +144,7 @@ class SimulationResult:
                 "trajectories": [t.summary() for t in self.trajectories],
                 "baseline": [t.summary() for t in self.baseline],
                 "violations": [t.index for t in self.violations], "ok": self.ok,
-                "warnings": self.warnings, "seconds": self.seconds}
+                "warnings": self.warnings, "seconds": self.seconds, "disturbance": self.disturbance}
 
 
 # --------------------------------------------------------------- baselines
@@ -297,15 +303,21 @@ class _Claim:
     metric_M: torch.Tensor | None  # the constant metric, for the sharper M-norm claim
 
     @classmethod
-    def of(cls, cert) -> "_Claim | None":
+    def of(cls, cert, tube: dict | None = None) -> "_Claim | None":
+        """The claim from the recorded region; under a disturbance, the tube's (ccmcert.tube)."""
         roa = cert.record.roa
         if not roa:
             return None
         rate = float(roa["rate"])
         M = cert.metric.fixed()
-        return cls(rate, float(roa["overshoot"]), float(roa.get("equilibrium_offset", 0.0)),
-                   math.sqrt(float(roa["m_upper"])) * float(roa.get("equilibrium_residual", 0.0)) / rate,
-                   float(roa["m_upper"]), None if M is None else M.detach())
+        offset = float(roa.get("equilibrium_offset", 0.0))
+        offset_m = math.sqrt(float(roa["m_upper"])) * float(roa.get("equilibrium_residual", 0.0)) / rate
+        offset_m = min(offset_m, float(roa.get("equilibrium_radius_M", math.inf)))
+        if tube is not None:
+            offset_m = float(tube["tube_radius_M"])
+            offset = max(offset, offset_m / math.sqrt(float(roa["m_lower"])))
+        return cls(rate, float(roa["overshoot"]), offset, offset_m, float(roa["m_upper"]),
+                   None if M is None else M.detach())
 
     def mnorm(self, d: torch.Tensor) -> torch.Tensor:
         return torch.einsum("bi,ij,bj->b", d, self.metric_M, d).clamp(min=0).sqrt()
@@ -432,8 +444,20 @@ class _Samples:
         self.x.append(xk)
 
 
-def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int):
-    """xdot for the main runs, and for the main and companion runs stacked."""
+def _disturbance_push(cert):
+    """x -> E w with |w| = w_bar in the direction of E'M (x - x*) (module docstring)."""
+    d, M = cert.disturbance, cert.metric.fixed().detach()
+    E, w, xs = d["matrix"], d["bound"], cert.system.plant.x_star
+
+    def push(x):
+        v = (x - xs) @ M @ E  # (B, q): (E' M d)'
+        return w * (v / v.norm(dim=1, keepdim=True).clamp(min=1e-12)) @ E.T
+    return push
+
+
+def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int, push=None):
+    """xdot for the main runs, and for the main and companion runs stacked (plus the
+    disturbance push(x), where given)."""
     plant, m = cert.system.plant, cert.system.m
 
     def rhs_for(idx_groups):
@@ -441,7 +465,8 @@ def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int):
             u = torch.empty(x.shape[0], m, dtype=DTYPE)
             for k, idx in idx_groups:
                 u[idx] = ctrls[names[k]](x[idx])
-            return plant.closed_loop(x, u)
+            xdot = plant.closed_loop(x, u)
+            return xdot if push is None else xdot + push(x)
         return rhs
     C = len(names)
     return rhs_for([(k, groups[k]) for k in range(C)]), rhs_for([(k, torch.cat([groups[k], groups[k] + B])) for k in range(C)])
@@ -539,11 +564,28 @@ def _integration_warnings(checks: _Checks, err_max, err_nan, in_domain) -> tuple
     return warnings, worst_err
 
 
+def _tube(cert, disturbance: bool) -> tuple[dict | None, list]:
+    """The recorded tube the disturbed runs are checked against, and warnings."""
+    if not disturbance:
+        return None, []
+    if cert.disturbance is None:
+        raise ConfigError("--disturbance: the system file declares no disturbance (key disturbance)")
+    tube = (cert.record.roa or {}).get("disturbance")
+    if tube is None or cert.metric.fixed() is None:
+        raise ConfigError("--disturbance: the certificate states no tube (it needs a constant metric and an "
+                          "ellipsoid region)")
+    if not tube["fits"]:
+        return tube, [f"the disturbance bound {tube['bound']:g} is above the largest the region tolerates "
+                      f"({tube['w_max']:.4g}): the tube does not fit, so trajectories are not checked against it"]
+    return tube, []
+
+
 def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "roa",
              t_final: float | None = None, compare: str = "none", seed: int = 0, dt: float | None = None,
-             progress=None) -> SimulationResult:
+             progress=None, disturbance: bool = False) -> SimulationResult:
     """Roll out the certificate's closed loop (and a baseline) from given and/or sampled
-    initial states; check the certified bound along each (module docstring)."""
+    initial states, under the file's disturbance with `disturbance`; check the certified
+    bound along each (module docstring)."""
     progress = progress or NullProgress()
     t_start = time.time()
     if source not in SOURCES:
@@ -552,15 +594,18 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         raise ConfigError(f"--compare {compare!r}: allowed: {', '.join(COMPARE)}")
     spec, plant = cert.system, cert.system.plant
     X0, sampled_from, warnings = _initial_states(cert, x0, n, source, seed)
-    warnings = _region_warnings(cert) + warnings
-    N, claim, roa = X0.shape[0], _Claim.of(cert), cert.record.roa
+    tube, tube_warnings = _tube(cert, disturbance)
+    warnings = _region_warnings(cert) + tube_warnings + warnings
+    claim = None if tube is not None and not tube["fits"] else _Claim.of(cert, tube)
+    N, roa = X0.shape[0], cert.record.roa
     t_final = _horizon(claim, cert, t_final)
     ctrls, gain = _controllers(cert, compare)
     h, steps, t_final = _time_grid(cert, ctrls, t_final, dt)
     names = list(ctrls)
     groups = [torch.arange(k * N, (k + 1) * N) for k in range(len(names))]
     Xc = X0.repeat(len(names), 1)  # rows: controller-major, then start
-    rhs_main, rhs_both = _right_hand_sides(cert, ctrls, names, groups, Xc.shape[0])
+    push = _disturbance_push(cert) if tube is not None else None
+    rhs_main, rhs_both = _right_hand_sides(cert, ctrls, names, groups, Xc.shape[0], push)
     checks = _Checks(Xc, plant.x_star, cert.domain, claim)
     samples, err_max, err_nan = _integrate(cert, rhs_main, rhs_both, Xc, h, steps, checks, progress)
     T, XS = np.array(samples.t), torch.stack(samples.x)  # (S,), (S, B, n)
@@ -580,7 +625,7 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         rate=claim.rate if claim else None, overshoot=claim.kappa if claim else None, region=roa,
         sampled_from=sampled_from, t_final=float(t_final), dt=h, steps=steps, integrator=integrator,
         compare=compare, trajectories=trajs["nn"], baseline=trajs[names[1]] if len(names) > 1 else [],
-        baseline_gain=gain, warnings=warnings + more, seconds=time.time() - t_start)
+        baseline_gain=gain, warnings=warnings + more, seconds=time.time() - t_start, disturbance=tube)
 
 
 # ---------------------------------------------------------------------- CSV

@@ -321,3 +321,65 @@ def test_grid_bound_takes_the_parameter_box_into_its_sup():
     with torch.no_grad():
         MJ0 = metric(x) @ dyn.jacobian(x)
     assert float(torch.linalg.eigvalsh(MJ0 + MJ0.transpose(-1, -2))[..., -1].max()) < float(lam.max())
+
+
+# ------------------------------------------------------------------------ disturbances
+
+DISTURBED = UNCERTAIN.read_text().replace("certificate:", "disturbance: {matrix: [[0], [1]], bound: 0.2}\ncertificate:")
+
+
+@pytest.fixture(scope="module")
+def disturbed_cert(tmp_path_factory):
+    d = tmp_path_factory.mktemp("disturbed")
+    (d / "pud.yaml").write_text(DISTURBED)
+    r = CliRunner().invoke(app, ["train", str(d / "pud.yaml"), "-o", str(d / "pud.pt")])
+    assert r.exit_code == 0, r.output[-3000:]
+    return d / "pud.pt"
+
+
+def test_the_tube_follows_from_the_metric_and_the_region(disturbed_cert):
+    cert = load_certificate(disturbed_cert)
+    assert cert.disturbance["bound"] == 0.2 and cert.disturbance["matrix"].shape == (2, 1)
+    roa = cert.record.roa
+    tube, level, r_p = roa["disturbance"], roa["ellipsoid"]["level"], roa["equilibrium_radius_M"]
+    Mx = np.array(roa["ellipsoid"]["M"])
+    E = np.array([[0.0], [1.0]])
+    sigma = math.sqrt(np.linalg.eigvalsh(E.T @ Mx @ E)[-1])
+    assert sigma <= tube["gain"] <= sigma * (1 + 1e-6)
+    assert tube["tube_radius_M"] >= r_p + sigma * 0.2 / 0.5
+    assert tube["w_max"] <= (math.sqrt(level) - r_p) * 0.5 / sigma * (1 + 1e-6)  # the file shades by 1e-9
+    assert tube["fits"] and tube["w_max"] > 0.2
+
+
+def test_disturbed_rollouts_stay_in_the_region_and_end_in_the_tube(disturbed_cert):
+    from ccmcert.simulate import simulate
+
+    cert = load_certificate(disturbed_cert)
+    res = simulate(cert, n=12, disturbance=True, t_final=12.0)
+    assert res.ok and res.disturbance is not None
+    R, r = cert.region_of_attraction, res.disturbance["tube_radius_M"]
+    for tr in res.trajectories:
+        d = tr.x - R.center.numpy()
+        v = np.sqrt(np.einsum("ti,ij,tj->t", d, R.matrix.numpy(), d))
+        assert v.max() <= math.sqrt(R.level) * (1 + 1e-6)
+        assert v[-1] <= r
+
+
+@pytest.mark.parametrize("field, value", [("w_max", 10.0), ("tube_radius_M", 0.0), ("bound", 0.01)])
+def test_an_edited_tube_is_not_certified(disturbed_cert, tmp_path, field, value):
+    rec = read_record(disturbed_cert)
+    roa = dict(rec.roa)
+    roa["disturbance"] = {**roa["disturbance"], field: value}
+    out = tmp_path / "edited.pt"
+    save(rec.replace(roa=roa), out)
+    res = verify_certificate(load_certificate(out))
+    assert not res.report.certified
+    assert any(d.startswith("roa") for d in res.disagreements)
+
+
+def test_simulate_disturbance_needs_one_in_the_file(uncertain_cert):
+    from ccmcert.errors import ConfigError
+    from ccmcert.simulate import simulate
+
+    with pytest.raises(ConfigError, match="declares no disturbance"):
+        simulate(load_certificate(uncertain_cert), n=2, disturbance=True)
