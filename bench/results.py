@@ -53,6 +53,9 @@ def run(name: str, text: str, time_limit: float, tmp: Path, extra_point=None) ->
         ell = roa.get("ellipsoid")
         if ell and ell.get("semi_axes"):
             row["ellipsoid_axes"] = [round(a, 3) for a in ell["semi_axes"]]
+        r_p = roa.get("equilibrium_radius_M")
+        if r_p is not None and roa.get("equilibrium_residual", 0.0) > 1e-6:
+            row["r_p"] = f"{r_p:.3g}"
         if extra_point is not None:
             row["x0_in_region"] = bool(in_region(roa, torch.tensor([extra_point], dtype=torch.float64))[0])
     return row
@@ -83,6 +86,9 @@ def families() -> dict:
             (f"quadrotor10 hover box x {k}", quad_box(k), None) for k in (2, 4, 8)],
         "others": [(p.stem, p.read_text(), None) for p in sorted((ROOT / "systems").glob("*.yaml"))
                    if p.stem in ("vanderpol", "pvtol", "coupled_oscillators")],
+        # issue 15: g(x) and uncertain parameters
+        "plants": [(s, (ROOT / f"systems/{s}.yaml").read_text(), None)
+                   for s in ("cartpole", "quadrotor2d", "two_link_arm", "pendulum_uncertain")],
     }
     return fam
 
@@ -98,7 +104,7 @@ def main() -> None:
                 rows.append(row)
                 print(row, flush=True)
     cols = ["run", "verdict", "rho", "linear", "train_s", "boxes", "leaves", "certified", "verify_exit", "verify_s", "ball_R",
-            "ellipsoid_axes", "x0_in_region"]
+            "ellipsoid_axes", "r_p", "x0_in_region"]
     print(table(rows, cols))
     print("machine:", machine())
     print("wrote", write_json("results-" + "-".join(which), {"rows": rows, "machine": machine()}))

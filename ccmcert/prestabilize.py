@@ -84,12 +84,17 @@ def _samples(spec):
     return synthesis.random_samples(spec, _budget(spec.n))
 
 
+def _input_matrices(spec, samples) -> np.ndarray:
+    """B of the LMIs: g at each sample where g varies, else the constant g."""
+    return samples.B if samples.B is not None else np.asarray(spec.g, dtype=float)
+
+
 def _design(spec, samples):
     """The roundest metric with a scale-free margin of half the rate, else a tenth of it, else
     the margin-maximising design (synthesis.py); the last result says why where none is feasible."""
     from . import synthesis
 
-    B, rho = np.asarray(spec.g, dtype=float), spec.certificate.rho
+    B, rho = _input_matrices(spec, samples), spec.certificate.rho
     for extra in (0.5 * rho, 0.1 * rho):
         res = synthesis.conditioned_contraction_lmi(samples.A, B, rho, extra)
         if res.feasible:
@@ -116,7 +121,7 @@ def _ellipsoid(spec, samples) -> Prestabilization | None:
 
     t0 = time.perf_counter()
     half = synthesis.box_half_widths(spec.domain, spec.x_star)
-    res = synthesis.invariant_ellipsoid_lmi(samples.A, np.asarray(spec.g, dtype=float), spec.certificate.rho,
+    res = synthesis.invariant_ellipsoid_lmi(samples.A, _input_matrices(spec, samples), spec.certificate.rho,
                                             spec.u_star, spec.input_bounds, half)
     if not res.feasible:
         return None

@@ -57,6 +57,7 @@ class JacobianSamples:
     points: int                    # grid points per other dependent coordinate
     n_vertices: int                # how many of the samples are enclosure vertices
     covers: bool
+    B: np.ndarray | None = None    # (S, n, m): g at the samples where g varies (None: the constant g)
 
 
 def _open_loop_jacobian(spec) -> ca.SX:
@@ -71,9 +72,11 @@ def _open_loop_jacobian(spec) -> ca.SX:
 
 
 def jacobian_dependencies(spec) -> tuple[int, ...]:
-    """Indices k of the states that df/dx (and, where g varies, u* dg/dx) depends on, read from
-    the CasADi graph."""
+    """Indices k of the states that df/dx (and, where g varies, u* dg/dx and g) depends on, read
+    from the CasADi graph."""
     J = _open_loop_jacobian(spec)
+    if not spec.g_constant:
+        J = ca.horzcat(J, ca.densify(spec.g_xp))
     return tuple(k for k in range(spec.n) if ca.depends_on(J, spec.x[k]))
 
 
@@ -130,6 +133,14 @@ def jacobians_at(spec, x: np.ndarray) -> np.ndarray:
     return J.detach().numpy().astype(np.float64)
 
 
+def input_matrices_at(spec, x: np.ndarray) -> np.ndarray | None:
+    """g at the states x (G, n), nominal parameters: (G, n, m); None for a constant g."""
+    if spec.g_constant:
+        return None
+    xt = torch.as_tensor(np.asarray(x, dtype=np.float64).reshape(-1, spec.n))
+    return spec.plant.g_at(xt).detach().numpy().astype(np.float64)
+
+
 def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int = 6) -> np.ndarray | None:
     """The 2^P vertices of the interval enclosure of df/dx over the box X, P the number
     of entries whose enclosure has positive width; None when P > max_params.
@@ -166,13 +177,13 @@ def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, ver
     if extra is not None:
         x = np.vstack([x, np.asarray(extra, dtype=np.float64).reshape(-1, spec.n)])
     A = jacobians_at(spec, x)
-    # where g varies, B = g(x*) of the design is itself a sample: no set of A's covers X
+    # where g varies, the samples pair A with g at the same state: they cover no more than themselves
     V = enclosure_vertices(spec, domain, max_vertex_params) if vertices and spec.g_constant else None
     if V is not None:
         A = np.concatenate([A, V])
     coords, affine = jacobian_dependencies(spec), affine_coordinates(spec)
     return JacobianSamples(A=A, coords=coords, affine=affine, points=points, n_vertices=0 if V is None else len(V),
-                           covers=spec.g_constant and (affine == coords or V is not None))
+                           covers=spec.g_constant and (affine == coords or V is not None), B=input_matrices_at(spec, x))
 
 
 def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = None) -> JacobianSamples:
@@ -188,7 +199,7 @@ def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = 
         lo, hi = domain[list(coords), 0], domain[list(coords), 1]
         x[1:, list(coords)] = lo + rng.random((count - 1, len(coords))) * (hi - lo)
     return JacobianSamples(A=jacobians_at(spec, x), coords=coords, affine=affine_coordinates(spec), points=0,
-                           n_vertices=0, covers=False)
+                           n_vertices=0, covers=False, B=input_matrices_at(spec, x))
 
 
 # ---------------------------------------------------------------- the solver layer
@@ -241,13 +252,16 @@ def lmi_residual(A_samples: np.ndarray, B: np.ndarray, rho: float, W: np.ndarray
 
 
 def _checked_inputs(A_samples, B, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """A as (S, n, n) and B as (S, n, m): one B for all samples, or one per sample (g(x))."""
     A = np.asarray(A_samples, dtype=np.float64)
     A = A[None] if A.ndim == 2 else A
     B = np.asarray(B, dtype=np.float64)
     if A.ndim != 3 or A.shape[1] != A.shape[2] or A.shape[0] == 0:
         raise ConfigError(f"A_samples must be (S, n, n) with S >= 1, got shape {A.shape}")
-    if B.ndim != 2 or B.shape[0] != A.shape[1]:
-        raise ConfigError(f"B must be (n, m) with n = {A.shape[1]}, got shape {B.shape}")
+    if B.ndim == 2 and B.shape[0] == A.shape[1]:
+        B = np.broadcast_to(B, (A.shape[0],) + B.shape)
+    if B.ndim != 3 or B.shape[:2] != (A.shape[0], A.shape[1]):
+        raise ConfigError(f"B must be (n, m) or (S, n, m) with S = {A.shape[0]}, n = {A.shape[1]}, got shape {B.shape}")
     if not (np.isfinite(A).all() and np.isfinite(B).all() and math.isfinite(rho)):
         raise ConfigError("A_samples, B and rho must be finite")
     return A, B
@@ -310,10 +324,10 @@ def robust_contraction_lmi(A_samples, B, rho: float, w_min: float = 1.0, w_max: 
     A, B = _checked_inputs(A_samples, B, rho)
     if not 0.0 < w_min <= w_max or not y_max > 0.0:
         raise ConfigError(f"need 0 < w_min <= w_max and y_max > 0, got w_min={w_min}, w_max={w_max}, y_max={y_max}")
-    n, m = B.shape
+    n, m = B.shape[1:]
     W, Y, t = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
     eye = np.eye(n)
-    cons = [_contraction_lmi(As, B, rho, W, Y) + t * eye << 0 for As in A]
+    cons = [_contraction_lmi(As, Bs, rho, W, Y) + t * eye << 0 for As, Bs in zip(A, B)]
     cons += [W >> w_min * eye, W << w_max * eye, cp.norm(Y, "fro") <= y_max]
     t0 = time.perf_counter()
     status, solver, trouble = _solve(cp.Problem(cp.Maximize(t), cons))
@@ -357,10 +371,10 @@ def conditioned_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_ma
     relative slack for the verifier whatever the scale of M. Feasible when kappa <= kappa_max."""
     cp = _cvxpy()
     A, B = _checked_inputs(A_samples, B, rho)
-    n, m = B.shape
+    n, m = B.shape[1:]
     W, Y, kappa = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
     eye = np.eye(n)
-    cons = [_contraction_lmi(As, B, rho + extra, W, Y) << 0 for As in A]
+    cons = [_contraction_lmi(As, Bs, rho + extra, W, Y) << 0 for As, Bs in zip(A, B)]
     cons += [W >> eye, W << kappa * eye, kappa <= kappa_max, cp.norm(Y, "fro") <= y_max]
     t0 = time.perf_counter()
     status, solver, trouble = _solve(cp.Problem(cp.Minimize(kappa), cons))
@@ -491,14 +505,14 @@ def invariant_ellipsoid_lmi(A_samples, B, rho: float, u_star, u_bounds, half_wid
     saturates inside it. `margin` is in W-coordinates: lambda_max(Q) <= -margin / lambda_max(W)^2."""
     cp = _cvxpy()
     A, B = _checked_inputs(A_samples, B, rho)
-    n, m = B.shape
+    n, m = B.shape[1:]
     ubar = input_margins(u_star, u_bounds)
     h = np.asarray(half_widths, dtype=np.float64).reshape(-1)
     if ubar.shape[0] != m or h.shape[0] != n or not (np.isfinite(h).all() and (h > 0).all()):
         raise ConfigError(f"need {m} input bounds and {n} positive finite half-widths, got {ubar.shape[0]} and {h.tolist()}")
     W, Y = cp.Variable((n, n), symmetric=True), cp.Variable((m, n))
     eye = np.eye(n)
-    cons = [_contraction_lmi(As, B, rho, W, Y) + margin * eye << 0 for As in A]
+    cons = [_contraction_lmi(As, Bs, rho, W, Y) + margin * eye << 0 for As, Bs in zip(A, B)]
     cons += [cp.bmat([[np.array([[ubar[j] ** 2]]), Y[j:j + 1, :]], [Y[j:j + 1, :].T, W]]) >> 0 for j in range(m)]
     cons += [cp.diag(W) <= h ** 2]
     t0 = time.perf_counter()

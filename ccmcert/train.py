@@ -177,20 +177,35 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
         pre, rep = with_baseline(pre, loop, max_memory, backend)
         if rep is not None and rep.certified and spec.input_bounds is None:
             return loop, pre, rep
-        score = _baseline_score(pre, rep)
+        score = _baseline_score(pre, rep, loop)
         if best is None or score > best[0]:
             best = (score, loop, pre, rep)
     return best[1], best[2], best[3]
 
 
-def _baseline_score(pre: Prestabilization, rep) -> tuple:
+def _baseline_score(pre: Prestabilization, rep, loop=None) -> tuple:
     """How good a linear part is: certified on X first, then (under input limits) the volume of
-    its certified region, else the fraction of X it certifies."""
+    its certified region, else the fraction of X it certifies, and then the fraction of sampled
+    points of X where its linear controller contracts (a design that is right on its samples
+    but not between them, an LMI that ignores sum_j u_j dg_j/dx say, loses there)."""
     if rep is None:
-        return (False, -1.0)
+        return (False, -1.0, 0.0)
     if rep.certified:
-        return (True, pre.baseline.get("region_volume", 0.0))
-    return (False, rep.evidence.get("certified_fraction", 0.0))
+        return (True, pre.baseline.get("region_volume", 0.0), 1.0)
+    return (False, rep.evidence.get("certified_fraction", 0.0), _sampled_contraction(loop))
+
+
+def _sampled_contraction(loop, N: int = 4096) -> float:
+    """The fraction of N seeded points of X where the linear part alone has lambda_max(Q) < 0."""
+    if loop is None:
+        return 0.0
+    from .prestabilize import linear_part
+
+    lin = linear_part(loop)
+    x = sample_domain(lin.plant.domain, lin.plant.x_star, N, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        lam = lin.lambda_max(x)
+    return float((lam < 0).to(DTYPE).mean())
 
 
 def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume,
