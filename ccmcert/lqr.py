@@ -47,7 +47,10 @@ def prestabilizing(spec, rho: float) -> tuple[torch.Tensor, torch.Tensor] | None
         except (np.linalg.LinAlgError, ValueError):
             continue
         if np.all(np.isfinite(K)) and np.all(np.isfinite(X)):
-            return torch.tensor(K, dtype=DTYPE), torch.tensor(X / np.linalg.eigvalsh(X)[-1], dtype=DTYPE)
+            # scaled to lambda_min 1 (as the LMI's metric): M = P'P + eps I then reproduces it for
+            # any condition number (scaled to lambda_max 1, an X with cond > 1/eps lost its
+            # smallest eigenvalues to eps I, and the metric no longer contracted at x*)
+            return torch.tensor(K, dtype=DTYPE), torch.tensor(X / np.linalg.eigvalsh(X)[0], dtype=DTYPE)
     return None
 
 

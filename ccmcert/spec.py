@@ -298,8 +298,8 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     domain = _domain(data["domain"], states, consts, path)
     dyn = _dynamics(data, x, states, m, params, uncertain, domain, path)
     x_star, u_star, g_star = _equilibrium(data["equilibrium"], dyn.f, dyn.g, x, domain, consts, path)
-    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path)
-    disturbance = _disturbance(data.get("disturbance"), n, params, consts, path)
+    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path, uncertain)
+    disturbance = _disturbance(data.get("disturbance"), n, params, consts, path, uncertain)
     kernel = _left_kernel(g_star)
     certificate, controller, train = _settings(data, n, m, domain, kernel, path)
     if certificate.method == "thm2" and dyn.g_p is not None:
@@ -416,11 +416,14 @@ def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> tuple[dict
 
 
 def _refuse_uncertain_names(v: Any, uncertain: dict, path: str, key: str) -> None:
+    """Another parameter, an input bound or the disturbance may not use an uncertain parameter:
+    each is one number, where the parameter is a whole interval."""
     used = {node.id for node in ast.walk(parse_tree(v, path, key)) if isinstance(node, ast.Name)}
     hit = sorted(used & set(uncertain))
     if hit:
-        raise SpecError(path, key, f"{shown(v)} uses the uncertain parameter {hit[0]}: another parameter may "
-                        "use only exact ones (write the expression into f and g)")
+        raise SpecError(path, key, f"{shown(v)} uses the uncertain parameter {hit[0]}: only exact parameters "
+                        "may enter another parameter, an input bound or the disturbance (write the expression "
+                        "into f and g, or give the bound for the worst value)")
 
 
 def _exact_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> float:
@@ -451,12 +454,14 @@ def _uncertain_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: s
         if isinstance(e, float) and not math.isfinite(e):
             raise SpecError(path, key, f"bound {shown(e)} is not a finite number")
         _exact_parameter(e, exact, uncertain, path, key)  # named errors first
+        # the exact value of the expression of float64 numbers, rounded outwards, then one ulp
+        # further: a decimal literal (0.135) lies within half an ulp of the float YAML made of it
         bounds.append(inner_float(exact_constant(e, exact, path, key), upward=(j == 1)))
-    lo, hi = bounds
-    if not lo < hi:
-        raise SpecError(path, key, f"empty or inverted interval [{lo}, {hi}] (a parameter known exactly is "
-                        "written as one number)")
-    nominal = 0.5 * (lo + hi) if nominal_raw is None else _exact_parameter(nominal_raw, exact, uncertain, path,
+    if not bounds[0] < bounds[1]:
+        raise SpecError(path, key, f"empty or inverted interval [{bounds[0]}, {bounds[1]}] (a parameter known "
+                        "exactly is written as one number)")
+    lo, hi = math.nextafter(bounds[0], -math.inf), math.nextafter(bounds[1], math.inf)
+    nominal = 0.5 * (bounds[0] + bounds[1]) if nominal_raw is None else _exact_parameter(nominal_raw, exact, uncertain, path,
                                                                             f"{key}.nominal")
     if not lo <= nominal <= hi:
         raise SpecError(path, f"{key}.nominal", f"{nominal} lies outside the range [{lo}, {hi}]")
@@ -583,7 +588,7 @@ def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, con
 
 
 def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, consts: dict,
-                  path: str) -> np.ndarray | None:
+                  path: str, uncertain: dict | None = None) -> np.ndarray | None:
     """The actuator limits: input name -> [lo, hi] (expressions of the parameters), u* strictly
     inside; an input left out is unbounded. Absent means no limits. Each bound is the expression's
     value in exact arithmetic rounded inwards to a float, then moved inwards by a relative 2^-50,
@@ -604,6 +609,7 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
                 raise SpecError(path, key, f"bound {shown(e)} is not a finite number (leave the input out "
                                 "of input_bounds for no limit)")
             _constant(parse_expr(e, consts, path, key), path, key)  # named errors first
+            _refuse_uncertain_names(e, uncertain or {}, path, key)
             out[inputs.index(k), j] = inner_float(exact_constant(e, params, path, key), upward=(j == 0))
         lo, hi = out[inputs.index(k)]
         if not lo < hi:
@@ -617,7 +623,7 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
     return out
 
 
-def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str) -> dict | None:
+def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncertain: dict | None = None) -> dict | None:
     """disturbance: {matrix: E (n rows of q entries), bound: w}: xdot = f + g u + E w, |w|_2 <= w.
     w is rounded upwards (the tube then covers every disturbance the file allows)."""
     if raw is None:
@@ -635,6 +641,9 @@ def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str) -> dic
             len({len(r) for r in E}) != 1:
         raise SpecError(path, "disturbance.matrix", f"expected {n} rows (one per state) of equally many entries, "
                         f"got {shown(E)}")
+    for i, row in enumerate(E):
+        for j, e in enumerate(row):
+            _refuse_uncertain_names(e, uncertain or {}, path, f"disturbance.matrix[{i}][{j}]")
     matrix = np.array([[_constant(parse_expr(e, consts, path, f"disturbance.matrix[{i}][{j}]"), path,
                                   f"disturbance.matrix[{i}][{j}]") for j, e in enumerate(row)]
                        for i, row in enumerate(E)])
@@ -642,6 +651,7 @@ def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str) -> dic
     if isinstance(w, float) and not math.isfinite(w):
         raise SpecError(path, "disturbance.bound", f"{shown(w)} is not a finite number")
     value = _constant(parse_expr(w, consts, path, "disturbance.bound"), path, "disturbance.bound")
+    _refuse_uncertain_names(w, uncertain or {}, path, "disturbance.bound")
     if value < 0:
         raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(w)}")
     bound = inner_float(exact_constant(w, params, path, "disturbance.bound"), upward=True)

@@ -37,7 +37,8 @@ def disturbance_gain(M: Tensor, E: Tensor) -> float:
     lam = float(torch.linalg.eigvalsh(mid)[-1])
     slack = 16 * q * UNIT * float(mid.norm()) + float(S.rad.sum(-1).max()) + float((S.mid - mid).abs().sum(-1).max())
     top = (max(lam, 0.0) + slack) * (1.0 + gamma(q + 2))
-    return math.sqrt(top) * (1.0 + 2 * UNIT) if math.isfinite(top) else math.inf
+    # (1 + 4u): the square root's rounding, and E's entries as the floats nearest the file's values
+    return math.sqrt(top) * (1.0 + 4 * UNIT) if math.isfinite(top) else math.inf
 
 
 def tube(level: float, r_p: float, rho: float, M: Tensor, E: Tensor, w_bar: float) -> dict:

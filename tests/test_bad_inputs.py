@@ -53,6 +53,8 @@ CASES = [
     ("parameter_nominal_outside.yaml", ["parameters.m.nominal", "0.2", "outside"], {}),
     ("parameter_uses_uncertain.yaml", ["parameters.I", "m*l**2", "uncertain parameter m"], {}),
     ("parameter_interval_not_pair.yaml", ["parameters.m", "[lo, hi]", "[0.14]"], {}),
+    ("input_bound_uses_uncertain.yaml", ["input_bounds.tau", "-6*m", "uncertain parameter m"], {}),
+    ("disturbance_uses_uncertain.yaml", ["disturbance.matrix[1][0]", "1/m", "uncertain parameter m"], {}),
     ("disturbance_wrong_shape.yaml", ["disturbance.matrix", "2 rows", "[[0], [1], [1]]"], {}),
     ("disturbance_negative_bound.yaml", ["disturbance.bound", "non-negative", "-0.1"], {}),
     ("disturbance_unknown_key.yaml", ["disturbance.gain", "unknown key"], {}),

@@ -223,8 +223,10 @@ def uncertain_cert(tmp_path_factory):
 
 def test_uncertain_certificate_states_the_box_and_the_equilibrium_ball(uncertain_cert):
     cert = load_certificate(uncertain_cert)
-    assert cert.parameters["m"] == (0.135, 0.165) and cert.parameters["grav"] == (9.81, 9.81)
-    assert cert.record.parameters == {"m": [0.135, 0.165], "c": [0.09, 0.11]}
+    lo, hi = cert.parameters["m"]
+    assert lo < 0.135 and hi > 0.165 and hi - lo < 0.03 + 1e-15  # outwards by an ulp
+    assert cert.parameters["grav"] == (9.81, 9.81)
+    assert cert.record.parameters == {k: list(v) for k, v in cert.system.uncertain.items()} and len(cert.record.parameters) == 2
     roa = cert.record.roa
     r_p = roa["equilibrium_radius_M"]
     assert 0 < r_p < math.sqrt(roa["ellipsoid"]["level"])  # the equilibrium ball lies inside the region
@@ -290,8 +292,9 @@ def test_parameter_bounds_are_rounded_outwards():
     from fractions import Fraction
 
     assert Fraction(lo) <= Fraction(1, 3) and Fraction(hi) >= Fraction(2, 3)
-    spec = loads_system(scalar_yaml((0.1, 0.3), 0.5).replace("a: [0.1, 0.3]", "a: {range: [0, 1], nominal: 0.25}"))
-    assert spec.parameters["a"] == 0.25 and spec.uncertain["a"] == (0.0, 1.0)
+    spec = loads_system(scalar_yaml((0.1, 0.3), 0.5).replace("a: [0.1, 0.3]", "a: {range: [0.135, 1], nominal: 0.25}"))
+    lo, hi = spec.uncertain["a"]
+    assert spec.parameters["a"] == 0.25 and Fraction(lo) <= Fraction(135, 1000) and hi >= 1.0
 
 
 def test_theorem2_refuses_a_state_dependent_g():
