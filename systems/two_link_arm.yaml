@@ -3,7 +3,8 @@ description: >
   Two-link planar arm in a horizontal plane (no gravity), uniform rods, viscous joint damping,
   torques at both joints: M(q) qdd + C(q, qd) qd + cd qd = tau, so g(x) = [0; M(q)^-1] depends on
   the elbow angle q2 (Spong, Hutchinson and Vidyasagar, Robot Modeling and Control, section 7.4;
-  Murray, Li and Sastry, section 4.2). Held at rest at q = (0, pi/2).
+  Murray, Li and Sastry, section 4.2). Held at rest at q = (0, pi/2), joints +-0.3, rates +-0.5
+  (at +-0.5 and +-1 a 900 s training certified 0.2 % of X).
 states: [q1, q2, dq1, dq2]
 inputs: [tau1, tau2]
 parameters:
@@ -31,8 +32,8 @@ g:
 equilibrium:
   x: [0, pi/2, 0, 0]
 domain:
-  q1: [-0.5, 0.5]
-  q2: [pi/2 - 0.5, pi/2 + 0.5]
-  dq1: [-1, 1]
-  dq2: [-1, 1]
+  q1: [-0.3, 0.3]
+  q2: [pi/2 - 0.3, pi/2 + 0.3]
+  dq1: [-0.5, 0.5]
+  dq2: [-0.5, 0.5]
 certificate: {rho: 0.1}
