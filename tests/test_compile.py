@@ -266,10 +266,12 @@ def test_system_dynamics_against_casadi(system):
     H = dyn.hessian(Xt).numpy()
     assert H.shape == (len(X), n, n, n)
     np.testing.assert_allclose(H, _hessian_casadi(h_fns, X), rtol=RTOL, atol=ATOL)
-    # the closed loop f + g u and the equilibrium
+    # the closed loop f + g(x) u (g at the nominal parameters) and the equilibrium
     u = rng.normal(size=(len(X), spec.m))
+    g_nominal = spec.g_xp if spec.p.numel() == 0 else ca.substitute(spec.g_xp, spec.p, ca.DM(dyn.p_nominal.numpy()))
+    G = casadi_eval(ca.Function("g", [spec.x], [ca.densify(ca.SX(g_nominal))]), X)  # (B, n, m)
     np.testing.assert_allclose(dyn.closed_loop(Xt, torch.tensor(u, dtype=F64)).numpy(),
-                               casadi_eval(f_fn, X)[:, :, 0] + u @ np.array(spec.g).T, rtol=RTOL, atol=1e-12)
+                               casadi_eval(f_fn, X)[:, :, 0] + np.einsum("bij,bj->bi", G, u), rtol=RTOL, atol=1e-12)
     xs = torch.tensor(np.array(spec.x_star)[None], dtype=F64)
     us = torch.tensor(np.array(spec.u_star)[None], dtype=F64)
     assert float(dyn.closed_loop(xs, us).abs().max()) < 1e-12
@@ -295,7 +297,7 @@ def test_system_interval_enclosures(system, rel):
     rh = dyn.hessian_box(box)
     assert rh.lo.shape == (20, n, n, n)
     assert_encloses(rh, _hessian_casadi(h_fns, flat).reshape(20, 6, n, n, n), P, f"{spec.name} d2f/dx2")
-    if rel == 0.0:  # a point box: the enclosure is tight around the value
+    if rel == 0.0 and not spec.uncertain:  # a point box: the enclosure is tight around the value
         for r in (rf, rj, rh):
             assert float((r.hi - r.lo).max()) < 1e-9
 

@@ -33,6 +33,11 @@ SYSTEMS = ["pendulum", "inverted_pendulum", "vanderpol", "manchester3d", "couple
 runner = CliRunner()
 
 
+# A leaf margin large enough that the pendulum's proof has 25 leaves: 0.45 lambda_max(M) of its
+# Riccati metric (scaled to lambda_min 1, lambda_max 61.57).
+DELTA = 27.7
+
+
 @pytest.fixture(autouse=True)
 def eager(monkeypatch, one_thread):
     monkeypatch.setattr(parallel, "EAGER", True)
@@ -83,14 +88,14 @@ def lent_pool(pool, monkeypatch):
 
 @pytest.fixture(scope="module")
 def pendulum_cert(tmp_path_factory):
-    """A certificate of the shipped pendulum with a large leaf margin (delta = 0.45), so that its
+    """A certificate of the shipped pendulum with a large leaf margin (delta = DELTA), so that its
     proof has 25 leaves (with the shipped delta a single leaf, X itself, leaves nothing to
     spread): the linear controller's proof, written as `train` writes a record."""
     data = yaml.safe_load((ROOT / "systems/pendulum.yaml").read_text())
-    data["certificate"]["delta"] = 0.45
+    data["certificate"]["delta"] = DELTA
     spec = loads_system(yaml.safe_dump(data, sort_keys=False), "pendulum-delta.yaml")
     loop, _ = build_loop(spec)
-    report = region_search(loop, loop.plant.domain, 0.45, 20_000, 30)
+    report = region_search(loop, loop.plant.domain, DELTA, 20_000, 30)
     rec, final = record_from_training(spec, TrainResult(loop, report, None), 0)
     assert final.report.certified and report.proof.n_leaves > 8
     out = tmp_path_factory.mktemp("par") / "p.pt"
@@ -137,8 +142,8 @@ def test_pool_search_is_the_single_process_search(name, pool):
 def test_pool_recheck_is_the_single_process_recheck(pool):
     spec = load_system(ROOT / "systems/pendulum.yaml")
     loop, _ = build_loop(spec)
-    obs = [Contraction(loop, 0.45)]  # a large margin: a proof of 25 leaves
-    found = region_search(loop, loop.plant.domain, 0.45, 2000, 30, evaluator=InProcess(4))
+    obs = [Contraction(loop, DELTA)]  # a large margin: a proof of 25 leaves
+    found = region_search(loop, loop.plant.domain, DELTA, 2000, 30, evaluator=InProcess(4))
     assert found.certified and found.proof.n_leaves > 8
     one = recheck(obs, loop.plant.domain, found.proof, loop.rho, evaluator=InProcess(4))
     ev = parallel.ProcessPool(4, pool)
@@ -312,7 +317,7 @@ def test_a_short_run_does_not_wait_for_starting_workers():
     procs = list(local._ex._processes.values())
     local.close()  # the worker is still importing torch: closing stops it (no timing asserted:
     for p in procs:  # speed belongs in bench/parallel.py, and this machine may be loaded)
-        p.join(timeout=10)
+        p.join(timeout=60)  # generous: a loaded 2-core CI machine may take seconds to reap it
         assert not p.is_alive()
 
 
