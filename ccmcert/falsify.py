@@ -62,7 +62,8 @@ def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int
     # the float values rank the candidates; the best few are then bounded soundly from below
     order = torch.argsort(lam_c, descending=True)[:64]
     order = order[lam_c[order] > 0]  # a float value <= 0 is never a counterexample (a second guard)
-    pick = lambda j: None if p_c is None else p_c[j].tolist()  # noqa: E731
+    def pick(j: int) -> list | None:
+        return None if p_c is None else p_c[j].tolist()
     if order.numel() == 0:
         j = int(lam_c.argmax())
         return {"samples": int(x.shape[0]), "worst_x": cand[j].tolist(), "worst_p": pick(j),

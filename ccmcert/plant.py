@@ -18,9 +18,9 @@ import casadi as ca
 import torch
 
 from . import affine as af
+from . import interval as iv
 from ._rounding import UNIT, up_sum
 from .compile import CompiledExpr
-from . import interval as iv
 from .errors import UnsupportedOpError
 from .interval import Interval
 

@@ -30,10 +30,10 @@ import torch
 
 from . import equilibrium
 from . import interval as iv
-from ._rounding import UNIT, eig_slack, gamma
+from ._rounding import UNIT, gamma
 from .limits import input_level
-from .tube import GROW, SHRINK, shaded, tube
 from .loop import ClosedLoop
+from .tube import GROW, SHRINK, shaded, tube
 
 DTYPE = torch.float64
 Tensor = torch.Tensor

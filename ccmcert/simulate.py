@@ -575,8 +575,9 @@ def _tube(cert, disturbance: bool) -> tuple[dict | None, list]:
         raise ConfigError("--disturbance: the certificate states no tube (it needs a constant metric and an "
                           "ellipsoid region)")
     if not tube["fits"]:
-        return tube, [f"the disturbance bound {tube['bound']:g} is above the largest the region tolerates "
-                      f"({tube['w_max']:.4g}): the tube does not fit, so trajectories are not checked against it"]
+        why = (f"the disturbance bound {tube['bound']:g} is above the largest the region tolerates "
+               f"({tube['w_max']:.4g}): the tube does not fit, so trajectories are not checked against it")
+        return tube, [why]
     return tube, []
 
 

@@ -238,7 +238,7 @@ def test_uncertain_certificate_states_the_box_and_the_equilibrium_ball(uncertain
         for c_ in (0.09, 0.11):
             p = torch.tensor([[m_, c_]], dtype=D)
 
-            def omega_dot(th):
+            def omega_dot(th, p=p):
                 x = torch.tensor([[th, 0.0]], dtype=D)
                 with torch.no_grad():
                     return float(loop.xdot(x, p)[0, 1])
@@ -258,7 +258,7 @@ def test_uncertain_trajectories_from_the_region_converge_near_x_star(uncertain_c
     z = torch.randn(6, 2, generator=gen, dtype=D)
     starts = R.center + math.sqrt(R.level) * 0.99 * (z / z.norm(dim=-1, keepdim=True)) @ L.T
     for x0, p in zip(starts, loop.plant.sample_parameters(6, gen)):
-        def F(t, y):
+        def F(t, y, p=p):
             with torch.no_grad():
                 return loop.xdot(torch.tensor(y, dtype=D)[None], p[None])[0].numpy()
         sol = solve_ivp(F, (0.0, 20.0), x0.numpy(), rtol=1e-9, atol=1e-11)
