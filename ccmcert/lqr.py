@@ -47,11 +47,19 @@ def prestabilizing(spec, rho: float) -> tuple[torch.Tensor, torch.Tensor] | None
         except (np.linalg.LinAlgError, ValueError):
             continue
         if np.all(np.isfinite(K)) and np.all(np.isfinite(X)):
-            # scaled to lambda_min 1 (as the LMI's metric): M = P'P + eps I then reproduces it for
-            # any condition number (scaled to lambda_max 1, an X with cond > 1/eps lost its
-            # smallest eigenvalues to eps I, and the metric no longer contracted at x*)
-            return torch.tensor(K, dtype=DTYPE), torch.tensor(X / np.linalg.eigvalsh(X)[0], dtype=DTYPE)
+            return torch.tensor(K, dtype=DTYPE), torch.tensor(_scaled(X, spec.certificate.eps), dtype=DTYPE)
     return None
+
+
+def _scaled(X: np.ndarray, eps: float) -> np.ndarray:
+    """The Riccati matrix scaled to lambda_max 1, or, where that leaves lambda_min below 1.5 eps,
+    to lambda_min 1.5 eps: the metric M = P'P + eps I reproduces it only while lambda_min > eps
+    (below, the small eigenvalues were lost to eps I, and the metric of an X with condition
+    number above 1/eps no longer contracted at x*: quadrotor2d, cond 663)."""
+    ev = np.linalg.eigvalsh(X)
+    M0 = X / ev[-1]
+    low = ev[0] / ev[-1]
+    return M0 * (1.5 * eps / low) if low < 1.5 * eps else M0
 
 
 def plain_gain(spec) -> np.ndarray:

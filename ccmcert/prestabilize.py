@@ -33,6 +33,7 @@ from .errors import ConfigError
 DTYPE = torch.float64
 BASELINE_MAX_BOXES = 20_000
 BASELINE_TIME = 30.0  # seconds the verifier may spend on the linear baseline
+PROBE_MAX_BOXES, PROBE_TIME = 2_000, 1.5  # auto's LQR-first probe: certified at once, or on to the LMI
 
 
 @dataclass(frozen=True)
@@ -184,20 +185,22 @@ def linear_part(loop):
     return ClosedLoop(loop.plant, ctrl, loop.metric, loop.rho)
 
 
-def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, backend=None):
+def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, backend=None, probe: bool = False):
     """The verifier on the linear controller alone (`linear_part`), on X, on the workers of
     `backend` (ccmcert.parallel.Backend) if given; returns the prestabilization with the
-    baseline's summary, and the verifier's report (None without a linear part)."""
+    baseline's summary, and the verifier's report (None without a linear part). `probe` gives
+    it the small budget of auto's LQR-first check (PROBE_MAX_BOXES, PROBE_TIME)."""
     from .obligations import Contraction
     from .search import region_search
 
     if pre.K is None:
         return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
     cert = loop.plant.spec.certificate
-    lin, budget = linear_part(loop), min(cert.max_boxes, BASELINE_MAX_BOXES)
+    lin, budget = linear_part(loop), min(cert.max_boxes, PROBE_MAX_BOXES if probe else BASELINE_MAX_BOXES)
     evaluator = None if backend is None else backend.evaluator([Contraction(lin, cert.delta)], loop.plant.n, budget,
                                                                max_memory)
-    rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth, time_limit=BASELINE_TIME,
+    rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth,
+                        time_limit=PROBE_TIME if probe else BASELINE_TIME,
                         max_memory=max_memory, evaluator=evaluator)
     ev = rep.evidence
     baseline = {"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,

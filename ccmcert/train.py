@@ -168,7 +168,7 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
     if spec.controller.prestabilize == "auto" and spec.input_bounds is None:
         # LQR first: where its linear controller alone certifies X (about 0.01 s), no SDP is solved
         loop, pre = build_loop(spec, seed, lqr_first(spec))
-        pre, rep = with_baseline(pre, loop, max_memory, backend)
+        pre, rep = with_baseline(pre, loop, max_memory, backend, probe=True)
         if rep is not None and rep.certified:
             return loop, pre, rep
     best = None

@@ -33,9 +33,9 @@ SYSTEMS = ["pendulum", "inverted_pendulum", "vanderpol", "manchester3d", "couple
 runner = CliRunner()
 
 
-# A leaf margin large enough that the pendulum's proof has 25 leaves: 0.45 lambda_max(M) of its
-# Riccati metric (scaled to lambda_min 1, lambda_max 61.57).
-DELTA = 27.7
+# A leaf margin large enough that the pendulum's proof has 25 leaves (its Riccati metric has
+# lambda_max 1).
+DELTA = 0.45
 
 
 @pytest.fixture(autouse=True)
