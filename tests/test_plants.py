@@ -386,3 +386,13 @@ def test_simulate_disturbance_needs_one_in_the_file(uncertain_cert):
 
     with pytest.raises(ConfigError, match="declares no disturbance"):
         simulate(load_certificate(uncertain_cert), n=2, disturbance=True)
+
+
+def test_the_once_refused_g_of_x_file_is_a_valid_system():
+    from ccmcert.spec import load_system
+
+    spec = load_system(ROOT / "tests" / "systems" / "g_depends_on_x.yaml")
+    assert not spec.g_constant
+    x = torch.tensor([[math.pi / 4, 0.0], [1.0, 0.5]], dtype=D)
+    g = spec.plant.g_at(x)
+    assert torch.allclose(g[:, 1, 0], x[:, 0] / (0.15 * 0.5**2))
