@@ -158,6 +158,11 @@ def simulation_info(res, output, csv_path, rows, rel_tol: float) -> Table:
     if res.rate is not None:
         info.add_row("certified bound", f"|x(t)-x*| <= {res.overshoot:.4g} exp(-{res.rate:g} t) |x(0)-x*| "
                      f"(tolerance {rel_tol:g} relative + integration error estimate)")
+    if res.disturbance is not None:
+        d = res.disturbance
+        info.add_row("disturbance", f"|w| = {d['bound']:g} at every step, pushing |x - x*|_M up; certified tube "
+                     f"|x(t)-x*|_M <= exp(-{res.rate:g} t) |x(0)-x*|_M + {d['tube_radius_M']:.4g}"
+                     if d["fits"] else f"|w| = {d['bound']:g}: above w_max = {d['w_max']:.4g}, nothing is claimed")
     if res.baseline_gain is not None:
         info.add_row("LQR gain K", str([[round(v, 4) for v in r] for r in res.baseline_gain]))
     nn_conv = sum(tr.converged for tr in res.trajectories)

@@ -396,3 +396,16 @@ def test_the_once_refused_g_of_x_file_is_a_valid_system():
     x = torch.tensor([[math.pi / 4, 0.0], [1.0, 0.5]], dtype=D)
     g = spec.plant.g_at(x)
     assert torch.allclose(g[:, 1, 0], x[:, 0] / (0.15 * 0.5**2))
+
+
+def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert, tmp_path):
+    import inspect
+
+    runner = CliRunner(mix_stderr=False) if "mix_stderr" in inspect.signature(CliRunner.__init__).parameters \
+        else CliRunner()
+    r = runner.invoke(app, ["simulate", str(disturbed_cert), "--disturbance", "--n", "3", "-o", str(tmp_path / "t.png")])
+    assert r.exit_code == 0, r.output[-2000:]
+    flat = " ".join(r.output.split())
+    assert "pushing |x - x*|_M up" in flat and "tube" in flat and (tmp_path / "t.png").stat().st_size > 0
+    r = runner.invoke(app, ["simulate", str(uncertain_cert), "--disturbance", "--n", "3"])
+    assert r.exit_code == 2 and "declares no disturbance" in " ".join(r.stderr.split())
