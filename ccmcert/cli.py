@@ -419,6 +419,8 @@ def simulate(
     seed: int = typer.Option(0, "--seed", help="Seed of the sampled initial states."),
     disturbance: bool = typer.Option(False, "--disturbance", help="Add the system file's disturbance E w at its "
                                      "bound, pushing |x - x*|_M up as fast as it can, and check the certified tube."),
+    parameters: str = typer.Option("nominal", "--parameters", help="nominal, or sampled: each start at its own "
+                                   "value of the uncertain parameters (the box's corners first)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Simulate the certified closed loop and check the certified bound along each trajectory.
@@ -436,7 +438,8 @@ def simulate(
         cert = artifact.load_certificate(certificate)
         points = [sim.parse_point(p, cert.system.n) for p in (x0 or [])]
         res = sim.simulate(cert, x0=points, n=n, source=source, t_final=t_final, compare=compare, seed=seed,
-                           dt=dt, progress=RichProgress(err if as_json else out), disturbance=disturbance)
+                           dt=dt, progress=RichProgress(err if as_json else out), disturbance=disturbance,
+                           parameters=parameters)
         if output is not None:
             figures.plot(cert, res, output)
         rows = sim.write_csv(res, csv_path) if csv_path is not None else None

@@ -14,6 +14,10 @@ from the same states gives the error estimate e(t) = |x_dt(t) - x_2dt(t)|, which
 fourth-order method over-estimates the error of the dt solution about 15-fold. The
 bound is checked at every step time with tolerance 1e-6 relative + e(t) + 1e-12.
 
+With `parameters="sampled"` (`--parameters sampled`) each start runs at its own value of the
+uncertain parameters (the box's corners first, then uniform); the claim checked is the same
+(its equilibrium offset holds for every value of the box).
+
 With `disturbance=True` (`--disturbance`) the system file's disturbance E w, |w| <= w_bar, acts
 at its bound in the direction that pushes |x - x*|_M up fastest, w = w_bar E'M d / |E'M d|
 (d = x - x*: the worst case of the tube's argument, ccmcert.tube), and the claim checked is the
@@ -45,6 +49,7 @@ DTYPE = torch.float64
 CONTROLLERS = ("nn", "lqr", "open-loop")
 COMPARE = ("lqr", "open-loop", "none")
 SOURCES = ("roa", "domain")
+PARAMETERS = ("nominal", "sampled")
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 DIVERGED_NORM = 1e6            # |x| above this (or NaN) stops a trajectory as diverged
 REL_TOL, ABS_TOL = 1e-6, 1e-12  # slack of the bound check, on top of the integration error estimate
@@ -126,6 +131,7 @@ class SimulationResult:
     warnings: list = field(default_factory=list)
     seconds: float = 0.0
     disturbance: dict | None = None  # the certified tube the runs were checked against (ccmcert.tube)
+    parameter_values: dict | None = None  # uncertain parameter -> its value per start (None: nominal)
 
     @property
     def violations(self) -> list:
@@ -144,7 +150,8 @@ class SimulationResult:
                 "trajectories": [t.summary() for t in self.trajectories],
                 "baseline": [t.summary() for t in self.baseline],
                 "violations": [t.index for t in self.violations], "ok": self.ok,
-                "warnings": self.warnings, "seconds": self.seconds, "disturbance": self.disturbance}
+                "warnings": self.warnings, "seconds": self.seconds, "disturbance": self.disturbance,
+                "parameter_values": self.parameter_values}
 
 
 # --------------------------------------------------------------- baselines
@@ -455,9 +462,9 @@ def _disturbance_push(cert):
     return push
 
 
-def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int, push=None):
+def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int, push=None, P=None):
     """xdot for the main runs, and for the main and companion runs stacked (plus the
-    disturbance push(x), where given)."""
+    disturbance push(x), where given; with the parameters P[i] for start i, where given)."""
     plant, m = cert.system.plant, cert.system.m
 
     def rhs_for(idx_groups):
@@ -465,7 +472,8 @@ def _right_hand_sides(cert, ctrls: dict, names: list, groups: list, B: int, push
             u = torch.empty(x.shape[0], m, dtype=DTYPE)
             for k, idx in idx_groups:
                 u[idx] = ctrls[names[k]](x[idx])
-            xdot = plant.closed_loop(x, u)
+            p = None if P is None else P[torch.arange(x.shape[0]) % P.shape[0]]  # rows: controller, then start
+            xdot = plant.closed_loop(x, u, p)
             return xdot if push is None else xdot + push(x)
         return rhs
     C = len(names)
@@ -581,12 +589,23 @@ def _tube(cert, disturbance: bool) -> tuple[dict | None, list]:
     return tube, []
 
 
+def _parameter_values(cert, parameters: str, N: int, seed: int) -> torch.Tensor | None:
+    """The uncertain parameters of each start: None (nominal), or sampled in the box, corners first."""
+    if parameters not in PARAMETERS:
+        raise ConfigError(f"--parameters {parameters!r}: allowed: {', '.join(PARAMETERS)}")
+    plant = cert.system.plant
+    if parameters == "nominal" or not plant.uncertain:
+        return None
+    return plant.sample_parameters(N, torch.Generator().manual_seed(seed + 7))
+
+
 def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "roa",
              t_final: float | None = None, compare: str = "none", seed: int = 0, dt: float | None = None,
-             progress=None, disturbance: bool = False) -> SimulationResult:
+             progress=None, disturbance: bool = False, parameters: str = "nominal") -> SimulationResult:
     """Roll out the certificate's closed loop (and a baseline) from given and/or sampled
-    initial states, under the file's disturbance with `disturbance`; check the certified
-    bound along each (module docstring)."""
+    initial states, under the file's disturbance with `disturbance`, at the nominal
+    parameters or (`parameters="sampled"`) at a value of the parameter box per start; check
+    the certified bound along each (module docstring)."""
     progress = progress or NullProgress()
     t_start = time.time()
     if source not in SOURCES:
@@ -606,7 +625,8 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
     groups = [torch.arange(k * N, (k + 1) * N) for k in range(len(names))]
     Xc = X0.repeat(len(names), 1)  # rows: controller-major, then start
     push = _disturbance_push(cert) if tube is not None else None
-    rhs_main, rhs_both = _right_hand_sides(cert, ctrls, names, groups, Xc.shape[0], push)
+    P = _parameter_values(cert, parameters, N, seed)
+    rhs_main, rhs_both = _right_hand_sides(cert, ctrls, names, groups, Xc.shape[0], push, P)
     checks = _Checks(Xc, plant.x_star, cert.domain, claim)
     samples, err_max, err_nan = _integrate(cert, rhs_main, rhs_both, Xc, h, steps, checks, progress)
     T, XS = np.array(samples.t), torch.stack(samples.x)  # (S,), (S, B, n)
@@ -626,7 +646,8 @@ def simulate(cert, x0: list | None = None, n: int | None = None, source: str = "
         rate=claim.rate if claim else None, overshoot=claim.kappa if claim else None, region=roa,
         sampled_from=sampled_from, t_final=float(t_final), dt=h, steps=steps, integrator=integrator,
         compare=compare, trajectories=trajs["nn"], baseline=trajs[names[1]] if len(names) > 1 else [],
-        baseline_gain=gain, warnings=warnings + more, seconds=time.time() - t_start, disturbance=tube)
+        baseline_gain=gain, warnings=warnings + more, seconds=time.time() - t_start, disturbance=tube,
+        parameter_values=None if P is None else {k: P[:, j].tolist() for j, k in enumerate(plant.parameters)})
 
 
 # ---------------------------------------------------------------------- CSV

@@ -409,3 +409,18 @@ def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert
     assert "pushing |x - x*|_M up" in flat and "tube" in flat and (tmp_path / "t.png").stat().st_size > 0
     r = runner.invoke(app, ["simulate", str(uncertain_cert), "--disturbance", "--n", "3"])
     assert r.exit_code == 2 and "declares no disturbance" in " ".join(r.stderr.split())
+
+
+def test_simulate_at_sampled_parameters_holds_the_claim(uncertain_cert):
+    from ccmcert.simulate import simulate
+
+    cert = load_certificate(uncertain_cert)
+    res = simulate(cert, n=8, parameters="sampled", t_final=20.0)
+    assert res.ok
+    m = res.parameter_values["m"]
+    lo, hi = cert.parameters["m"]
+    assert min(m) == lo and max(m) == hi and len(m) == 8  # the corners come first
+    R, r_p = cert.region_of_attraction, cert.record.roa["equilibrium_radius_M"]
+    ends = np.array([tr.x[-1] for tr in res.trajectories]) - R.center.numpy()
+    d = np.sqrt(np.einsum("bi,ij,bj->b", ends, R.matrix.numpy(), ends))
+    assert (d <= r_p).all() and d.max() > 1e-3  # the equilibria moved with m, inside the ball
