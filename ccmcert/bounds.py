@@ -41,16 +41,15 @@ def q_enclosure_at(loop: ClosedLoop, x: Tensor, p: Interval | None = None) -> In
     value of Q(x), which may cancel terms far larger than itself. The uncertain parameters range
     over `p` (B, P), or without it over their whole box (a positive lower bound then holds for
     every parameter value)."""
-    plant, ctrl = loop.plant, loop.controller
+    plant = loop.plant
     box = Interval(x, x)
-    du, _ = jacobian_natural(ctrl, box)
-    if plant.g_varies:
-        u = controller_value_box(ctrl, box)
-        A = iv.add(iv.add(plant.jacobian_box(box, p), plant.input_jacobian_box(box, u, p)),
-                   iv.matmul(plant.g_box(box, p), du))
+    du, _ = jacobian_natural(loop.controller, box)
+    t = _input_terms(loop, box, p)
+    if t is not None:
+        A = iv.add(iv.add(plant.jacobian_box(box, p), t.dgu), iv.matmul(t.G, du))
     else:
         A = iv.add(plant.jacobian_box(box, p), iv.matmul_point(plant.g, du))
-    me = loop.metric.enclose(box, loop.flow_box(box, p))
+    me = loop.metric.enclose(box, _flow(loop, box, p, t))
     return me.plus_mdot(iv.add(iv.sym(me.times(A)), iv.scale(2.0 * loop.rho, me.M)))
 
 
@@ -77,6 +76,29 @@ def lambda_max_lower(Q: Interval) -> Tensor:
     return torch.where(finite & torch.isfinite(low), low, torch.full_like(low, -math.inf))
 
 
+@dataclass(frozen=True)
+class _InputTerms:
+    """Where g varies, over the boxes: g's enclosure G, u's enclosure and sum_j u_j dg_j/dx."""
+
+    G: Interval
+    u: Interval
+    dgu: Interval
+
+
+def _input_terms(loop: ClosedLoop, box: Interval, p: Interval | None = None) -> _InputTerms | None:
+    """The enclosures of the terms a varying g adds to A(x) (None for a constant g)."""
+    plant = loop.plant
+    if not plant.g_varies:
+        return None
+    u = controller_value_box(loop.controller, box)
+    return _InputTerms(plant.g_box(box, p), u, plant.input_jacobian_box(box, u, p))
+
+
+def _flow(loop: ClosedLoop, box: Interval, p: Interval | None, t: _InputTerms | None):
+    """The flow over the boxes for the metric's Mdot, reusing g's and u's enclosures where computed."""
+    return loop.flow_box(box, p, g=None if t is None else t.G, u=None if t is None else t.u)
+
+
 # ------------------------------------------------- the structured region test
 
 
@@ -92,6 +114,7 @@ class _Enclosures:
     df_aff: af.Affine | None
     du_aff: af.Affine | None
     g: Tensor
+    terms: _InputTerms | None = None  # where g varies (reused by the metric's Mdot)
 
 
 @dataclass(frozen=True)
@@ -126,14 +149,13 @@ def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool)
     if du_aff is not None:
         du = intersect(du, du_aff.interval())
     df_aff = plant.jacobian_affine(box) if affine else None
-    if not plant.g_varies:
+    t = _input_terms(loop, box)
+    if t is None:
         return _Enclosures(df, du, df_aff, du_aff, plant.g)
     # A = df/dx + sum_j u_j dg_j/dx + g(x) du/dx = [df/dx + sum_j u_j dg_j/dx + (g(x) - g_c) du/dx] + g_c du/dx
-    G = plant.g_box(box)
-    g_c = torch.where(torch.isfinite(G.mid), G.mid, torch.zeros_like(G.mid))
-    rest = iv.add(plant.input_jacobian_box(box, controller_value_box(ctrl, box)),
-                  iv.matmul(iv.sub(G, iv.point(g_c)), du))
-    return _Enclosures(iv.add(df, rest), du, _plus_interval(df_aff, rest), du_aff, g_c)
+    g_c = torch.where(torch.isfinite(t.G.mid), t.G.mid, torch.zeros_like(t.G.mid))
+    rest = iv.add(t.dgu, iv.matmul(iv.sub(t.G, iv.point(g_c)), du))
+    return _Enclosures(iv.add(df, rest), du, _plus_interval(df_aff, rest), du_aff, g_c, t)
 
 
 def _plus_interval(a: af.Affine | None, r: Interval) -> af.Affine | None:
@@ -178,7 +200,7 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     # The metric at the centre; for a state-dependent metric the enclosed remainder
     # Sym[(M - Mc) A] + Mdot + 2 rho (M - Mc) goes into the radius (centred form).
     Mc, rem = loop.metric.centred(box, box.mid, lambda: iv.add(e.df, iv.matmul_point(g, e.du)), loop.rho,
-                                  lambda: loop.flow_box(box))
+                                  lambda: _flow(loop, box, None, e.terms))
     # Two centres, each box keeping the smaller bound: the intervals' midpoints (best on wide
     # boxes, where the value at the box centre may sit far from the middle of an interval),
     # and the affine forms' centres (best on small boxes, where the affine radius is second order).

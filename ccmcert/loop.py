@@ -53,12 +53,16 @@ class ClosedLoop:
     def lambda_max(self, x: Tensor, p: Tensor | None = None) -> Tensor:
         return torch.linalg.eigvalsh(self.q_matrix(x, p))[..., -1]
 
-    def flow_box(self, box: Interval, p: Interval | None = None) -> FlowBox:
+    def flow_box(self, box: Interval, p: Interval | None = None, g: Interval | None = None,
+                 u: Interval | None = None) -> FlowBox:
         """f over each box, g (a matrix, or its enclosure where it varies), and u's enclosure on
-        demand: what the metric's Mdot needs."""
+        demand: what the metric's Mdot needs. `g` and `u`, where given, are those enclosures
+        already computed over the same boxes (the caller's, reused)."""
         plant = self.plant
-        g = plant.g_box(box, p) if plant.g_varies else plant.g
-        return FlowBox(plant.f_box(box, p), g, lambda: controller_value_box(self.controller, box))
+        if plant.g_varies and g is None:
+            g = plant.g_box(box, p)
+        u_box = (lambda: u) if u is not None else (lambda: controller_value_box(self.controller, box))
+        return FlowBox(plant.f_box(box, p), g if plant.g_varies else plant.g, u_box)
 
     def residual(self, p: Interval | None = None) -> float:
         """A sound bound of |f(x*) + g(x*) u(x*)|_2 over the parameter box `p` (None: all of it;
