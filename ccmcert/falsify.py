@@ -31,6 +31,15 @@ def confirmed_lower(loop: ClosedLoop, x: torch.Tensor, p: torch.Tensor | None = 
         return lambda_max_lower(q_enclosure_at(loop, x, None if p is None else Interval(p, p)))
 
 
+def parameters_named(plant, p: list | None) -> tuple[str, dict]:
+    """A counterexample's parameters for its report: the phrase after "at x = ..." ("" where none
+    is uncertain) and the evidence that names them (`counterexample_parameters`)."""
+    if p is None:
+        return "", {}
+    named = dict(zip(plant.parameters, p))
+    return f" with the parameters {named}", {"counterexample_parameters": named}
+
+
 def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch.Generator) -> torch.Tensor:
     """Uniform in a bounded box; an unbounded side samples x* + 10 * Cauchy-like spread."""
     n = domain.shape[0]

@@ -588,7 +588,7 @@ def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, con
 
 
 def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, consts: dict,
-                  path: str, uncertain: dict | None = None) -> np.ndarray | None:
+                  path: str, uncertain: dict) -> np.ndarray | None:
     """The actuator limits: input name -> [lo, hi] (expressions of the parameters), u* strictly
     inside; an input left out is unbounded. Absent means no limits. Each bound is the expression's
     value in exact arithmetic rounded inwards to a float, then moved inwards by a relative 2^-50,
@@ -609,7 +609,7 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
                 raise SpecError(path, key, f"bound {shown(e)} is not a finite number (leave the input out "
                                 "of input_bounds for no limit)")
             _constant(parse_expr(e, consts, path, key), path, key)  # named errors first
-            _refuse_uncertain_names(e, uncertain or {}, path, key)
+            _refuse_uncertain_names(e, uncertain, path, key)
             out[inputs.index(k), j] = inner_float(exact_constant(e, params, path, key), upward=(j == 0))
         lo, hi = out[inputs.index(k)]
         if not lo < hi:
@@ -623,7 +623,7 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
     return out
 
 
-def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncertain: dict | None = None) -> dict | None:
+def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncertain: dict) -> dict | None:
     """disturbance: {matrix: E (n rows of q entries), bound: w}: xdot = f + g u + E w, |w|_2 <= w.
     w is rounded upwards (the tube then covers every disturbance the file allows)."""
     if raw is None:
@@ -643,7 +643,7 @@ def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncert
                         f"got {shown(E)}")
     for i, row in enumerate(E):
         for j, e in enumerate(row):
-            _refuse_uncertain_names(e, uncertain or {}, path, f"disturbance.matrix[{i}][{j}]")
+            _refuse_uncertain_names(e, uncertain, path, f"disturbance.matrix[{i}][{j}]")
     matrix = np.array([[_constant(parse_expr(e, consts, path, f"disturbance.matrix[{i}][{j}]"), path,
                                   f"disturbance.matrix[{i}][{j}]") for j, e in enumerate(row)]
                        for i, row in enumerate(E)])
@@ -651,7 +651,7 @@ def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncert
     if isinstance(w, float) and not math.isfinite(w):
         raise SpecError(path, "disturbance.bound", f"{shown(w)} is not a finite number")
     value = _constant(parse_expr(w, consts, path, "disturbance.bound"), path, "disturbance.bound")
-    _refuse_uncertain_names(w, uncertain or {}, path, "disturbance.bound")
+    _refuse_uncertain_names(w, uncertain, path, "disturbance.bound")
     if value < 0:
         raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(w)}")
     bound = inner_float(exact_constant(w, params, path, "disturbance.bound"), upward=True)

@@ -26,11 +26,12 @@ from . import interval as iv
 from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
-from .falsify import falsify, sample_domain
+from .falsify import falsify, parameters_named, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
 from .parallel import Backend, Workers
-from .prestabilize import Prestabilization, candidates, lqr_first, prestabilize, region_volume, with_baseline
+from .prestabilize import (Prestabilization, candidates, linear_part, lqr_first, prestabilize, region_volume,
+                           with_baseline)
 from .report import FALSIFIED, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
@@ -199,8 +200,6 @@ def _sampled_contraction(loop, N: int = 4096) -> float:
     """The fraction of N seeded points of X where the linear part alone has lambda_max(Q) < 0."""
     if loop is None:
         return 0.0
-    from .prestabilize import linear_part
-
     lin = linear_part(loop)
     x = sample_domain(lin.plant.domain, lin.plant.x_star, N, torch.Generator().manual_seed(0))
     with torch.no_grad():
@@ -460,12 +459,8 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     """The falsifier's last word on the report (only a confirmed counterexample changes it)."""
     fals = falsify(s.loop, s.loop.plant.domain, s.loop.plant.x_star, s.spec.train.falsify, seed=s.seed + 17)
     if fals["counterexample"]:
-        p = fals.get("worst_p")
-        names = s.loop.plant.parameters
-        at = "" if p is None else f" with the parameters {dict(zip(names, p))}"
-        evidence = dict(report.evidence)
-        if p is not None:
-            evidence["counterexample_parameters"] = dict(zip(names, p))
+        at, named = parameters_named(s.loop.plant, fals.get("worst_p"))
+        evidence = {**report.evidence, **named}
         report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
                         f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
                         f"at x = {fals['worst_x']}{at}", evidence=evidence, counterexample=fals["worst_x"],

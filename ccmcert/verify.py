@@ -32,7 +32,7 @@ import torch
 from . import equilibrium
 from ._version import __version__
 from .artifact import Certificate
-from .falsify import confirmed_lower, falsify
+from .falsify import confirmed_lower, falsify, parameters_named
 from .obligations import Contraction
 from .parallel import Backend, Workers
 from .region import disagreements, region_of_attraction
@@ -117,11 +117,8 @@ def _close(a, b, tol: float) -> bool:
 
 
 def _falsified(st: _State, x: list, lam: float, low: float, source: str, p: list | None = None) -> Report:
-    names = st.loop.plant.parameters
-    at = "" if p is None else f" with the parameters {dict(zip(names, p))}"
-    evidence = {"lambda_lower": low}
-    if p is not None:
-        evidence["counterexample_parameters"] = dict(zip(names, p))
+    at, named = parameters_named(st.loop.plant, p)
+    evidence = {"lambda_lower": low, **named}
     return Report(FALSIFIED, st.cert.method, st.cert.rho,
                   f"{source}: lambda_max(Q(x)) >= {low:.6g} > 0 (a sound lower bound; float value {lam:.6g}) at "
                   f"x = {x}{at}: the closed loop does not contract at rate {st.cert.rho} there",
