@@ -83,3 +83,13 @@ def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor
     lo, hi = act.curvature_pieces_raw(torch.sigmoid(t), alpha)
     m = act.curvature_margin(alpha)
     return (lo - m).clamp(min=0.0), hi + m
+
+
+def verify_edited(path, out, **changes):
+    """verify's result on the certificate at `path` with some record fields replaced (written to
+    `out` first, as an edited file would be)."""
+    from ccmcert.artifact import load_certificate, read_record, save
+    from ccmcert.verify import verify_certificate
+
+    save(read_record(path).replace(**changes), out)
+    return verify_certificate(load_certificate(out))

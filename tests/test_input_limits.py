@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from problems import linear_closed_loop
+from problems import linear_closed_loop, verify_edited
 from typer.testing import CliRunner
 
 from ccmcert.artifact import load_certificate, read_record, save
@@ -217,11 +217,7 @@ EDITS = {  # field: a change that claims more than was proven
 
 @pytest.mark.parametrize("edit", sorted(EDITS))
 def test_edited_region_or_limits_are_not_certified(tight, tmp_path, edit):
-    rec = read_record(tight)
-    roa = EDITS[edit](dict(rec.roa))
-    out = tmp_path / "edited.pt"
-    save(rec.replace(roa=roa), out)
-    res = verify_certificate(load_certificate(out))
+    res = verify_edited(tight, tmp_path / "edited.pt", roa=EDITS[edit](dict(read_record(tight).roa)))
     assert not res.report.certified
     assert any(d.startswith("roa") for d in res.disagreements)
 

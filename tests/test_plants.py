@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from problems import threshold_rho
+from problems import threshold_rho, verify_edited
 from typer.testing import CliRunner
 
-from ccmcert.artifact import load_certificate, read_record, save
+from ccmcert.artifact import load_certificate, read_record
 from ccmcert.bounds import lambda_max_lower, q_enclosure_at, q_upper_bound
 from ccmcert.cli import app
 from ccmcert.enclosures import controller_value_box
@@ -24,7 +24,6 @@ from ccmcert.nets import Controller
 from ccmcert.report import CERTIFIED, FALSIFIED
 from ccmcert.search import region_search
 from ccmcert.spec import loads_system
-from ccmcert.verify import verify_certificate
 
 D = torch.float64
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -273,9 +272,7 @@ def test_a_file_claiming_another_parameter_box_than_the_proof_is_not_certified(u
     rec = read_record(uncertain_cert)
     edited = rec.system_yaml.replace("m: [0.135, 0.165]", f"m: {box}")
     assert edited != rec.system_yaml
-    out = tmp_path / "edited.pt"
-    save(rec.replace(system_yaml=edited), out)
-    res = verify_certificate(load_certificate(out))
+    res = verify_edited(uncertain_cert, tmp_path / "edited.pt", system_yaml=edited)
     assert not res.report.certified
     assert any(d.startswith("parameters") for d in res.disagreements)
 
@@ -370,12 +367,9 @@ def test_disturbed_rollouts_stay_in_the_region_and_end_in_the_tube(disturbed_cer
 
 @pytest.mark.parametrize("field, value", [("w_max", 10.0), ("tube_radius_M", 0.0), ("bound", 0.01)])
 def test_an_edited_tube_is_not_certified(disturbed_cert, tmp_path, field, value):
-    rec = read_record(disturbed_cert)
-    roa = dict(rec.roa)
+    roa = dict(read_record(disturbed_cert).roa)
     roa["disturbance"] = {**roa["disturbance"], field: value}
-    out = tmp_path / "edited.pt"
-    save(rec.replace(roa=roa), out)
-    res = verify_certificate(load_certificate(out))
+    res = verify_edited(disturbed_cert, tmp_path / "edited.pt", roa=roa)
     assert not res.report.certified
     assert any(d.startswith("roa") for d in res.disagreements)
 
