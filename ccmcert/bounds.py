@@ -145,10 +145,10 @@ def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool)
     if df is None:
         df = plant.jacobian_box(box)  # (B, n, n)
     du, pres = jacobian_natural(ctrl, box)  # (B, m, n)
-    du_aff = controller_jacobian_affine(ctrl, box, pres) if affine else None
-    if du_aff is not None:
-        du = intersect(du, du_aff.interval())
-    df_aff = plant.jacobian_affine(box) if affine else None
+    du_aff = df_aff = None
+    if affine:
+        du_aff, df_aff, bounded = _affine_forms(loop, box, pres)
+        du = _where_box(bounded, intersect(du, du_aff.interval()), du)
     t = _input_terms(loop, box)
     if t is None:
         return _Enclosures(df, du, df_aff, du_aff, plant.g)
@@ -156,6 +156,39 @@ def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool)
     g_c = torch.where(torch.isfinite(t.G.mid), t.G.mid, torch.zeros_like(t.G.mid))
     rest = iv.add(t.dgu, iv.matmul(iv.sub(t.G, iv.point(g_c)), du))
     return _Enclosures(iv.add(df, rest), du, _plus_interval(df_aff, rest), du_aff, g_c, t)
+
+
+def _affine_forms(loop: ClosedLoop, box: Interval, pres: list[Interval]) -> tuple:
+    """The affine forms of du/dx and df/dx over the boxes, and which boxes are bounded. An affine
+    form is a Taylor model about a finite centre: on an unbounded box it says nothing, so such a
+    box gets the forms of the degenerate box [0, 0] in its place, with an infinite error (never
+    used: its interval is the whole line and its centre is marked unusable). The infinite ends
+    never enter the arithmetic, so no gradient meets inf - inf or 0 * inf."""
+    bounded = torch.isfinite(box.lo).all(-1) & torch.isfinite(box.hi).all(-1)
+    if not bool(bounded.all()):
+        b2 = bounded[:, None]
+        box = Interval(torch.where(b2, box.lo, torch.zeros_like(box.lo)), torch.where(b2, box.hi, torch.zeros_like(box.hi)))
+        pres = [Interval(torch.where(b2, p.lo, torch.full_like(p.lo, -INF)), torch.where(b2, p.hi, torch.full_like(p.hi, INF)))
+                for p in pres]
+    du_aff = _unusable(controller_jacobian_affine(loop.controller, box, pres), bounded)
+    df_aff = loop.plant.jacobian_affine(box)
+    return du_aff, None if df_aff is None else _unusable(df_aff, bounded), bounded
+
+
+def _unusable(a: af.Affine, bounded: Tensor) -> af.Affine:
+    """The form with its centre set to NaN on the unbounded boxes (detached: no gradient), which
+    the rotated test reads as unusable (`_affine_centre`)."""
+    if bool(bounded.all()):
+        return a
+    mask = bounded.reshape(-1, *([1] * (a.c.dim() - 1)))
+    c = torch.where(mask, a.c, torch.full_like(a.c, math.nan).detach())
+    return af.Affine(c, a.G, a.e, a.g1)
+
+
+def _where_box(mask: Tensor, a: Interval, b: Interval) -> Interval:
+    """Per box, a where mask else b."""
+    m = mask.reshape(-1, *([1] * (a.lo.dim() - 1)))
+    return Interval(torch.where(m, a.lo, b.lo), torch.where(m, a.hi, b.hi))
 
 
 def _plus_interval(a: af.Affine | None, r: Interval) -> af.Affine | None:
@@ -239,24 +272,35 @@ def _rohn(ub: Tensor, tries: list[_Rotated], above: float) -> Tensor:
 
 
 def _centre_matrix(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None, g: Tensor):
-    """Q at the centre (symmetrised), the boxes with non-finite data, and the radii and
-    remainder with those boxes zeroed (they fail closed at the end)."""
+    """Q at the centre (symmetrised), the boxes with non-finite data, and the centre (values and
+    radii) and remainder with those boxes zeroed (they fail closed at the end)."""
     rho = loop.rho
-    A_c = c.df + g @ c.du
+
+    def finite(t: Tensor) -> Tensor:
+        return torch.isfinite(t).flatten(1).all(1)
+
+    # Non-finite data are zeroed before any product (the box fails closed at the end), so that
+    # neither the bound nor its gradient meets inf - inf or 0 * inf.
+    bad = ~(finite(c.df) & finite(c.du) & finite(c.df_r) & finite(c.du_r))
+    if rem is not None:
+        bad = bad | ~(finite(rem.lo) & finite(rem.hi))
+    b3 = bad[:, None, None]
+
+    def zeroed(t: Tensor) -> Tensor:
+        return torch.where(b3, torch.zeros_like(t), t)
+
+    df_c, du_c, df_r, du_r = zeroed(c.df), zeroed(c.du), zeroed(c.df_r), zeroed(c.du_r)
+    if rem is not None:
+        rem = Interval(zeroed(rem.lo), zeroed(rem.hi))
+    A_c = df_c + g @ du_c
     MA = Mc @ A_c
     Q_c = MA + MA.transpose(-1, -2) + 2.0 * rho * Mc
     if rem is not None:
         Q_c = Q_c + rem.mid
     Q_c = 0.5 * (Q_c + Q_c.transpose(-1, -2))
-    bad = ~torch.isfinite(Q_c).flatten(1).all(1) | ~torch.isfinite(c.df_r).flatten(1).all(1) | \
-        ~torch.isfinite(c.du_r).flatten(1).all(1)
-    b3 = bad[:, None, None]
-    Q_c = torch.where(b3, torch.zeros_like(Q_c), Q_c)
-    df_r = torch.where(b3, torch.zeros_like(c.df_r), c.df_r)
-    du_r = torch.where(b3, torch.zeros_like(c.du_r), c.du_r)
-    if rem is not None:
-        rem = Interval(torch.where(b3, torch.zeros_like(rem.lo), rem.lo), torch.where(b3, torch.zeros_like(rem.hi), rem.hi))
-    return Q_c, bad, df_r, du_r, rem
+    bad = bad | ~finite(Q_c)
+    Q_c = torch.where(bad[:, None, None], torch.zeros_like(Q_c), Q_c)
+    return Q_c, bad, _Centre(df_c, du_c, df_r, du_r, c.aff), rem
 
 
 def _rotated_bound(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | None, g: Tensor) -> _Rotated:
@@ -265,7 +309,8 @@ def _rotated_bound(loop: ClosedLoop, Mc: Tensor, c: _Centre, rem: Interval | Non
     g multiplies du/dx (n, m), or (B, n, m) per box."""
     rho = loop.rho
     n = c.df.shape[-1]
-    Q_c, bad, df_r, du_r, rem = _centre_matrix(loop, Mc, c, rem, g)
+    Q_c, bad, c, rem = _centre_matrix(loop, Mc, c, rem, g)
+    df_r, du_r = c.df_r, c.du_r
     _, V = torch.linalg.eigh(Q_c.detach())  # any invertible V: congruence keeps definiteness
     Vt = V.transpose(-1, -2)
     C = Vt @ Q_c @ V

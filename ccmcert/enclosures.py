@@ -5,6 +5,8 @@ du/dx (first-order Taylor model), and their intersection (docs/theory.md, sectio
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from . import activation as act
@@ -49,7 +51,39 @@ def pre_activation(W: Tensor, b: Tensor, z: Interval) -> Interval:
     """W z + b over z (B, k) -> (B, h), in midpoint-radius form: with z in [c - r, c + r] the
     exact range is W c + b +- |W| r (the same as Func1's endpoint form), in three matrix
     products. Round-off: gamma_(k+1) of the magnitudes of W c + b, gamma_k of |W| r, and the
-    two roundings of c +- r; NaN (from 0 * inf) becomes the whole line."""
+    two roundings of c +- r; NaN (from 0 * inf) becomes the whole line. Boxes with an infinite
+    side take `_pre_activation_unbounded`."""
+    finite = torch.isfinite(z.lo).all(-1) & torch.isfinite(z.hi).all(-1)
+    if bool(finite.all()):
+        return _pre_activation_bounded(W, b, z)
+    f2 = finite[:, None]
+    safe = Interval(torch.where(f2, z.lo, torch.zeros_like(z.lo)), torch.where(f2, z.hi, torch.zeros_like(z.hi)))
+    inside, outside = _pre_activation_bounded(W, b, safe), _pre_activation_unbounded(W, b, z)
+    return Interval(torch.where(f2, inside.lo, outside.lo), torch.where(f2, inside.hi, outside.hi))
+
+
+def _pre_activation_unbounded(W: Tensor, b: Tensor, z: Interval) -> Interval:
+    """W z + b where some z_k has an infinite end (docs/theory.md 10.1), in endpoint form: an end
+    of a neuron's range is -inf (+inf) where a nonzero weight meets an infinite end of z in that
+    direction, else the finite sum over the finite ends. The infinite ends never enter the
+    arithmetic (they are replaced by 0 and flagged), so the bounds and their gradients stay
+    free of inf - inf and 0 * inf."""
+    Wp, Wm = W.clamp(min=0.0), W.clamp(max=0.0)
+    lo_inf, hi_inf = torch.isinf(z.lo), torch.isinf(z.hi)
+    zlo = torch.where(lo_inf, torch.zeros_like(z.lo), z.lo)
+    zhi = torch.where(hi_inf, torch.zeros_like(z.hi), z.hi)
+    lo = zlo @ Wp.T + zhi @ Wm.T + b
+    hi = zhi @ Wp.T + zlo @ Wm.T + b
+    err = gamma(W.shape[-1] + 1) * (torch.maximum(zlo.abs(), zhi.abs()) @ W.abs().T + b.abs())
+    down_inf = (lo_inf.to(W.dtype) @ (Wp > 0).to(W.dtype).T + hi_inf.to(W.dtype) @ (Wm < 0).to(W.dtype).T) > 0
+    up_inf = (hi_inf.to(W.dtype) @ (Wp > 0).to(W.dtype).T + lo_inf.to(W.dtype) @ (Wm < 0).to(W.dtype).T) > 0
+    r = iv.outward(lo - err, hi + err)
+    return Interval(torch.where(down_inf, torch.full_like(r.lo, -math.inf), r.lo),
+                    torch.where(up_inf, torch.full_like(r.hi, math.inf), r.hi))
+
+
+def _pre_activation_bounded(W: Tensor, b: Tensor, z: Interval) -> Interval:
+    """`pre_activation` on bounded boxes (midpoint-radius form)."""
     c, r = z.mid, z.rad
     absW = W.abs()
     k = W.shape[-1]

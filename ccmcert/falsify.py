@@ -52,6 +52,20 @@ def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch
     return torch.minimum(torch.maximum(x, lo), hi)
 
 
+def sample_boxes(boxes: torch.Tensor, N: int, gen: torch.Generator) -> torch.Tensor:
+    """N points in boxes (K, n, 2) picked at random: uniform on bounded sides; on a half-line,
+    its finite end plus 10 |Cauchy|; on the whole line, 10 * Cauchy about 0 (clipped at 1e6)."""
+    idx = torch.randint(0, boxes.shape[0], (N,), generator=gen)
+    lo, hi = boxes[idx, :, 0], boxes[idx, :, 1]
+    u = torch.rand(N, boxes.shape[1], generator=gen, dtype=DTYPE)
+    spread = 10.0 * torch.tan(0.5 * math.pi * u).clamp(max=1e6)
+    x = torch.where(torch.isfinite(hi), lo + u * (hi - lo), lo + spread)
+    x = torch.where(torch.isinf(lo) & torch.isfinite(hi), hi - spread, x)
+    both = torch.isinf(lo) & torch.isinf(hi)
+    x = torch.where(both, 10.0 * torch.tan(math.pi * (u - 0.5)).clamp(-1e6, 1e6), x)
+    return torch.minimum(torch.maximum(x, lo), hi)
+
+
 def falsify(loop: ClosedLoop, domain: torch.Tensor, x_star: torch.Tensor, N: int, seed: int = 0,
             ascent_steps: int = 60, top: int = 256) -> dict:
     """Sample N points of X (and of the parameter box, its corners first), then gradient ascent

@@ -107,11 +107,13 @@ def _sym_lambda_upper(S: Interval) -> torch.Tensor:
     """Upper bound of lambda_max over a symmetric interval matrix: lambda_max(mid) + ||rad||_inf."""
     mid, rad = S.mid, S.rad
     mid = 0.5 * (mid + mid.transpose(-1, -2))
+    finite = torch.isfinite(mid).flatten(-2).all(-1) & torch.isfinite(rad).flatten(-2).all(-1)
+    mid = torch.where(finite[..., None, None], mid, torch.zeros_like(mid))  # an unbounded enclosure: +inf below
     lam = torch.linalg.eigvalsh(mid)[..., -1]
     n = mid.shape[-1]
     slack = 16 * n * UNIT * mid.flatten(-2).norm(dim=-1) + 1e-300
     out = lam + slack + rad.sum(-1).max(-1).values
-    return torch.where(torch.isnan(out), torch.full_like(out, math.inf), out)
+    return torch.where(finite & ~torch.isnan(out), out, torch.full_like(out, math.inf))
 
 
 def c2_batch(dyn, metric, lo: torch.Tensor, hi: torch.Tensor) -> tuple[float, list]:

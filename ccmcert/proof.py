@@ -7,6 +7,10 @@ obligation. A `Proof` is a forest keyed by root boxes: a top tree (bits and side
 leaves are the roots, in order, and one tree per root. The roots partition X by construction,
 and each tree can be checked on its own, which is what lets a search or a re-check be sharded
 (one root today: the top tree is a single leaf, X itself).
+
+X may be unbounded: a cut of an unbounded side (`split_points`) leaves a bounded piece and a
+half-line, so the leaves partition X into bounded boxes and unbounded ones, and the decoder
+regenerates both from X alone.
 """
 
 from __future__ import annotations
@@ -19,11 +23,50 @@ import torch
 Tensor = torch.Tensor
 
 
+def split_points(lo: Tensor, hi: Tensor) -> Tensor:
+    """Where a side [lo, hi] is cut: its midpoint if bounded; on an unbounded side a finite
+    point inside it (docs/theory.md, section 10): 0 on the whole line, lo + max(1, |lo|) on
+    [lo, inf), hi - max(1, |hi|) on (-inf, hi]. Repeated cuts of a half-line thus leave
+    bounded pieces whose distance from 0 doubles, and one half-line beyond them. Every point
+    is finite and lies in [lo, hi], so the two children of a cut cover their parent."""
+    lo_inf, hi_inf = torch.isinf(lo), torch.isinf(hi)
+    mid = 0.5 * (lo + hi)
+    right = lo + torch.maximum(torch.ones_like(lo), lo.abs())   # [lo, inf)
+    left = hi - torch.maximum(torch.ones_like(hi), hi.abs())    # (-inf, hi]
+    mid = torch.where(lo_inf & hi_inf, torch.zeros_like(mid), mid)
+    mid = torch.where(~lo_inf & hi_inf, right, mid)
+    return torch.where(lo_inf & ~hi_inf, left, mid)
+
+
+def centres(boxes: Tensor) -> Tensor:
+    """A finite point of each box (N, n, 2) -> (N, n): the centre of a bounded box, and on an
+    unbounded side the point where it would be cut (`split_points`)."""
+    return split_points(boxes[..., 0], boxes[..., 1])
+
+
+def shares(boxes: Tensor, domain: Tensor) -> Tensor:
+    """Each side's share of the domain's side (N, n, 2) -> (N, n), in [0, 1]: its length over
+    the domain's on a bounded coordinate; on an unbounded one its mass under the Cauchy law
+    (atan(hi) - atan(lo)) / pi over the domain's. The product over the sides measures a box
+    (the certified fraction of X, the widest side)."""
+    lo, hi = boxes[..., 0], boxes[..., 1]
+    bounded = torch.isfinite(domain[:, 0]) & torch.isfinite(domain[:, 1])
+    length = (hi - lo) / (domain[:, 1] - domain[:, 0]).clamp(min=1e-300)
+    mass = (torch.atan(hi) - torch.atan(lo)) / (torch.atan(domain[:, 1]) - torch.atan(domain[:, 0])).clamp(min=1e-300)
+    return torch.where(bounded, length, mass)
+
+
+def unbounded(boxes: Tensor) -> Tensor:
+    """(N, n, 2) -> (N,) whether a box has an infinite side."""
+    return torch.isinf(boxes).flatten(1).any(1)
+
+
 def split(boxes: Tensor, dims: Tensor) -> Tensor:
-    """Bisect each box (N, n, 2) along its side dims[i]. Children in order: lower half,
-    upper half. The decoder of a proof calls this with the recorded dims."""
+    """Cut each box (N, n, 2) along its side dims[i] at `split_points` (the midpoint of a bounded
+    side). Children in order: lower part, upper part. The decoder of a proof calls this with
+    the recorded dims."""
     idx = torch.arange(boxes.shape[0])
-    mid = 0.5 * (boxes[idx, dims, 0] + boxes[idx, dims, 1])
+    mid = split_points(boxes[idx, dims, 0], boxes[idx, dims, 1])
     lower, upper = boxes.clone(), boxes.clone()
     lower[idx, dims, 1] = mid
     upper[idx, dims, 0] = mid

@@ -30,7 +30,11 @@ def roa_table(roa: dict | None) -> Table | None:
     if not roa:
         return None
     t = Table(title="certified region of attraction", show_header=False)
-    t.add_row("ball radius R around x*", f"{roa['ball_radius']:.4g}")
+    if is_global(roa):
+        t.add_row("region", "[bold green]global[/]: all of R^n; from every start |x(t) - x*| <= sqrt(m+/m-) "
+                  "exp(-rho t) |x(0) - x*| + offset")
+    else:
+        t.add_row("ball radius R around x*", f"{roa['ball_radius']:.4g}")
     ell = roa.get("ellipsoid")
     if ell and ell.get("semi_axes"):
         t.add_row("M-ellipsoid (x-x*)'M(x-x*) <= c", f"c = {ell['level']:.4g}, semi-axes {[round(a, 4) for a in ell['semi_axes']]}")
@@ -47,6 +51,11 @@ def roa_table(roa: dict | None) -> Table | None:
         _tube_rows(t, roa["disturbance"])
     t.add_row("rate rho", f"{roa['rate']:g}")
     return t
+
+
+def is_global(roa: dict | None) -> bool:
+    """Whether a certified region is all of R^n (a certificate on X = R^n: the ball is unbounded)."""
+    return bool(roa) and math.isinf(roa.get("ball_radius", 0.0)) and roa["ball_radius"] > 0
 
 
 def _tube_rows(t: Table, d: dict) -> None:

@@ -10,6 +10,7 @@ left (CERTIFIED, with the proof) or a budget is spent (UNKNOWN, with the open bo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,9 +20,10 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
+from .globality import unbounded_failure
 from .loop import ClosedLoop
 from .obligations import Contraction, InProcess, Obligation
-from .proof import Proof, Tree, leaves, single_root, split
+from .proof import Proof, Tree, centres, leaves, shares, single_root, split, unbounded
 from .report import CERTIFIED, FALSIFIED, UNKNOWN, NullProgress, Report
 
 DTYPE = torch.float64
@@ -90,16 +92,17 @@ def bounds_many(evaluator, obligations: Sequence[Obligation], sets: Sequence[Ten
     return many(obligations, sets) if many is not None else [evaluator.bounds(obligations, s) for s in sets]
 
 
-def choose_splits(obligations, evaluator, boxes: Tensor, scale: Tensor, rule: str = "best") -> tuple:
+def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: str = "best") -> tuple:
     """The side to bisect for each failing box, its children and their bounds (N, K).
 
     `best` tries every side and keeps the one whose worse child has the smaller score
     (ties to the widest scaled side): it costs n bound evaluations per box instead of
     one, and stops the search from splitting coordinates the bound does not depend on.
-    `widest` bisects the widest scaled side. Either way the chosen sides are recorded in
-    the proof, so the re-check does not depend on the rule."""
+    `widest` bisects the widest side, measured as its share of the domain's (`proof.shares`).
+    Either way the chosen sides are recorded in the proof, so the re-check does not depend on
+    the rule."""
     N, n = boxes.shape[0], boxes.shape[1]
-    width = (boxes[:, :, 1] - boxes[:, :, 0]) / scale
+    width = shares(boxes, domain)
     widest = width.argmax(dim=1)  # lowest index on ties
     if rule == "widest" or n == 1:
         kids = split(boxes, widest)
@@ -122,8 +125,9 @@ def choose_splits(obligations, evaluator, boxes: Tensor, scale: Tensor, rule: st
     return dims, split(boxes, dims), chosen.reshape(2 * N, -1)
 
 
-def _volume(boxes: Tensor, scale: Tensor) -> float:
-    return float(((boxes[:, :, 1] - boxes[:, :, 0]) / scale).prod(dim=1).sum())
+def _volume(boxes: Tensor, domain: Tensor) -> float:
+    """The boxes' share of the domain (Cauchy mass on unbounded sides, `proof.shares`)."""
+    return float(shares(boxes, domain).prod(dim=1).sum())
 
 
 def _refute(obligations: Sequence[Obligation], x: Tensor) -> tuple[int, int, float] | None:
@@ -155,13 +159,10 @@ class _Search:
     certified: float = 0.0
     worst_box: list | None = None
     worst_bound: float = -math.inf
+    unbounded_leaves: int = 0
     bits: list = field(default_factory=list)
     dims: list = field(default_factory=list)
     margins: list = field(default_factory=list)
-
-    @property
-    def scale(self) -> Tensor:
-        return (self.domain[:, 1] - self.domain[:, 0]).clamp(min=1e-300)
 
     def report(self, verdict, reason: str, **kw) -> Report:
         return Report(verdict, "box", self.rho, reason, seconds=time.time() - self.t0, **kw)
@@ -185,6 +186,17 @@ class _Search:
                                      "worst_box": self.worst_box, "worst_bound": self.worst_bound,
                                      "open_boxes": int(open_boxes.shape[0]), "delta": _delta(self.obligations)},
                            open_boxes=open_boxes)
+
+    def stuck(self, failing: Tensor, b: Tensor) -> Report | None:
+        """UNKNOWN at once where an unbounded box has a non-finite bound (ccmcert.globality)."""
+        k = next((i for i, ob in enumerate(self.obligations) if isinstance(ob, Contraction)), None)
+        why = None if k is None else unbounded_failure(self.obligations[k].loop, failing, b[:, k])
+        if why is None:
+            return None
+        return self.report(UNKNOWN, why, evidence={"boxes": self.examined, "depth": self.depth,
+                                                   "certified_fraction": self.certified, "unbounded_failure": True,
+                                                   "delta": _delta(self.obligations)},
+                           open_boxes=failing[:self.budget.keep_failed])
 
     def proof(self) -> Proof:
         margins = np.concatenate(self.margins) if self.margins else np.zeros((0, len(self.obligations)))
@@ -223,22 +235,26 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
             b = evaluator.bounds(obligations, level) if level_b is None else level_b
             st.examined += level.shape[0]
             ok = _passes(obligations, b)
-            st.certified += _volume(level[ok], st.scale)
+            st.certified += _volume(level[ok], st.domain)
+            st.unbounded_leaves += int(unbounded(level[ok]).sum())
             st.margins.append(b[ok].numpy())
             failing, scores = level[~ok], _scores(obligations, b[~ok])
             if failing.shape[0]:
+                stuck = st.stuck(failing, b[~ok])
+                if stuck is not None:
+                    return stuck
                 i = int(scores.argmax())
                 st.worst_box, st.worst_bound = failing[i].tolist(), float(scores[i])
-                found = _refute(obligations, failing.mean(dim=2))
+                found = _refute(obligations, centres(failing))
                 if found is not None:
-                    return st.falsified(found[0], failing[found[1]].mean(dim=1), found[2])
+                    return st.falsified(found[0], centres(failing[found[1]][None])[0], found[2])
             progress.update(st.certified, boxes=st.examined, depth=st.depth, pending=int(failing.shape[0]))
             why = _why_stop(st, failing.shape[0], should_stop) if failing.shape[0] else None
             if why is not None:
                 return st.out_of_budget(failing, scores, why)
             st.bits.append((~ok).to(torch.uint8).numpy())
             if failing.shape[0]:
-                dims, level, level_b = choose_splits(obligations, evaluator, failing, st.scale, budget.split_rule)
+                dims, level, level_b = choose_splits(obligations, evaluator, failing, st.domain, budget.split_rule)
                 st.dims.append(dims.to(torch.uint8).numpy())
             else:
                 level = failing
@@ -247,10 +263,12 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
         progress.stop()
     proof = st.proof()
     worst = float(proof.margins(obligations[0].name).max())
-    return st.report(CERTIFIED, f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= "
-                     f"-{_delta(obligations):g}", proof=proof,
-                     evidence={"boxes": st.examined, "leaves": proof.n_leaves, "depth": st.depth,
-                               "delta": _delta(obligations), "worst_leaf_bound": worst, "certified_fraction": 1.0})
+    return _unbounded_note(
+        st.report(CERTIFIED, f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= "
+                  f"-{_delta(obligations):g}; the leaves partition X", proof=proof,
+                  evidence={"boxes": st.examined, "leaves": proof.n_leaves, "depth": st.depth,
+                            "delta": _delta(obligations), "worst_leaf_bound": worst, "certified_fraction": 1.0}),
+        domain, st.unbounded_leaves)
 
 
 def region_search(loop: ClosedLoop, domain: Tensor, delta: float, max_boxes: int, max_depth: int,
@@ -287,12 +305,13 @@ def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho
     t0 = time.time()
     if evaluator is None:
         evaluator = InProcess(plan_batch(obligations, domain.shape[0], proof.n_nodes, max_memory))
-    got, worst, worst_box, failed = [], -math.inf, None, 0
+    got, worst, worst_box, failed, open_ = [], -math.inf, None, 0, 0
     progress.start(float(proof.n_leaves), "re-checking leaves")
     try:
         for group in _groups(leaves(proof, domain, max_nodes), RECHECK_GROUP):
             for boxes, b in zip(group, bounds_many(evaluator, obligations, group)):
                 got.append(b)
+                open_ += int(unbounded(boxes).sum())
                 failed += int((~_passes(obligations, b)).sum())
                 s = _scores(obligations, b)
                 if s.numel() and float(s.max()) > worst:
@@ -304,7 +323,17 @@ def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho
     finally:
         progress.stop()
     new = torch.cat(got).numpy() if got else np.zeros((0, len(obligations)))
-    return _recheck_verdict(obligations, proof, new, failed, worst, worst_box, rho, tolerance, t0)
+    return _unbounded_note(_recheck_verdict(obligations, proof, new, failed, worst, worst_box, rho, tolerance, t0),
+                           domain, open_)
+
+
+def _unbounded_note(report: Report, domain: Tensor, n_unbounded: int) -> Report:
+    """On an unbounded X, a certified re-check says how many leaves are unbounded and what X is."""
+    if not n_unbounded or not report.certified:
+        return report
+    what = "R^n" if bool(torch.isinf(domain).all()) else "X (unbounded)"
+    return dataclasses.replace(report, reason=f"{report.reason} = {what}, {n_unbounded} of them unbounded",
+                               evidence={**report.evidence, "unbounded_leaves": n_unbounded})
 
 
 def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, worst: float, worst_box, rho: float,

@@ -54,7 +54,8 @@ FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 DIVERGED_NORM = 1e6            # |x| above this (or NaN) stops a trajectory as diverged
 REL_TOL, ABS_TOL = 1e-6, 1e-12  # slack of the bound check, on top of the integration error estimate
 CONVERGED_FRACTION = 1e-2      # converged: |x(T) - x*| <= 1% of |x(0) - x*| (and not diverged)
-UNBOUNDED_RADIUS = 10.0        # sampling radius around x* where the region or domain is unbounded
+UNBOUNDED_RADIUS = 10.0        # sampling radius around x* where the domain is unbounded
+GLOBAL_RADIUS = 100.0          # the farthest start from x* where the certified region is unbounded (global)
 MAX_SAMPLES = 1000             # stored samples per trajectory (the checks use every step)
 MAX_STEPS = 2_000_000
 
@@ -197,6 +198,16 @@ def _sample_ball(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
     return z * torch.rand(N, 1, generator=gen, dtype=DTYPE) ** (1.0 / n)
 
 
+def _far_starts(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
+    """N offsets in uniform directions at distances log-uniform in [1, GLOBAL_RADIUS], the first
+    at GLOBAL_RADIUS: a global certificate is tried far from x*."""
+    z = torch.randn(N, n, generator=gen, dtype=DTYPE)
+    z = z / z.norm(dim=1, keepdim=True).clamp(min=1e-300)
+    r = GLOBAL_RADIUS ** torch.rand(N, 1, generator=gen, dtype=DTYPE)
+    r[:1] = GLOBAL_RADIUS
+    return z * r
+
+
 def sample_starts(cert, N: int, source: str, seed: int) -> tuple[torch.Tensor, str, list]:
     """N initial states from the certified region (the ellipsoid if there is one, else the
     ball) or from the domain box; returns (x0, description, warnings)."""
@@ -219,8 +230,8 @@ def sample_starts(cert, N: int, source: str, seed: int) -> tuple[torch.Tensor, s
         R = region.ball_radius
         if math.isfinite(R):
             return xs + R * z, f"uniform in the certified ball |x-x*| <= {R:.4g}", warnings
-        return xs + UNBOUNDED_RADIUS * z, (f"uniform in the ball |x-x*| <= {UNBOUNDED_RADIUS:g} "
-                                           "(the certified region is unbounded)"), warnings
+        return xs + _far_starts(n, N, gen), (f"uniform directions at |x-x*| from 1 to {GLOBAL_RADIUS:g} (log-uniform, "
+                                            f"the first at {GLOBAL_RADIUS:g}; the certified region is unbounded)"), warnings
     lo, hi = dom[:, 0], dom[:, 1]
     lo = torch.where(torch.isfinite(lo), lo, xs - UNBOUNDED_RADIUS)
     hi = torch.where(torch.isfinite(hi), hi, xs + UNBOUNDED_RADIUS)

@@ -663,9 +663,6 @@ def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray
     certificate = build_config(CertificateConfig, data.get("certificate"), path, "certificate")
     controller = build_config(ControllerConfig, data.get("controller"), path, "controller")
     train = build_config(TrainConfig, data.get("train"), path, "train")
-    if certificate.method == "box" and not np.isfinite(domain).all():
-        raise SpecError(path, "domain", "certificate.method box needs a bounded domain "
-                        "(use certificate.method thm2 for unbounded sides)")
     if certificate.metric == "neural" and kernel.shape[1] == 0:
         raise SpecError(path, "certificate.metric", "neural needs m < n: with g of full row rank, "
                         "Ker(g^T) = {0} and the metric must be constant")

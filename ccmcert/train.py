@@ -26,7 +26,7 @@ from . import interval as iv
 from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
-from .falsify import falsify, parameters_named, sample_domain
+from .falsify import falsify, parameters_named, sample_boxes, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
 from .parallel import Backend, Workers
@@ -75,12 +75,6 @@ def build_loop(spec, seed: int = 0, pre: Prestabilization | None = None) -> tupl
 def _m_scale(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
     M = loop.metric(x[:1])[0]
     return torch.linalg.eigvalsh(M)[-1]
-
-
-def _sample_in(boxes: torch.Tensor, k: int, gen: torch.Generator) -> torch.Tensor:
-    idx = torch.randint(0, boxes.shape[0], (k,), generator=gen)
-    b = boxes[idx]
-    return b[:, :, 0] + torch.rand(k, boxes.shape[1], generator=gen, dtype=DTYPE) * (b[:, :, 1] - b[:, :, 0])
 
 
 def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
@@ -250,8 +244,10 @@ class _BoxMethod:
         k_hard = min(cfg.batch // 2, 8 * hard.shape[0])
         x = sample_domain(plant.domain, plant.x_star, cfg.batch - k_hard, s.gen)
         if k_hard:
-            x = torch.cat([x, _sample_in(hard, k_hard, s.gen)])
+            x = torch.cat([x, sample_boxes(hard, k_hard, s.gen)])
         hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=s.gen)] if hard.shape[0] else None
+        if not plant.spec.bounded:  # the global enclosure, a condition on the weights (docs/theory.md 10.2)
+            hb = plant.domain[None] if hb is None else torch.cat([hb, plant.domain[None]])
         loss, stats = box_loss(s.loop, x, cfg.margin, hb)
         return cfg.nu * loss, stats
 
@@ -272,18 +268,19 @@ class _BoxMethod:
         entry["boxes"] = report.evidence.get("boxes")
         if report.verdict == FALSIFIED:
             cex = torch.tensor(report.counterexample, dtype=DTYPE)
-            w = 0.02 * (domain[:, 1] - domain[:, 0])
+            width = domain[:, 1] - domain[:, 0]
+            w = 0.02 * torch.where(torch.isfinite(width), width, cex.abs().clamp(min=1.0))
             s.hard = torch.cat([s.hard, torch.stack([cex - w, cex + w], -1)[None]])[-4096:]
         elif not report.certified:
             s.hard = torch.cat([s.hard, report.open_boxes])[-4096:]
         return report
 
     def done(self, report: Report | None) -> bool:
-        return report is not None and report.certified
+        return report is not None and (report.certified or bool(report.evidence.get("unbounded_failure")))
 
     def final(self, s: _Session, report: Report | None) -> Report | None:
         """The full-budget search if none ran yet (None if interrupted during it)."""
-        if report is not None and (report.certified or self.final_done):
+        if report is not None and (report.certified or self.final_done or report.evidence.get("unbounded_failure")):
             return report
         report = s.search(s.spec.certificate.max_boxes, max(10.0, s.time_limit - s.elapsed()))
         return None if s.should_stop() else report
@@ -412,6 +409,9 @@ def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, ma
             s.loop.controller.W_o.zero_()
             s.loop.controller.b_o.zero_()
         return _falsified_or(s, s.baseline, 0)
+    if s.baseline is not None and s.baseline.evidence.get("unbounded_failure"):
+        # an unbounded box no split can finish, for any weights (ccmcert.globality): nothing to train
+        return _falsified_or(s, s.baseline, 0)
     rounds, report, rnd, last_ckpt = method.rounds(s), None, s.start_round, time.time()
     progress.start(float(rounds), "training")
     for rnd in range(s.start_round, rounds):
@@ -461,9 +461,10 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     if fals["counterexample"]:
         at, named = parameters_named(s.loop.plant, fals.get("worst_p"))
         evidence = {**report.evidence, **named}
+        why = f"; {report.reason}" if report.evidence.get("unbounded_failure") else ""
         report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
                         f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
-                        f"at x = {fals['worst_x']}{at}", evidence=evidence, counterexample=fals["worst_x"],
+                        f"at x = {fals['worst_x']}{at}{why}", evidence=evidence, counterexample=fals["worst_x"],
                         counterexample_lambda=fals["worst_lambda"])
     return s.result(report, fals, rounds, False)
 

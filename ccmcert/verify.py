@@ -33,6 +33,7 @@ from . import equilibrium
 from ._version import __version__
 from .artifact import Certificate
 from .falsify import confirmed_lower, falsify, parameters_named
+from .globality import constant_metric_obstruction
 from .obligations import Contraction
 from .parallel import Backend, Workers
 from .region import disagreements, region_of_attraction
@@ -315,6 +316,18 @@ def _claim_scope(cert: Certificate) -> str:
     return "" if s is None else f"on the sub-box x* + {s:g} (X - x*) = {cert.domain.tolist()} of the file's X: "
 
 
+def _with_obstruction(st: _State, report: Report) -> Report:
+    """On an unbounded domain, a verdict other than CERTIFIED says so where no constant metric and
+    no controller of the class can contract on X (ccmcert.globality)."""
+    if bool(torch.isfinite(st.cert.domain).all()) or "no constant metric" in report.reason:
+        return report
+    why = constant_metric_obstruction(st.loop)
+    if why is None:
+        return report
+    return dataclasses.replace(report, reason=f"{report.reason}. Moreover {why}",
+                               evidence={**(report.evidence or {}), "obstruction": why})
+
+
 def verify_certificate(cert: Certificate, options: Options | None = None, **kw) -> VerifyResult:
     """Run the checks in order; the first that does not pass decides (module docstring)."""
     options = options or Options(**kw)
@@ -330,6 +343,8 @@ def verify_certificate(cert: Certificate, options: Options | None = None, **kw) 
             checks.append(Check(name, status, detail))
     if decided is None:
         decided = dataclasses.replace(st.proof_report, roa=st.roa, reason=_claim_scope(cert) + st.proof_report.reason)
+    elif not decided.certified:
+        decided = _with_obstruction(st, decided)
     numbers = {k: v for k, v in st.numbers.items() if not k.startswith("_")}
     return VerifyResult(decided, cert.record.verdict_name, tuple(checks),
                         tuple(st.disagreements), numbers, st.falsifier, st.residual, time.time() - t0)

@@ -17,7 +17,7 @@ LAYERS = {
               "definiteness"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
-    "claims": ["obligations", "proof", "report", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
+    "claims": ["obligations", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
     "design": ["lqr", "synthesis", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["objective", "train", "grow", "simulate", "figures", "codegen", "export"],

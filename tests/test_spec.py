@@ -241,7 +241,6 @@ def test_other_validation_errors():
     raises_key(variant(lambda d: d.update(f=["omega", "theta + q"])), "f[1]", "unknown symbol")
     raises_key(variant(lambda d: d["equilibrium"].update(x=[10.0, 0.0])), "equilibrium.x", "outside")
     raises_key(variant(lambda d: d["equilibrium"].update(x=["theta", 0.0])), "equilibrium.x[0]")
-    raises_key(variant(lambda d: d["domain"].update(omega=[-math.inf, math.inf])), "domain", "bounded")
     raises_key(variant(lambda d: d["certificate"].update(method="magic")), "certificate.method")
     raises_key(variant(lambda d: d["certificate"].update(rho=-1)), "certificate.rho", "positive")
     raises_key(variant(lambda d: d["certificate"].update(max_boxes=2.5)), "certificate.max_boxes", "integer")
@@ -257,10 +256,11 @@ def test_spec_error_is_a_ccmcert_error():
         loads_system("{}")
 
 
-def test_unbounded_domain_allowed_with_thm2():
+@pytest.mark.parametrize("method", ["thm2", "box"])
+def test_unbounded_domain_allowed_with_either_method(method):
     s = loads_system(variant(lambda d: (d["domain"].update(omega=[-math.inf, math.inf]),
-                                        d["certificate"].update(method="thm2"))))
-    assert not s.bounded and s.domain[1, 1] == math.inf
+                                        d["certificate"].update(method=method))))
+    assert not s.bounded and s.domain[1, 1] == math.inf and s.domain[1, 0] == -math.inf
 
 
 # --------------------------------------------------------------------- fuzzing

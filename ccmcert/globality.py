@@ -1,0 +1,127 @@
+"""Certificates on unbounded domains (docs/theory.md, section 10): why an unbounded box can fail
+for good, and the structural reason a constant metric cannot contract on all of a line.
+
+The branch and bound cuts an unbounded side into a bounded piece and a half-line
+(ccmcert.proof.split_points), so a half-line is always left. Where an enclosure over such a box
+is not finite (a polynomial of an unbounded state in df/dx, or a metric whose Mdot carries the
+unbounded flow), every later half-line inherits it: no split can finish, and the search ends
+UNKNOWN at once with `unbounded_failure`'s reason instead of spending its budget.
+
+`constant_metric_obstruction` says when no constant metric M > 0 and no controller of
+ccmcert's class can contract on X, whatever the weights: along a line x* + t e_k inside X on
+which df/dx = D0 + t D1 is affine (a quadratic f), Q(x)/t -> Sym[M D1] as t -> +-inf, because
+du/dx stays bounded for any fixed weights (Algorithm 1) and g is constant; Q < 0 for all t
+needs Sym[M D1] <= 0 and >= 0, so Sym[M D1] = 0: D1 is then skew for the inner product of M,
+hence diagonalisable with imaginary eigenvalues. A D1 with an eigenvalue off the imaginary axis,
+or a nonzero nilpotent D1, rules every M out. This is an explanation attached to an UNKNOWN,
+never a verdict; its numerical tests use margins (RAY, TOL) and claim nothing where in doubt.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .interval import Interval
+from .loop import ClosedLoop
+
+DTYPE = torch.float64
+Tensor = torch.Tensor
+RAY = 1e3     # the distance along a line at which df/dx's growth is read
+TOL = 1e-7    # relative agreement asked of the growth D1 read at several distances
+
+
+def _entry_names(loop: ClosedLoop) -> tuple[tuple, tuple]:
+    spec = loop.plant.spec
+    return tuple(spec.states), tuple(getattr(spec, "inputs", ()))
+
+
+def _unbounded_entries(loop: ClosedLoop, box: Interval) -> list[str]:
+    """The entries of df/dx whose enclosure over the box (one box) is not finite."""
+    J = loop.plant.jacobian_box(box)
+    bad = ~(torch.isfinite(J.lo[0]) & torch.isfinite(J.hi[0]))
+    states, _ = _entry_names(loop)
+    return [f"df_{i + 1}/d{states[j]}" for i, j in zip(*torch.nonzero(bad, as_tuple=True))]
+
+
+def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | None:
+    """The reason no split can finish (module docstring), if some unbounded box among `boxes`
+    (N, n, 2) has a non-finite bound; else None."""
+    stuck = torch.isinf(boxes).flatten(1).any(1) & ~torch.isfinite(bounds)
+    if not bool(stuck.any()):
+        return None
+    i = int(torch.nonzero(stuck)[0])
+    box = Interval(boxes[i:i + 1, :, 0], boxes[i:i + 1, :, 1])
+    shown = [[float(a), float(b)] for a, b in boxes[i].tolist()]
+    entries = _unbounded_entries(loop, box)
+    if entries:
+        cause = (f"the enclosure of {', '.join(entries[:4])} is not finite there (a term that grows without bound "
+                 "on an unbounded side, such as a polynomial of an unbounded state)")
+    elif loop.metric.fixed() is None:
+        cause = ("the metric depends on x, and its derivative along the flow, Mdot, carries the unbounded flow f(x) "
+                 "+ g u(x) (use certificate.metric: constant on an unbounded domain)")
+    else:
+        cause = "an enclosure of Q over it is not finite (the controller's or the input matrix's terms)"
+    why = (f"the unbounded box {shown} has no finite bound of lambda_max(Q): {cause}; every cut of an unbounded "
+           "side leaves a half-line that inherits it, so no partition of X can finish")
+    obstruction = constant_metric_obstruction(loop)
+    return why + (f". Moreover {obstruction}" if obstruction else "")
+
+
+def _growth(loop: ClosedLoop, k: int) -> Tensor | None:
+    """D1 if df/dx(x* + t e_k) = D0 + t D1 for the t probed (both signs, several distances)."""
+    plant = loop.plant
+    ts = torch.tensor([-2 * RAY, -RAY, 0.0, RAY, 2 * RAY], dtype=DTYPE)
+    x = plant.x_star.expand(ts.shape[0], -1).clone()
+    x[:, k] += ts
+    with torch.no_grad():
+        J = plant.jacobian(x)
+    if not bool(torch.isfinite(J).all()):
+        return None
+    slopes = [(J[i + 1] - J[i]) / (ts[i + 1] - ts[i]) for i in range(4)]
+    D1 = slopes[2]
+    size = float(D1.abs().max())
+    scale = float(J.abs().max())
+    if not size > TOL * max(1.0, scale) / RAY:
+        return None  # no growth along this line
+    if any(float((s - D1).abs().max()) > TOL * max(size, 1e-300) for s in slopes):
+        return None  # not affine along the line: claim nothing
+    return D1
+
+
+def _no_skew_metric(D1: Tensor) -> str | None:
+    """Why no M > 0 has Sym[M D1] = 0 (module docstring), or None if that is not clear."""
+    ev = torch.linalg.eigvals(D1)
+    size = float(D1.abs().max())
+    off = float(ev.real.abs().max())
+    if off > 1e-6 * size:
+        return f"it has an eigenvalue of real part {off:.3g} != 0"
+    n = D1.shape[0]
+    power = torch.linalg.matrix_power(D1 / size, n)
+    if float(power.abs().max()) < 1e-9:
+        return "it is nilpotent and not zero"
+    return None
+
+
+def constant_metric_obstruction(loop: ClosedLoop) -> str | None:
+    """The no-go statement for a constant metric on X (module docstring), or None."""
+    plant, dom = loop.plant, loop.plant.domain
+    if loop.metric.fixed() is None or plant.g_varies or plant.uncertain:
+        return None
+    states, _ = _entry_names(loop)
+    for k in range(plant.n):
+        if not (math.isinf(float(dom[k, 0])) and math.isinf(float(dom[k, 1]))):
+            continue  # the line x* + t e_k must lie in X in both directions
+        D1 = _growth(loop, k)
+        if D1 is None:
+            continue
+        why = _no_skew_metric(D1)
+        if why is None:
+            continue
+        shown = [[round(float(v), 6) for v in row] for row in D1]
+        return (f"no constant metric and no controller of this class contract on X, whatever the weights: along the "
+                f"line x* + t e_{states[k]}, df/dx = D0 + t D1 with D1 = {shown}, while du/dx stays bounded "
+                "(Algorithm 1) and g is constant, so Q(x)/t -> Sym[M D1] as t -> +-inf; Q < 0 on the whole line needs "
+                f"Sym[M D1] = 0, and no M > 0 gives that, because {why} (docs/theory.md 10.3)")
+    return None
