@@ -189,6 +189,26 @@ def _bad_bounds(ctrl: Controller, P: Tensor, P_inv: Inverse, x_star: Tensor, U: 
     return torch.cat(keep), torch.cat(bound), estimate
 
 
+CAP_FACTOR = 4.0   # an unbounded X: the level searched reaches this many times the linear part's own
+FAR_CAP = 1e6      # ... or, where the linear part is zero on every limited input, semi-axes of this length
+
+
+def input_cap(M: Tensor, K: Tensor, u_star: Tensor, U: Tensor) -> float:
+    """A finite level up to which the input search looks on an unbounded X (docs/theory.md 10.5):
+    CAP_FACTOR times the level at which the linear part u* - K (x - x*) alone reaches a limit,
+    min_j ubar_j^2 / (k_j M^-1 k_j'), or the level whose semi-axes are FAR_CAP where no limited
+    input has a linear part. Any finite value is sound (the level found never exceeds it); this
+    one only decides how far the search looks."""
+    with torch.no_grad():
+        Minv = torch.linalg.inv(M)
+        ubar = torch.minimum(u_star - U[:, 0], U[:, 1] - u_star)
+        spread = torch.einsum("ji,ik,jk->j", K, Minv, K)
+        ok = torch.isfinite(ubar) & (spread > 0)
+        lin = float((ubar[ok].square() / spread[ok]).min()) if bool(ok.any()) else math.inf
+        far = FAR_CAP**2 * float(torch.linalg.eigvalsh(M)[0])
+        return min(CAP_FACTOR * lin, far) if math.isfinite(lin) else far
+
+
 def input_level(ctrl: Controller, P: Tensor, x_star: Tensor, box: Tensor, U: Tensor | None, c_max: float,
                 max_boxes: int = MAX_BOXES, gap: float = GAP) -> InputLevel:
     """The largest level (a sound lower bound) of V = (x - x*)' P (x - x*) on the box (n, 2) up to

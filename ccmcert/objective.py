@@ -19,6 +19,7 @@ import math
 
 import torch
 
+from .limits import input_cap
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
@@ -63,6 +64,10 @@ def region_loss(loop: ClosedLoop, k: int, gen: torch.Generator) -> tuple[Tensor,
     plant = loop.plant
     M = loop.metric.fixed()
     level = domain_level(M, plant.domain, plant.x_star)
+    if not bool(torch.isfinite(level)):  # an unbounded X: the level the input search looks up to
+        ctrl = loop.controller
+        level = torch.tensor(input_cap(M, ctrl.K, ctrl.u_star, plant.input_bounds), dtype=DTYPE) \
+            if plant.input_bounds is not None else level
     shape = -log_volume(M, level)
     loss = SHAPE_WEIGHT * shape
     stats = {"log_volume": float(-shape.detach())}

@@ -31,7 +31,7 @@ import torch
 from . import equilibrium
 from . import interval as iv
 from ._rounding import UNIT, gamma
-from .limits import input_level
+from .limits import input_cap, input_level
 from .loop import ClosedLoop
 from .tube import GROW, SHRINK, shaded, tube
 
@@ -82,9 +82,9 @@ def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist
     c, search = c_domain, None
     U = loop.plant.input_bounds
     if U is not None:
-        if not math.isfinite(c_domain):
-            return None  # input limits on an unbounded side: no finite box to search (docs/theory.md 6.2)
-        found = input_level(loop.controller, M, x_star, _bounding_box(M, c_domain, x_star, domain), U, c_domain)
+        ctrl = loop.controller
+        c_max = c_domain if math.isfinite(c_domain) else input_cap(M, ctrl.K, ctrl.u_star, U)  # docs/theory.md 10.5
+        found = input_level(ctrl, M, x_star, _bounding_box(M, c_max, x_star, domain), U, c_max)
         c, search = found.level, {"boxes": found.boxes, "closed": found.closed, "estimate": found.estimate}
     needed = r_m ** 2 * (1.0 + 8 * UNIT)
     if not (c > 0 and c >= needed):
