@@ -329,3 +329,34 @@ def test_a_partition_of_less_than_r2_is_not_certified(global_pendulum, tmp_path)
             "dims": torch.zeros(1, dtype=torch.uint8)}
     res = verify_edited(global_pendulum, tmp_path / "edited2.pt", proof={**proof, "trees": [tree]})
     assert not res.report.certified and "ends early" in res.report.reason
+
+
+def test_input_limits_on_r2_give_the_exact_linear_level_and_u_stays_in_u():
+    """With u = u* - K (x - x*) the largest M-level on which u in U is ubar^2 / (k M^-1 k'), and
+    on X = R^2 the search reaches it below its finite cap."""
+    from ccmcert.region import region_of_attraction
+
+    spec = loads_system(f"""
+name: sine_global_limited
+states: [x1, x2]
+inputs: [u]
+f: [x2, -{A_SIN}*sin(x1) - {B_DAMP}*x2]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0]}}
+domain: {{x1: [-.inf, .inf], x2: [-.inf, .inf]}}
+input_bounds: {{u: [-2, 3]}}
+certificate: {{method: box, rho: 0.1, metric: constant}}
+""")
+    loop = linear_closed_loop(spec, K_GAIN, M_FIXED, 0.1)
+    roa = region_of_attraction(loop, loop.plant.domain, loop.plant.x_star, loop.residual())
+    exact = 2.0**2 / float((K_GAIN @ np.linalg.inv(M_FIXED) @ K_GAIN.T)[0, 0])
+    level = roa["ellipsoid"]["level"]
+    assert math.isinf(roa["ellipsoid"]["level_domain"]) and exact * (1 - 1e-6) <= level <= exact
+    L = np.linalg.cholesky(np.linalg.inv(M_FIXED))
+    z = np.random.default_rng(0).normal(size=(4000, 2))
+    z = z / np.linalg.norm(z, axis=1, keepdims=True) * math.sqrt(level)
+    x = torch.tensor(z @ L.T, dtype=D)  # on the boundary (x' M x = level)
+    with torch.no_grad():
+        u = loop.controller(x)
+    assert float(u.min()) >= -2.0 - 1e-9 and float(u.max()) <= 3.0 + 1e-9
+    assert float(u.min()) <= -2.0 + 1e-3  # and the level is tight: the boundary reaches the limit
