@@ -89,6 +89,12 @@ def families() -> dict:
         # issue 15: g(x) and uncertain parameters
         "plants": [(s, (ROOT / f"systems/{s}.yaml").read_text(), None)
                    for s in ("cartpole", "quadrotor2d", "two_link_arm", "pendulum_uncertain")],
+        # issue 16: global certificates (X = R^n), and what cannot be global
+        "global": [(s, (ROOT / f"systems/{s}.yaml").read_text(), [100.0, 100.0])
+                   for s in ("pendulum_global", "inverted_pendulum_global", "coupled_oscillators", "coupled_oscillators_box")]
+        + [("pendulum_global, tau in [-1.5, 2.5]", (ROOT / "systems/pendulum_global.yaml").read_text().replace(
+            "certificate:", "input_bounds: {tau: [-1.5, 2.5]}\ncertificate:"), None),
+           ("manchester3d on R^3", _with_domain(m3, {s: "[-.inf, .inf]" for s in ("x1", "x2", "x3")}), None)],
     }
     return fam
 
