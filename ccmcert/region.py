@@ -68,10 +68,12 @@ def _bounding_box(M: Tensor, c: float, x_star: Tensor, domain: Tensor) -> Tensor
 
 
 def _domain_level(M: Tensor, dist: Tensor) -> float:
-    """The largest level c with the ellipsoid inside the box (distances `dist` from x*)."""
-    if not bool(torch.isfinite(dist).all()):
+    """The largest level c with the ellipsoid inside the box (distances `dist` from x*): the
+    bounded coordinates decide it, and only a box unbounded in every coordinate allows inf."""
+    finite = torch.isfinite(dist)
+    if not bool(finite.any()):
         return math.inf
-    return float((dist.square() / inverse_diagonal_upper(M)).min()) * (1.0 - 8 * UNIT)
+    return float((dist[finite].square() / inverse_diagonal_upper(M)[finite]).min()) * (1.0 - 8 * UNIT)
 
 
 def _ellipsoid(loop: ClosedLoop, M: Tensor, domain: Tensor, x_star: Tensor, dist: Tensor, r_m: float) -> dict | None:

@@ -331,8 +331,8 @@ def _unbounded_note(report: Report, domain: Tensor, n_unbounded: int) -> Report:
     """On an unbounded X, a certified re-check says how many leaves are unbounded and what X is."""
     if not n_unbounded or not report.certified:
         return report
-    what = "R^n" if bool(torch.isinf(domain).all()) else "X (unbounded)"
-    return dataclasses.replace(report, reason=f"{report.reason} = {what}, {n_unbounded} of them unbounded",
+    what = " = R^n" if bool(torch.isinf(domain).all()) else ""
+    return dataclasses.replace(report, reason=f"{report.reason}{what}, {n_unbounded} of them unbounded",
                                evidence={**report.evidence, "unbounded_leaves": n_unbounded})
 
 

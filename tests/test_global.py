@@ -360,3 +360,33 @@ certificate: {{method: box, rho: 0.1, metric: constant}}
         u = loop.controller(x)
     assert float(u.min()) >= -2.0 - 1e-9 and float(u.max()) <= 3.0 + 1e-9
     assert float(u.min()) <= -2.0 + 1e-3  # and the level is tight: the boundary reaches the limit
+
+
+def test_a_domain_unbounded_in_some_coordinates_keeps_the_ellipsoid_inside_its_bounded_sides():
+    """Regression: a domain with one bounded and one unbounded coordinate once gave an infinite
+    level (a global claim) although only the slab was certified. Here the closed loop contracts on
+    |x1| <= 0.5 and diverges for x1 beyond ~1.5, so a global claim would be false."""
+    from ccmcert.region import in_region, region_of_attraction
+
+    spec = loads_system("""
+name: slab
+states: [x1, x2]
+inputs: [u1, u2]
+f: [-x1 + 0.5*x1**3, -x2]
+g: [[1, 0], [0, 1]]
+equilibrium: {x: [0, 0]}
+domain: {x1: [-0.5, 0.5], x2: [-.inf, .inf]}
+certificate: {method: box, rho: 0.1, metric: constant}
+""")
+    M = np.array([[1.0, 0.2], [0.2, 0.5]])
+    loop = linear_closed_loop(spec, np.zeros((2, 2)), M, 0.1)
+    rep = region_search(loop, loop.plant.domain, 1e-9, 10_000, 20)
+    assert rep.verdict == CERTIFIED, rep.reason
+    roa = region_of_attraction(loop, loop.plant.domain, loop.plant.x_star, loop.residual())
+    level = roa["ellipsoid"]["level"]
+    assert math.isfinite(level) and level <= 0.25 / np.linalg.inv(M)[0, 0] * (1 + 1e-12)
+    assert not bool(in_region(roa, torch.tensor([[2.0, 0.0]], dtype=D))[0])
+    L = np.linalg.cholesky(np.linalg.inv(M))
+    z = np.random.default_rng(0).normal(size=(2000, 2))
+    x = (z / np.linalg.norm(z, axis=1, keepdims=True) * math.sqrt(level)) @ L.T
+    assert float(np.abs(x[:, 0]).max()) <= 0.5
