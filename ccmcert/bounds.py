@@ -191,6 +191,15 @@ def _where_box(mask: Tensor, a: Interval, b: Interval) -> Interval:
     return Interval(torch.where(m, a.lo, b.lo), torch.where(m, a.hi, b.hi))
 
 
+def _centre_point(box: Interval) -> Tensor:
+    """The point the metric is centred at: the box's midpoint, or on an unbounded box a finite
+    point inside it (any point of the box keeps the centred form sound)."""
+    bounded = (torch.isfinite(box.lo) & torch.isfinite(box.hi)).all(-1, keepdim=True)
+    if bool(bounded.all()):
+        return box.mid
+    return torch.where(bounded, box.mid, iv.inside_point(box.lo, box.hi))
+
+
 def _plus_interval(a: af.Affine | None, r: Interval) -> af.Affine | None:
     """The affine form a + r for an interval r: the centre moves to c + mid(r) (its round-off and
     r's radius go into the error term)."""
@@ -232,7 +241,7 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     g = e.g
     # The metric at the centre; for a state-dependent metric the enclosed remainder
     # Sym[(M - Mc) A] + Mdot + 2 rho (M - Mc) goes into the radius (centred form).
-    Mc, rem = loop.metric.centred(box, box.mid, lambda: iv.add(e.df, iv.matmul_point(g, e.du)), loop.rho,
+    Mc, rem = loop.metric.centred(box, _centre_point(box), lambda: iv.add(e.df, iv.matmul_point(g, e.du)), loop.rho,
                                   lambda: _flow(loop, box, None, e.terms))
     # Two centres, each box keeping the smaller bound: the intervals' midpoints (best on wide
     # boxes, where the value at the box centre may sit far from the middle of an interval),

@@ -13,6 +13,7 @@ from .interval import Interval
 from .loop import ClosedLoop
 
 DTYPE = torch.float64
+FAR_SHARE = 16  # one sample of an unbounded side in this many lies at x* +- 10^U(0, 12)
 
 
 def _lambda_chunked(loop: ClosedLoop, x: torch.Tensor, p: torch.Tensor | None, batch: int = 65536) -> torch.Tensor:
@@ -41,13 +42,17 @@ def parameters_named(plant, p: list | None) -> tuple[str, dict]:
 
 
 def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch.Generator) -> torch.Tensor:
-    """Uniform in a bounded box; an unbounded side samples x* + 10 * Cauchy-like spread."""
+    """Uniform in a bounded box; an unbounded side samples x* + 10 * Cauchy-like spread (clipped
+    at 1e6), and one sample in FAR_SHARE at x* +- 10^U(0, 12), far out."""
     n = domain.shape[0]
     u = torch.rand(N, n, generator=gen, dtype=DTYPE)
+    far = torch.rand(N, n, generator=gen, dtype=DTYPE)
     lo, hi = domain[:, 0], domain[:, 1]
     finite = torch.isfinite(lo) & torch.isfinite(hi)
     box = lo + u * (hi - lo)
     wide = x_star + 10.0 * torch.tan(math.pi * (u - 0.5)).clamp(-1e6, 1e6)
+    out = x_star + torch.sign(u - 0.5) * 10.0 ** (12.0 * far * FAR_SHARE)
+    wide = torch.where(far < 1.0 / FAR_SHARE, out, wide)
     x = torch.where(finite, box, wide)
     return torch.minimum(torch.maximum(x, lo), hi)
 

@@ -5,7 +5,9 @@ The branch and bound cuts an unbounded side into a bounded piece and a half-line
 (ccmcert.proof.split_points), so a half-line is always left. Where an enclosure over such a box
 is not finite (a polynomial of an unbounded state in df/dx, or a metric whose Mdot carries the
 unbounded flow), every later half-line inherits it: no split can finish, and the search ends
-UNKNOWN at once with `unbounded_failure`'s reason instead of spending its budget.
+UNKNOWN at once with `unbounded_failure`'s reason instead of spending its budget. So does a
+half-line beyond FAR_END that still fails: on a quadrant such as (-inf, -a] x [a, inf) the
+network's slopes span [alpha, 1] however far out it starts, so its bound stops improving.
 
 `constant_metric_obstruction` says when no constant metric M > 0 and no controller of
 ccmcert's class can contract on X, whatever the weights: along a line x* + t e_k inside X on
@@ -30,6 +32,7 @@ DTYPE = torch.float64
 Tensor = torch.Tensor
 RAY = 1e3     # the distance along a line at which df/dx's growth is read
 TOL = 1e-7    # relative agreement asked of the growth D1 read at several distances
+FAR_END = 1e9  # a half-line box that still fails beyond this distance from 0 ends the search
 
 
 def _entry_names(loop: ClosedLoop) -> tuple[tuple, tuple]:
@@ -45,28 +48,52 @@ def _unbounded_entries(loop: ClosedLoop, box: Interval) -> list[str]:
     return [f"df_{i + 1}/d{states[j]}" for i, j in zip(*torch.nonzero(bad, as_tuple=True))]
 
 
-def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | None:
-    """The reason no split can finish (module docstring), if some unbounded box among `boxes`
-    (N, n, 2) has a non-finite bound; else None."""
-    stuck = torch.isinf(boxes).flatten(1).any(1) & ~torch.isfinite(bounds)
-    if not bool(stuck.any()):
-        return None
-    i = int(torch.nonzero(stuck)[0])
-    box = Interval(boxes[i:i + 1, :, 0], boxes[i:i + 1, :, 1])
-    shown = [[float(a), float(b)] for a, b in boxes[i].tolist()]
+def _far_tail(boxes: Tensor) -> Tensor:
+    """(N, n, 2) -> (N,) whether a box is a half-line beyond FAR_END on some side."""
+    lo, hi = boxes[..., 0], boxes[..., 1]
+    return ((torch.isinf(hi) & (lo >= FAR_END)) | (torch.isinf(lo) & (hi <= -FAR_END))).any(-1)
+
+
+def _cause(loop: ClosedLoop, box: Interval) -> str:
+    """Why the bound over one unbounded box is not finite."""
     entries = _unbounded_entries(loop, box)
     if entries:
-        cause = (f"the enclosure of {', '.join(entries[:4])} is not finite there (a term that grows without bound "
-                 "on an unbounded side, such as a polynomial of an unbounded state)")
-    elif loop.metric.fixed() is None:
-        cause = ("the metric depends on x, and its derivative along the flow, Mdot, carries the unbounded flow f(x) "
-                 "+ g u(x) (use certificate.metric: constant on an unbounded domain)")
+        return (f"the enclosure of {', '.join(entries[:4])} is not finite there (a term that grows without bound on "
+                "an unbounded side, such as a polynomial of an unbounded state)")
+    if loop.metric.fixed() is not None:
+        return "an enclosure of Q over it is not finite (the controller's or the input matrix's terms)"
+    f = loop.plant.f_box(box)
+    if not bool(torch.isfinite(f.lo).all() & torch.isfinite(f.hi).all()):
+        return ("the metric depends on x, and its derivative along the flow, Mdot, carries the unbounded flow f(x) + "
+                "g u(x) (use certificate.metric: constant on an unbounded domain)")
+    return "the enclosure of the metric that depends on x, or of its Mdot, is not finite there"
+
+
+def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | None:
+    """The reason no split can finish (module docstring), if some unbounded box among `boxes`
+    (N, n, 2) has a non-finite bound, or is a half-line beyond FAR_END that still fails; else None."""
+    unbounded = torch.isinf(boxes).flatten(1).any(1)
+    stuck = unbounded & ~torch.isfinite(bounds)
+    far = _far_tail(boxes) & torch.isfinite(bounds)
+    if bool(stuck.any()):
+        i = int(torch.nonzero(stuck)[0])
+        box = Interval(boxes[i:i + 1, :, 0], boxes[i:i + 1, :, 1])
+        why = (f"the unbounded box {_shown(boxes[i])} has no finite bound of lambda_max(Q): {_cause(loop, box)}; every "
+               "cut of an unbounded side leaves a half-line that inherits it, so no partition of X can finish")
+    elif bool(far.any()):
+        i = int(torch.nonzero(far)[0])
+        why = (f"the half-line box {_shown(boxes[i])}, beyond {FAR_END:g} from 0, still has lambda_max(Q) <= "
+               f"{float(bounds[i]):.4g} and no better: cutting further out does not tighten it (on a quadrant the "
+               "network's slopes span [alpha, 1] however far out), so no partition of X can finish; a smaller "
+               "network part or a bounded domain may certify")
     else:
-        cause = "an enclosure of Q over it is not finite (the controller's or the input matrix's terms)"
-    why = (f"the unbounded box {shown} has no finite bound of lambda_max(Q): {cause}; every cut of an unbounded "
-           "side leaves a half-line that inherits it, so no partition of X can finish")
+        return None
     obstruction = constant_metric_obstruction(loop)
     return why + (f". Moreover {obstruction}" if obstruction else "")
+
+
+def _shown(box: Tensor) -> list:
+    return [[float(a), float(b)] for a, b in box.tolist()]
 
 
 def _growth(loop: ClosedLoop, k: int) -> Tensor | None:

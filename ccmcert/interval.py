@@ -70,6 +70,24 @@ def outward(lo: Tensor, hi: Tensor) -> Interval:
     return Interval(lo, hi)
 
 
+def inside_point(lo: Tensor, hi: Tensor) -> Tensor:
+    """A finite point of each interval [lo, hi] (docs/theory.md 10.1): the midpoint (lo + hi) / 2
+    of a bounded one; 0 on the whole line; lo + max(1, |lo|) on [lo, inf) and hi - max(1, |hi|)
+    on (-inf, hi], so that points taken again beyond them double their distance from 0. Where
+    that overflows, the midpoint of the interval cut at the largest double. Always in [lo, hi]."""
+    big = torch.finfo(lo.dtype).max
+    lo_inf, hi_inf = torch.isinf(lo), torch.isinf(hi)
+    mid = 0.5 * (lo + hi)
+    mid = torch.where(torch.isfinite(mid), mid, 0.5 * lo + 0.5 * hi)
+    right = lo + torch.maximum(torch.ones_like(lo), lo.abs())   # [lo, inf)
+    right = torch.where(torch.isfinite(right), right, 0.5 * lo + 0.5 * big)
+    left = hi - torch.maximum(torch.ones_like(hi), hi.abs())    # (-inf, hi]
+    left = torch.where(torch.isfinite(left), left, 0.5 * hi - 0.5 * big)
+    mid = torch.where(lo_inf & hi_inf, torch.zeros_like(mid), mid)
+    mid = torch.where(~lo_inf & hi_inf, right, mid)
+    return torch.where(lo_inf & ~hi_inf, left, mid)
+
+
 def whole(like: Tensor) -> Interval:
     return Interval(torch.full_like(like, -math.inf), torch.full_like(like, math.inf))
 

@@ -20,22 +20,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .interval import inside_point
+
 Tensor = torch.Tensor
 
 
 def split_points(lo: Tensor, hi: Tensor) -> Tensor:
     """Where a side [lo, hi] is cut: its midpoint if bounded; on an unbounded side a finite
-    point inside it (docs/theory.md, section 10): 0 on the whole line, lo + max(1, |lo|) on
-    [lo, inf), hi - max(1, |hi|) on (-inf, hi]. Repeated cuts of a half-line thus leave
-    bounded pieces whose distance from 0 doubles, and one half-line beyond them. Every point
-    is finite and lies in [lo, hi], so the two children of a cut cover their parent."""
-    lo_inf, hi_inf = torch.isinf(lo), torch.isinf(hi)
-    mid = 0.5 * (lo + hi)
-    right = lo + torch.maximum(torch.ones_like(lo), lo.abs())   # [lo, inf)
-    left = hi - torch.maximum(torch.ones_like(hi), hi.abs())    # (-inf, hi]
-    mid = torch.where(lo_inf & hi_inf, torch.zeros_like(mid), mid)
-    mid = torch.where(~lo_inf & hi_inf, right, mid)
-    return torch.where(lo_inf & ~hi_inf, left, mid)
+    point inside it (`interval.inside_point`, docs/theory.md section 10): 0 on the whole line,
+    lo + max(1, |lo|) on [lo, inf), hi - max(1, |hi|) on (-inf, hi]. Repeated cuts of a
+    half-line thus leave bounded pieces whose distance from 0 doubles, and one half-line beyond
+    them. Every point is finite and lies in [lo, hi], so the two children of a cut cover their
+    parent."""
+    return inside_point(lo, hi)
 
 
 def centres(boxes: Tensor) -> Tensor:

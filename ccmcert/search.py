@@ -178,7 +178,7 @@ class _Search:
     def out_of_budget(self, failing: Tensor, scores: Tensor, why: str) -> Report:
         order = torch.argsort(scores, descending=True)[:self.budget.keep_failed]
         open_boxes = failing[order]
-        return self.report(UNKNOWN, f"{why} was reached with boxes still open: {100 * self.certified:.2f}% of X "
+        return self.report(UNKNOWN, f"{why} was reached with boxes still open: {_percent_down(self.certified)} of X "
                            f"certified, the worst open box has lambda_max(Q) <= {self.worst_bound:.4g}. Try more "
                            "training (train.rounds or --time-limit), a smaller rho, a smaller domain, or a larger "
                            "certificate.max_boxes.",
@@ -203,6 +203,11 @@ class _Search:
         tree = Tree(np.concatenate(self.bits), np.concatenate(self.dims) if self.dims else np.zeros(0, dtype=np.uint8),
                     {ob.name: margins[:, k].copy() for k, ob in enumerate(self.obligations)})
         return single_root(tree)
+
+
+def _percent_down(fraction: float) -> str:
+    """A fraction as a percentage rounded down to 2 decimals (never 100.00% while a box is open)."""
+    return f"{math.floor(fraction * 1e4) / 100:.2f}%"
 
 
 def _delta(obligations) -> float | None:

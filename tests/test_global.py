@@ -390,3 +390,54 @@ certificate: {method: box, rho: 0.1, metric: constant}
     z = np.random.default_rng(0).normal(size=(2000, 2))
     x = (z / np.linalg.norm(z, axis=1, keepdims=True) * math.sqrt(level)) @ L.T
     assert float(np.abs(x[:, 0]).max()) <= 0.5
+
+
+def test_cut_points_stay_finite_and_inside_near_the_largest_double():
+    big = torch.finfo(D).max
+    lo = torch.tensor([1e308, -INF, big / 2, -big], dtype=D)
+    hi = torch.tensor([INF, -1e308, big, big], dtype=D)
+    s = split_points(lo, hi)
+    assert bool(torch.isfinite(s).all() & (lo <= s).all() & (s <= hi).all()) and bool((s > lo)[:3].all())
+
+
+def test_a_failing_half_line_far_out_ends_the_search_with_the_reason():
+    from ccmcert.globality import unbounded_failure
+    from ccmcert.train import build_loop
+
+    loop, _ = build_loop(_sin_system(0.1))
+    boxes = torch.tensor([[[-INF, -2e9], [3e9, INF]], [[0.0, 1.0], [0.0, 1.0]]], dtype=D)
+    why = unbounded_failure(loop, boxes, torch.tensor([3.0, 5.0], dtype=D))
+    assert why is not None and "beyond 1e+09" in why and "3" in why
+    assert unbounded_failure(loop, boxes[:1] * torch.tensor([1e-3], dtype=D), torch.tensor([3.0], dtype=D)) is None
+
+
+def test_the_falsifier_samples_unbounded_sides_far_out():
+    from ccmcert.falsify import sample_domain
+
+    dom = torch.tensor([[-INF, INF], [0.0, INF], [-1.0, 1.0]], dtype=D)
+    x = sample_domain(dom, torch.zeros(3, dtype=D), 20000, torch.Generator().manual_seed(0))
+    assert float(x[:, 0].abs().max()) > 1e10 and float(x[:, 1].max()) > 1e10 and float(x[:, 1].min()) >= 0.0
+    assert float(x[:, 2].abs().max()) <= 1.0 and float((x[:, 0] < 0).double().mean()) == pytest.approx(0.5, abs=0.02)
+
+
+def test_input_limits_on_a_slab_keep_the_ellipsoid_in_the_slab_and_u_in_u():
+    from ccmcert.region import region_of_attraction
+
+    spec = loads_system("""
+name: limited_slab
+states: [x1, x2]
+inputs: [u]
+f: [x2, -sin(x1) - x2]
+g: [[0], [1]]
+equilibrium: {x: [0, 0]}
+domain: {x1: [-1, 1], x2: [-.inf, .inf]}
+input_bounds: {u: [-2, 2]}
+certificate: {method: box, rho: 0.1, metric: constant}
+""")
+    K, M = np.array([[1.0, 1.0]]), np.array([[2.0, 0.5], [0.5, 1.0]])
+    loop = linear_closed_loop(spec, K, M, 0.1)
+    roa = region_of_attraction(loop, loop.plant.domain, loop.plant.x_star, 0.0)
+    level = roa["ellipsoid"]["level"]
+    in_slab = 1.0 / np.linalg.inv(M)[0, 0]
+    assert level <= in_slab * (1 + 1e-12) and level <= 4.0 / float((K @ np.linalg.inv(M) @ K.T)[0, 0]) * (1 + 1e-12)
+    assert level >= 0.99 * min(in_slab, 4.0 / float((K @ np.linalg.inv(M) @ K.T)[0, 0]))
