@@ -22,6 +22,9 @@ per entry, for
                      immrax's jacif/mjacif are built on (reverse-mode order of products);
       jacif(J)       immrax.jacif(J): the Jacobian-based (mean-value, centred) inclusion of
                      J itself, J(c) + natif(dJ/dx)(B) (B - c) (second derivatives of N);
+      mjacif(J)      immrax.mjacif(J): the mixed Jacobian inclusion (coordinates released one
+                     at a time from the centre, each with dJ/dx over the box of those already
+                     released), tighter than jacif; the peer's (arXiv 2603.28011) route;
       linbp(J)       immrax.linbp (the linear bound propagation behind immrax.neural.crown and
                      fastlin) on J with sigma' written through lax.logistic: a CROWN-style linear
                      relaxation; one hidden layer only, since with two or more J needs
@@ -63,7 +66,8 @@ POINTS = 2000      # samples per box
 ALPHA = 0.3        # slope bound of the random networks (the systems' own alpha otherwise)
 
 CC, CCI, ALG1 = "ccmcert box", "ccmcert interval", "algorithm1"
-IMMRAX = ("immrax natif(J)", "immrax natif(jacfwd)", "immrax jacM", "immrax jacif(J)", "immrax linbp(J)")
+IMMRAX = ("immrax natif(J)", "immrax natif(jacfwd)", "immrax jacM", "immrax jacif(J)", "immrax mjacif(J)",
+          "immrax linbp(J)")
 LINBP_NA = "n.a. (depth>1, see doc)"
 BOTH = "jacif(J) & natif(J)"  # the intersection of the two immrax enclosures (what a centred form adds)
 
@@ -132,6 +136,16 @@ def jax_functions(ctrl: Controller):
     return u, dudx, dudx_logistic
 
 
+def _reshaped(F, m: int, n: int):
+    """An inclusion of the flattened (m n,) Jacobian as one of the (m, n) matrix."""
+    import immrax as irx
+
+    def G(box):
+        r = F(box)
+        return irx.interval(r.lower.reshape(m, n), r.upper.reshape(m, n))
+    return G
+
+
 def immrax_methods(ctrl: Controller) -> dict:
     """name -> jitted, vmapped (lo, hi) (B, n) -> (lo, hi) (B, m, n) of each immrax inclusion."""
     import jax
@@ -142,6 +156,10 @@ def immrax_methods(ctrl: Controller) -> dict:
         "immrax natif(jacfwd)": irx.natif(jax.jacfwd(u)),
         "immrax jacM": lambda box: irx.jacM(u)(box)[0],
         "immrax jacif(J)": irx.jacif(dudx),
+        # the mixed Jacobian inclusion (immrax.mjacif, the route of arXiv 2603.28011): one input
+        # coordinate at a time from the centre, each step with the Jacobian enclosed over the box
+        # of the coordinates already released; it takes a vector-valued function, so J flattened
+        "immrax mjacif(J)": _reshaped(irx.mjacif(lambda x: dudx(x).reshape(-1)), ctrl.m, ctrl.n),
     }
     if len(ctrl.hidden) == 1:
         # immrax.linbp (the forward linear bound propagation behind immrax.neural.crown/fastlin)

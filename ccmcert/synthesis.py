@@ -88,6 +88,9 @@ def affine_coordinates(spec) -> tuple[int, ...]:
                  if not ca.depends_on(ca.jacobian(J, spec.x[k]), spec.x[k]))
 
 
+WINDOW = 10.0  # half-width of the grid about x* on an unbounded side whose df/dx the vertices hold
+
+
 def _bounded(spec, domain: np.ndarray, coords: tuple[int, ...]) -> None:
     bad = [spec.states[k] for k in coords if not np.isfinite(domain[k]).all()]
     if bad:
@@ -150,8 +153,7 @@ def enclosure_vertices(spec, domain: np.ndarray | None = None, max_params: int =
     the true range where entries are correlated (several entries of one angle), so it is
     used only when few entries vary."""
     domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
-    _bounded(spec, domain, jacobian_dependencies(spec))
-    box = torch.as_tensor(domain, dtype=torch.float64)
+    box = torch.as_tensor(domain, dtype=torch.float64)  # unbounded sides too: the enclosure may still be finite
     enc = spec.plant.jacobian_box(Interval(box[None, :, 0], box[None, :, 1]))
     lo, hi = enc.lo[0].numpy().astype(np.float64), enc.hi[0].numpy().astype(np.float64)
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
@@ -173,17 +175,27 @@ def jacobian_samples(spec, points: int = 5, extra: np.ndarray | None = None, ver
     where the verifier failed), and, with `vertices`, at the enclosure's vertices
     (`enclosure_vertices`) where at most `max_vertex_params` entries vary."""
     domain = spec.domain if domain is None else np.asarray(domain, dtype=np.float64)
-    x = grid_points(spec, points, domain)
+    V = enclosure_vertices(spec, domain, max_vertex_params) if vertices and spec.g_constant else None
+    x = grid_points(spec, points, _sampling_window(spec, domain, V))
     if extra is not None:
         x = np.vstack([x, np.asarray(extra, dtype=np.float64).reshape(-1, spec.n)])
     A = jacobians_at(spec, x)
     # where g varies, the samples pair A with g at the same state: they cover no more than themselves
-    V = enclosure_vertices(spec, domain, max_vertex_params) if vertices and spec.g_constant else None
     if V is not None:
         A = np.concatenate([A, V])
     coords, affine = jacobian_dependencies(spec), affine_coordinates(spec)
     return JacobianSamples(A=A, coords=coords, affine=affine, points=points, n_vertices=0 if V is None else len(V),
                            covers=spec.g_constant and (affine == coords or V is not None), B=input_matrices_at(spec, x))
+
+
+def _sampling_window(spec, domain: np.ndarray, V: np.ndarray | None) -> np.ndarray:
+    """The box the grid samples: the domain, or on an unbounded domain whose df/dx enclosure is
+    finite and has vertices `V` (which then hold df/dx over all of X, a pendulum's cos(theta) say)
+    the domain cut to x* +- WINDOW, the grid adding only values inside the vertices' hull."""
+    if V is None or np.isfinite(domain).all():
+        return domain
+    xs = np.asarray(spec.x_star, dtype=np.float64)
+    return np.stack([np.maximum(domain[:, 0], xs - WINDOW), np.minimum(domain[:, 1], xs + WINDOW)], -1)
 
 
 def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = None) -> JacobianSamples:

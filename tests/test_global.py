@@ -441,3 +441,24 @@ certificate: {method: box, rho: 0.1, metric: constant}
     in_slab = 1.0 / np.linalg.inv(M)[0, 0]
     assert level <= in_slab * (1 + 1e-12) and level <= 4.0 / float((K @ np.linalg.inv(M) @ K.T)[0, 0]) * (1 + 1e-12)
     assert level >= 0.99 * min(in_slab, 4.0 / float((K @ np.linalg.inv(M) @ K.T)[0, 0]))
+
+
+def test_the_lmi_designs_for_r2_from_the_vertices_of_a_bounded_jacobian():
+    """On R^2 the pendulum's df/dx still has a finite enclosure (cos theta in [-1, 1]): its vertices
+    hold df/dx over all of X, so auto's LMI designs a linear controller that contracts globally,
+    here at rho = 0.1, where the LQR part (designed for the rate) does not certify R^2."""
+    from ccmcert import synthesis as sy
+    from ccmcert.prestabilize import candidates
+    import yaml
+
+    data = yaml.safe_load((ROOT / "systems" / "pendulum_global.yaml").read_text())
+    data["controller"]["prestabilize"] = "auto"
+    data["certificate"]["rho"] = 0.1
+    spec = loads_system(yaml.safe_dump(data))
+    samples = sy.jacobian_samples(spec, 5)
+    assert samples.covers and samples.n_vertices == 2
+    first = candidates(spec)[0]
+    assert first.kind == "lmi", first.message
+    loop = linear_closed_loop(spec, first.K, first.M0, 0.1)
+    rep = region_search(loop, loop.plant.domain, spec.certificate.delta, 20_000, 30)
+    assert rep.verdict == CERTIFIED, rep.reason

@@ -1,0 +1,127 @@
+"""The network's gain as a number (issue 14, item 3): for every shipped system (method box,
+bounded domain), the largest domain scale about x* and the largest rate rho that the robust LMI
+linear controller certifies, against the same for the trained network. Prints a table and writes
+bench/out/frontier.json.
+
+    python bench/frontier.py                          # every shipped system (hours on 2 cores)
+    python bench/frontier.py pendulum vanderpol       # some
+    python bench/frontier.py --time-limit 60 pendulum # training seconds per network run (default 120)
+
+Linear side (bench/lmi.py's design and check): the polytopic contraction LMI over the Jacobian
+samples of each domain, the network output zero, checked by ccmcert's branch and bound. The
+domain x* + s (X - x*) is scanned over SCALES upwards at the file's rho, and rho over
+bench/lmi.RATES on the file's X, each until the first rate or scale that is not certified.
+
+Network side: `ccmcert.train` with the file's defaults (the linear part it picks, then the
+network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tried
+from the first scale (rate) where the linear controller failed, upwards, while it certifies
+(at most TRIES points). A scale or rate the linear controller certifies the network certifies
+too (training keeps the linear part where it is certified), so the network's frontier is at
+least the linear one.
+
+The scans are coarse (a factor 2 per step): the table gives the last certified grid point, not a
+sharp threshold.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import torch
+
+from _common import ROOT, machine, table, write_json
+from ccmcert import synthesis as sy
+from ccmcert.spec import load_system
+from ccmcert.train import record_from_training, train
+from lmi import POINTS, RATES, certified_design
+
+SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+TRIES = 2
+
+
+def scaled(spec, s: float):
+    """The system on x* + s (X - x*) (s > 1 widens X)."""
+    xs = np.asarray(spec.x_star, dtype=float)[:, None]
+    return spec.with_overrides(domain=xs + s * (np.asarray(spec.domain, dtype=float) - xs))
+
+
+def with_rate(spec, rho: float):
+    import dataclasses
+    return spec.with_overrides(certificate=dataclasses.replace(spec.certificate, rho=rho))
+
+
+def linear_ok(spec) -> bool:
+    samples = sy.jacobian_samples(spec, POINTS)
+    _, rep, _ = certified_design(spec, samples, spec.certificate.rho)
+    return rep is not None and rep.certified
+
+
+def network_ok(spec, time_limit: float) -> tuple[bool, float]:
+    t = time.perf_counter()
+    result = train(spec, time_limit=time_limit)
+    if result.report is None:
+        return False, time.perf_counter() - t
+    _, final = record_from_training(spec, result, 0)
+    return bool(final.report.certified), time.perf_counter() - t
+
+
+def frontier(variants: list, time_limit: float) -> dict:
+    """The last grid point each side certifies along one axis (`variants`: (value, spec) upwards)."""
+    lin, first_fail = None, None
+    for i, (v, sp) in enumerate(variants):
+        if linear_ok(sp):
+            lin = v
+        else:
+            first_fail = i
+            break
+    out = {"linear": lin, "network": lin, "network_s": []}
+    if first_fail is None:
+        return out
+    for v, sp in variants[first_fail:first_fail + TRIES]:
+        ok, secs = network_ok(sp, time_limit)
+        out["network_s"].append(round(secs, 1))
+        if not ok:
+            break
+        out["network"] = v
+    return out
+
+
+def row(path, time_limit: float) -> dict:
+    spec = load_system(path)
+    out = {"system": spec.name, "n": spec.n, "file_rho": spec.certificate.rho}
+    if spec.certificate.method != "box" or not spec.bounded:
+        out["note"] = f"skipped: method {spec.certificate.method}, {'bounded' if spec.bounded else 'unbounded'} domain"
+        return out
+    t = time.perf_counter()
+    sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
+    rt = frontier([(r, with_rate(spec, r)) for r in RATES], time_limit)
+    out.update(lin_scale=sc["linear"], net_scale=sc["network"], lin_rho=rt["linear"], net_rho=rt["network"],
+               net_train_s=sc["network_s"] + rt["network_s"], seconds=round(time.perf_counter() - t, 1))
+    return out
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    args = sys.argv[1:]
+    time_limit = 120.0
+    if "--time-limit" in args:
+        i = args.index("--time-limit")
+        time_limit = float(args[i + 1])
+        args = args[:i] + args[i + 2:]
+    paths = [ROOT / "systems" / f"{n}.yaml" for n in args] if args else sorted((ROOT / "systems").glob("*.yaml"))
+    rows = []
+    for p in paths:
+        rows.append(row(p, time_limit))
+        print(rows[-1], flush=True)
+    print(table(rows, ["system", "n", "file_rho", "lin_scale", "net_scale", "lin_rho", "net_rho", "net_train_s",
+                       "seconds", "note"]))
+    print("scales:", SCALES, "rates:", RATES, "training seconds per network run:", time_limit)
+    print("machine:", machine())
+    print("wrote", write_json("frontier", {"rows": rows, "machine": machine(), "scales": SCALES, "rates": RATES,
+                                           "time_limit": time_limit}))
+
+
+if __name__ == "__main__":
+    main()
