@@ -35,7 +35,7 @@ from _common import ROOT, machine, table, write_json
 from ccmcert import synthesis as sy
 from ccmcert.spec import load_system
 from ccmcert.train import record_from_training, train
-from lmi import POINTS, RATES, certified_design
+from lmi import POINTS, RATES, certified_design, skipped
 
 SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 TRIES = 2
@@ -91,8 +91,8 @@ def frontier(variants: list, time_limit: float) -> dict:
 def row(path, time_limit: float) -> dict:
     spec = load_system(path)
     out = {"system": spec.name, "n": spec.n, "file_rho": spec.certificate.rho}
-    if spec.certificate.method != "box" or not spec.bounded:
-        out["note"] = f"skipped: method {spec.certificate.method}, {'bounded' if spec.bounded else 'unbounded'} domain"
+    if skipped(spec):
+        out["note"] = skipped(spec)
         return out
     t = time.perf_counter()
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)

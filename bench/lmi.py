@@ -81,11 +81,18 @@ def scan(spec, samples) -> tuple[float | None, str, list[dict]]:
     return best, stop or f"certified up to the scan's end {RATES[-1]:g}", trail
 
 
+def skipped(spec) -> str | None:
+    """Why a system is left out of the linear comparison (method thm2, or an unbounded domain), or None."""
+    if spec.certificate.method != "box" or not spec.bounded:
+        return f"skipped: method {spec.certificate.method}, {'bounded' if spec.bounded else 'unbounded'} domain"
+    return None
+
+
 def row(path) -> dict:
     spec = load_system(path)
     out = {"system": spec.name, "n": spec.n, "rho": spec.certificate.rho}
-    if spec.certificate.method != "box" or not spec.bounded:
-        out["note"] = f"skipped: method {spec.certificate.method}, {'bounded' if spec.bounded else 'unbounded'} domain"
+    if skipped(spec):
+        out["note"] = skipped(spec)
         return out
     t = time.perf_counter()
     samples = sy.jacobian_samples(spec, POINTS)

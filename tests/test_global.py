@@ -196,7 +196,7 @@ A_SIN, B_DAMP, K_GAIN = 2.0, 1.0, np.array([[4.0, 2.0]])
 M_FIXED = np.array([[2.0, 0.35], [0.35, 0.5]])
 
 
-def _sin_system(rho: float):
+def _sin_system(rho: float, extra: str = ""):
     return loads_system(f"""
 name: sine_global
 states: [x1, x2]
@@ -206,7 +206,7 @@ g: [[0], [1]]
 equilibrium: {{x: [0, 0]}}
 domain: {{x1: [-.inf, .inf], x2: [-.inf, .inf]}}
 certificate: {{method: box, rho: {rho}, metric: constant}}
-""")
+{extra}""")
 
 
 def _global_threshold() -> float:
@@ -336,17 +336,7 @@ def test_input_limits_on_r2_give_the_exact_linear_level_and_u_stays_in_u():
     on X = R^2 the search reaches it below its finite cap."""
     from ccmcert.region import region_of_attraction
 
-    spec = loads_system(f"""
-name: sine_global_limited
-states: [x1, x2]
-inputs: [u]
-f: [x2, -{A_SIN}*sin(x1) - {B_DAMP}*x2]
-g: [[0], [1]]
-equilibrium: {{x: [0, 0]}}
-domain: {{x1: [-.inf, .inf], x2: [-.inf, .inf]}}
-input_bounds: {{u: [-2, 3]}}
-certificate: {{method: box, rho: 0.1, metric: constant}}
-""")
+    spec = _sin_system(0.1, "input_bounds: {u: [-2, 3]}\n")
     loop = linear_closed_loop(spec, K_GAIN, M_FIXED, 0.1)
     roa = region_of_attraction(loop, loop.plant.domain, loop.plant.x_star, loop.residual())
     exact = 2.0**2 / float((K_GAIN @ np.linalg.inv(M_FIXED) @ K_GAIN.T)[0, 0])
