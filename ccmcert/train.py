@@ -77,6 +77,16 @@ def _m_scale(loop: ClosedLoop, x: torch.Tensor) -> torch.Tensor:
     return torch.linalg.eigvalsh(M)[-1]
 
 
+def interval_boxes(plant, hard: torch.Tensor, gen: torch.Generator) -> torch.Tensor | None:
+    """The boxes whose verifier bound enters the loss: up to 256 of the open ones, and on an
+    unbounded X the domain itself, the global enclosure (a condition on the weights, docs/theory.md
+    10.4); None where there are none."""
+    hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen)] if hard.shape[0] else None
+    if not plant.spec.bounded:
+        hb = plant.domain[None] if hb is None else torch.cat([hb, plant.domain[None]])
+    return hb
+
+
 def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
     scale = _m_scale(loop, x)
     lam = loop.lambda_max(x) / scale
@@ -245,10 +255,7 @@ class _BoxMethod:
         x = sample_domain(plant.domain, plant.x_star, cfg.batch - k_hard, s.gen)
         if k_hard:
             x = torch.cat([x, sample_boxes(hard, k_hard, s.gen)])
-        hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=s.gen)] if hard.shape[0] else None
-        if not plant.spec.bounded:  # the global enclosure, a condition on the weights (docs/theory.md 10.2)
-            hb = plant.domain[None] if hb is None else torch.cat([hb, plant.domain[None]])
-        loss, stats = box_loss(s.loop, x, cfg.margin, hb)
+        loss, stats = box_loss(s.loop, x, cfg.margin, interval_boxes(plant, hard, s.gen))
         return cfg.nu * loss, stats
 
     def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:

@@ -452,3 +452,25 @@ def test_the_lmi_designs_for_r2_from_the_vertices_of_a_bounded_jacobian():
     loop = linear_closed_loop(spec, first.K, first.M0, 0.1)
     rep = region_search(loop, loop.plant.domain, spec.certificate.delta, 20_000, 30)
     assert rep.verdict == CERTIFIED, rep.reason
+
+
+def test_on_an_unbounded_domain_the_loss_holds_the_global_enclosure_and_it_pulls_the_weights():
+    """The learner's interval term includes X itself on an unbounded domain (and not on a bounded
+    one), and its gradient moves the network where that bound is positive."""
+    from ccmcert.train import box_loss, build_loop, interval_boxes
+
+    gen = torch.Generator().manual_seed(0)
+    loop, _ = build_loop(_sin_system(0.5))
+    none = torch.zeros(0, 2, 2, dtype=D)
+    hb = interval_boxes(loop.plant, none, gen)
+    assert hb is not None and torch.equal(hb[-1], loop.plant.domain)
+    bounded = linear_closed_loop(loads_system(__import__("problems").linear_yaml(np.eye(2), np.eye(2))),
+                                 np.eye(2), np.eye(2), 0.1)
+    assert interval_boxes(bounded.plant, none, gen) is None
+    with torch.no_grad():
+        loop.controller.W_o.normal_(0.0, 2.0, generator=gen)
+    ub = float(q_upper_bound(loop, Interval(hb[:, :, 0], hb[:, :, 1]))[0])
+    assert ub > 0  # a large network part breaks the global condition
+    loss, stats = box_loss(loop, torch.zeros(1, 2, dtype=D), 0.01, hb)
+    loss.backward()
+    assert stats["open_bound_max"] > 0 and float(loop.controller.W_o.grad.abs().max()) > 0
