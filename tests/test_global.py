@@ -449,7 +449,7 @@ def test_the_lmi_designs_for_r2_from_the_vertices_of_a_bounded_jacobian():
     assert samples.covers and samples.n_vertices == 2
     first = candidates(spec)[0]
     assert first.kind == "lmi", first.message
-    loop = linear_closed_loop(spec, first.K, first.M0, 0.1)
+    loop = linear_closed_loop(spec, first.K.numpy(), first.M0.numpy(), 0.1)
     rep = region_search(loop, loop.plant.domain, spec.certificate.delta, 20_000, 30)
     assert rep.verdict == CERTIFIED, rep.reason
 
