@@ -469,7 +469,8 @@ def test_on_an_unbounded_domain_the_loss_holds_the_global_enclosure_and_it_pulls
     assert interval_boxes(bounded.plant, none, gen) is None
     with torch.no_grad():
         loop.controller.W_o.normal_(0.0, 2.0, generator=gen)
-    ub = float(q_upper_bound(loop, Interval(hb[:, :, 0], hb[:, :, 1]))[0])
+    with torch.no_grad():
+        ub = float(q_upper_bound(loop, Interval(hb[:, :, 0], hb[:, :, 1]))[0])
     assert ub > 0  # a large network part breaks the global condition
     loss, stats = box_loss(loop, torch.zeros(1, 2, dtype=D), 0.01, hb)
     loss.backward()
