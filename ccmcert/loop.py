@@ -53,6 +53,20 @@ class ClosedLoop:
     def lambda_max(self, x: Tensor, p: Tensor | None = None) -> Tensor:
         return torch.linalg.eigvalsh(self.q_matrix(x, p))[..., -1]
 
+    def varies_along(self) -> Tensor:
+        """(n,) bool: the states Q(x) may depend on, the sides worth cutting in the branch and bound
+        (the choice never affects soundness). For a constant metric and a constant g, Q varies
+        only with df/dx and du/dx: the plant's states and, where the network's output is not zero,
+        the states its first layer reads. Otherwise every state (u and f enter Q)."""
+        plant, ctrl = self.plant, self.controller
+        if plant.g_varies or self.metric.fixed() is None:
+            return torch.ones(plant.n, dtype=torch.bool)
+        out = plant.jacobian_varies_along.clone()
+        layers = ctrl.layers()
+        if layers and float(ctrl.scale) != 0.0 and bool((ctrl.W_o != 0).any()):
+            out |= (layers[0][0] != 0).any(dim=0)
+        return out
+
     def flow_box(self, box: Interval, p: Interval | None = None, g: Interval | None = None,
                  u: Interval | None = None) -> FlowBox:
         """f over each box, g (a matrix, or its enclosure where it varies), and u's enclosure on

@@ -36,6 +36,7 @@ class Obligation(Protocol):
     def refute(self, x: Tensor) -> Tensor: ...
     def violation(self, x: Tensor, low: float) -> tuple[str, float]: ...
     def bytes_per_box(self) -> int: ...
+    def varies_along(self) -> Tensor: ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,6 +78,11 @@ class Contraction:
 
     def bytes_per_box(self) -> int:
         return bytes_per_box(self.loop)
+
+    def varies_along(self) -> Tensor:
+        """(n,) bool: the states the bound may depend on (ClosedLoop.varies_along)."""
+        with torch.no_grad():
+            return self.loop.varies_along()
 
 
 def boxes_interval(boxes: Tensor) -> Interval:

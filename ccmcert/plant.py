@@ -199,6 +199,16 @@ class Plant:
         return CompiledExpr(H, self._xp, f"{self.spec.name}.d2f/dx2")
 
     @cached_property
+    def jacobian_varies_along(self) -> Tensor:
+        """(n,) bool: the states df/dx depends on (and g and dg/dx where g varies), read from the
+        CasADi graph: along the others the plant's part of A(x) is constant."""
+        spec = self.spec
+        J = ca.jacobian(spec.f_xp, spec.x)
+        if self.g_varies:
+            J = ca.horzcat(J, ca.densify(spec.g_xp), ca.jacobian(ca.vec(ca.densify(spec.g_xp)), spec.x))
+        return torch.tensor([bool(ca.depends_on(J, spec.x[k])) for k in range(self.n)])
+
+    @cached_property
     def smooth(self) -> bool:
         """df/dx is continuously differentiable wherever it is defined, so d2f/dx2 bounds
         its variation: no |.| or sign in f or df/dx, and d2f/dx2 has an interval rule for

@@ -92,29 +92,47 @@ def bounds_many(evaluator, obligations: Sequence[Obligation], sets: Sequence[Ten
     return many(obligations, sets) if many is not None else [evaluator.bounds(obligations, s) for s in sets]
 
 
-def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: str = "best") -> tuple:
+def split_sides(obligations: Sequence[Obligation], n: int) -> Tensor:
+    """(n,) bool: the sides the search may cut, those some obligation's bound depends on
+    (`varies_along`); every side where an obligation does not say, or where none is named."""
+    sides = torch.zeros(n, dtype=torch.bool)
+    for ob in obligations:
+        along = getattr(ob, "varies_along", None)
+        if along is None:
+            return torch.ones(n, dtype=torch.bool)
+        sides |= along()
+    return sides if bool(sides.any()) else torch.ones(n, dtype=torch.bool)
+
+
+def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: str = "best",
+                  sides: Tensor | None = None) -> tuple:
     """The side to bisect for each failing box, its children and their bounds (N, K).
 
     `best` tries every side and keeps the one whose worse child has the smaller score
     (ties to the widest scaled side): it costs n bound evaluations per box instead of
     one, and stops the search from splitting coordinates the bound does not depend on.
     `widest` bisects the widest side, measured as its share of the domain's (`proof.shares`).
-    Either way the chosen sides are recorded in the proof, so the re-check does not depend on
-    the rule."""
+    Only the `sides` the bounds depend on are tried (`split_sides`; all by default): cutting
+    another leaves both children with the parent's bound. Either way the chosen sides are
+    recorded in the proof, so the re-check does not depend on the rule."""
     N, n = boxes.shape[0], boxes.shape[1]
-    width = shares(boxes, domain)
+    sides = torch.ones(n, dtype=torch.bool) if sides is None else sides
+    width = torch.where(sides, shares(boxes, domain), torch.full((N, n), -1.0, dtype=DTYPE))
     widest = width.argmax(dim=1)  # lowest index on ties
-    if rule == "widest" or n == 1:
+    tried = [k for k in range(n) if bool(sides[k])]
+    if rule == "widest" or len(tried) == 1:
         kids = split(boxes, widest)
         return widest, kids, evaluator.bounds(obligations, kids)
-    scores, kid_bounds = [], []
-    sides = [split(boxes, torch.full((N,), k, dtype=torch.long)) for k in range(n)]
-    for k, b in enumerate(bounds_many(evaluator, obligations, sides)):  # (2N, K) each
+    scores, kid_bounds = [torch.full((N,), math.inf, dtype=DTYPE)] * n, [None] * n
+    cut = [split(boxes, torch.full((N,), k, dtype=torch.long)) for k in tried]
+    for k, b in zip(tried, bounds_many(evaluator, obligations, cut)):  # (2N, K) each
         s = _scores(obligations, b).reshape(N, 2)
         # a side of zero width cannot be split; prefer the widest side on equal scores
-        scores.append(torch.where(boxes[:, k, 1] > boxes[:, k, 0], s.max(dim=1).values,
-                                  torch.full((N,), math.inf, dtype=DTYPE)))
-        kid_bounds.append(b.reshape(N, 2, -1))
+        scores[k] = torch.where(boxes[:, k, 1] > boxes[:, k, 0], s.max(dim=1).values,
+                                torch.full((N,), math.inf, dtype=DTYPE))
+        kid_bounds[k] = b.reshape(N, 2, -1)
+    untried = torch.full_like(kid_bounds[tried[0]], math.nan)
+    kid_bounds = [untried if kb is None else kb for kb in kid_bounds]
     S = torch.stack(scores, dim=1)  # (N, n)
     S = torch.where(torch.isnan(S), torch.full_like(S, math.inf), S)
     best = S.min(dim=1, keepdim=True).values
@@ -160,6 +178,7 @@ class _Search:
     worst_box: list | None = None
     worst_bound: float = -math.inf
     unbounded_leaves: int = 0
+    sides: Tensor | None = None  # the sides worth cutting (split_sides)
     bits: list = field(default_factory=list)
     dims: list = field(default_factory=list)
     margins: list = field(default_factory=list)
@@ -232,7 +251,7 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
     progress = progress or NullProgress()
     if evaluator is None:
         evaluator = InProcess(plan_batch(obligations, domain.shape[0], budget.max_boxes, budget.max_memory))
-    st = _Search(obligations, domain, budget, evaluator, rho)
+    st = _Search(obligations, domain, budget, evaluator, rho, sides=split_sides(obligations, domain.shape[0]))
     level, level_b = domain[None].clone(), None
     progress.start(1.0, "verifying")
     try:
@@ -259,7 +278,8 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
                 return st.out_of_budget(failing, scores, why)
             st.bits.append((~ok).to(torch.uint8).numpy())
             if failing.shape[0]:
-                dims, level, level_b = choose_splits(obligations, evaluator, failing, st.domain, budget.split_rule)
+                dims, level, level_b = choose_splits(obligations, evaluator, failing, st.domain, budget.split_rule,
+                                                     st.sides)
                 st.dims.append(dims.to(torch.uint8).numpy())
             else:
                 level = failing
