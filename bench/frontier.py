@@ -9,8 +9,10 @@ bench/out/frontier.json.
 
 Linear side (bench/lmi.py's design and check): the polytopic contraction LMI over the Jacobian
 samples of each domain, the network output zero, checked by ccmcert's branch and bound. The
-domain x* + s (X - x*) is scanned over SCALES upwards at the file's rho, and rho over
-bench/lmi.RATES on the file's X, each until the first rate or scale that is not certified.
+domain x* + s (X - x*) is scanned over SCALES upwards at the file's rho, and rho over the
+bench/lmi.RATES from the file's rho upwards on the file's X, each until the first rate or scale
+that is not certified (the linear parts are designed for the rate, so a lower rate is not always
+easier: the scan starts at the file's).
 
 Network side: `ccmcert.train` with the file's defaults (the linear part it picks, then the
 network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tried
@@ -96,7 +98,8 @@ def row(path, time_limit: float) -> dict:
         return out
     t = time.perf_counter()
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
-    rt = frontier([(r, with_rate(spec, r)) for r in RATES], time_limit)
+    rates = [r for r in RATES if r >= spec.certificate.rho]  # upwards from the file's rate
+    rt = frontier([(r, with_rate(spec, r)) for r in rates], time_limit)
     out.update(lin_scale=sc["linear"], net_scale=sc["network"], lin_rho=rt["linear"], net_rho=rt["network"],
                net_train_s=sc["network_s"] + rt["network_s"], seconds=round(time.perf_counter() - t, 1))
     return out
