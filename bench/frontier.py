@@ -32,10 +32,11 @@ import time
 
 import numpy as np
 import torch
+import yaml
 
 from _common import ROOT, machine, table, write_json
 from ccmcert import synthesis as sy
-from ccmcert.spec import load_system
+from ccmcert.spec import load_system, loads_system
 from ccmcert.train import record_from_training, train
 from lmi import POINTS, RATES, certified_design, skipped
 
@@ -43,15 +44,28 @@ SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 TRIES = 2
 
 
+def _rewritten(spec, change) -> object:
+    """The system file's text with a change applied, loaded again: the certificate embeds the text
+    it certifies, and verify requires the record's domain and rate to be the text's."""
+    data = yaml.safe_load(spec.source)
+    change(data)
+    return loads_system(yaml.safe_dump(data, sort_keys=False), spec.path)
+
+
 def scaled(spec, s: float):
     """The system on x* + s (X - x*) (s > 1 widens X)."""
     xs = np.asarray(spec.x_star, dtype=float)[:, None]
-    return spec.with_overrides(domain=xs + s * (np.asarray(spec.domain, dtype=float) - xs))
+    dom = xs + s * (np.asarray(spec.domain, dtype=float) - xs)
+
+    def change(data):
+        data["domain"] = {k: [float(lo), float(hi)] for k, (lo, hi) in zip(spec.states, dom)}
+    return _rewritten(spec, change)
 
 
 def with_rate(spec, rho: float):
-    import dataclasses
-    return spec.with_overrides(certificate=dataclasses.replace(spec.certificate, rho=rho))
+    def change(data):
+        data["certificate"] = {**(data.get("certificate") or {}), "rho": float(rho)}
+    return _rewritten(spec, change)
 
 
 def linear_ok(spec) -> bool:
