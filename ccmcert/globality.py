@@ -35,16 +35,11 @@ TOL = 1e-7    # relative agreement asked of the growth D1 read at several distan
 FAR_END = 1e9  # a half-line box that still fails beyond this distance from 0 ends the search
 
 
-def _entry_names(loop: ClosedLoop) -> tuple[tuple, tuple]:
-    spec = loop.plant.spec
-    return tuple(spec.states), tuple(getattr(spec, "inputs", ()))
-
-
 def _unbounded_entries(loop: ClosedLoop, box: Interval) -> list[str]:
     """The entries of df/dx whose enclosure over the box (one box) is not finite."""
     J = loop.plant.jacobian_box(box)
     bad = ~(torch.isfinite(J.lo[0]) & torch.isfinite(J.hi[0]))
-    states, _ = _entry_names(loop)
+    states = loop.plant.spec.states
     return [f"df_{i + 1}/d{states[j]}" for i, j in zip(*torch.nonzero(bad, as_tuple=True))]
 
 
@@ -136,7 +131,7 @@ def constant_metric_obstruction(loop: ClosedLoop) -> str | None:
     plant, dom = loop.plant, loop.plant.domain
     if loop.metric.fixed() is None or plant.g_varies or plant.uncertain:
         return None
-    states, _ = _entry_names(loop)
+    states = plant.spec.states
     for k in range(plant.n):
         if not (math.isinf(float(dom[k, 0])) and math.isinf(float(dom[k, 1]))):
             continue  # the line x* + t e_k must lie in X in both directions
