@@ -15,7 +15,9 @@ that is not certified (the linear parts are designed for the rate, so a lower ra
 easier: the scan starts at the file's).
 
 Network side: `ccmcert.train` with the file's defaults (the linear part it picks, then the
-network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tried
+network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tagged
+"net" where the certificate's network output is not zero and "lin" where training kept a
+linear part alone (LQR where the LMI failed, say), tried
 from the first scale (rate) where the linear controller failed, upwards, while it certifies
 (at most TRIES points). A scale or rate the linear controller certifies the network certifies
 too (training keeps the linear part where it is certified), so the network's frontier is at
@@ -74,13 +76,16 @@ def linear_ok(spec) -> bool:
     return rep is not None and rep.certified
 
 
-def network_ok(spec, time_limit: float) -> tuple[bool, float]:
+def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:
+    """Whether training certifies `spec`, its seconds, and what certified: "net" (the network's
+    output is not zero) or "lin" (training kept a linear part alone: LQR where the LMI failed)."""
     t = time.perf_counter()
     result = train(spec, time_limit=time_limit)
     if result.report is None:
-        return False, time.perf_counter() - t
+        return False, time.perf_counter() - t, ""
     _, final = record_from_training(spec, result, 0)
-    return bool(final.report.certified), time.perf_counter() - t
+    kind = "lin" if bool((result.loop.controller.W_o == 0).all()) else "net"
+    return bool(final.report.certified), time.perf_counter() - t, kind
 
 
 def frontier(variants: list, time_limit: float) -> dict:
@@ -92,15 +97,15 @@ def frontier(variants: list, time_limit: float) -> dict:
         else:
             first_fail = i
             break
-    out = {"linear": lin, "network": lin, "network_s": []}
+    out = {"linear": lin, "network": lin, "network_s": [], "kind": ""}
     if first_fail is None:
         return out
     for v, sp in variants[first_fail:first_fail + TRIES]:
-        ok, secs = network_ok(sp, time_limit)
+        ok, secs, kind = network_ok(sp, time_limit)
         out["network_s"].append(round(secs, 1))
         if not ok:
             break
-        out["network"] = v
+        out["network"], out["kind"] = v, kind
     return out
 
 
@@ -114,7 +119,8 @@ def row(path, time_limit: float) -> dict:
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
     rates = [r for r in RATES if r >= spec.certificate.rho]  # upwards from the file's rate
     rt = frontier([(r, with_rate(spec, r)) for r in rates], time_limit)
-    out.update(lin_scale=sc["linear"], net_scale=sc["network"], lin_rho=rt["linear"], net_rho=rt["network"],
+    out.update(lin_scale=sc["linear"], net_scale=f"{sc['network']} {sc['kind']}".strip(), lin_rho=rt["linear"],
+               net_rho=f"{rt['network']} {rt['kind']}".strip(),
                net_train_s=sc["network_s"] + rt["network_s"], seconds=round(time.perf_counter() - t, 1))
     return out
 
