@@ -89,7 +89,8 @@ def test_g_of_x_verdicts_respect_the_exact_threshold():
         rep = region_search(loop, loop.plant.domain, 1e-9, 5_000, 10)
         assert rep.verdict == FALSIFIED, rep.reason  # Q is constant: every point is a counterexample
         x = torch.tensor([rep.counterexample], dtype=D)
-        assert float(lambda_max_lower(q_enclosure_at(loop, x))[0]) > 0
+        with torch.no_grad():
+            assert float(lambda_max_lower(q_enclosure_at(loop, x))[0]) > 0
 
 
 def test_a_missing_input_jacobian_term_would_be_caught():
