@@ -46,12 +46,17 @@ def sample_domain(domain: torch.Tensor, x_star: torch.Tensor, N: int, gen: torch
     at 1e6), and one sample in FAR_SHARE at x* +- 10^U(0, 12), far out."""
     n = domain.shape[0]
     u = torch.rand(N, n, generator=gen, dtype=DTYPE)
-    far = torch.rand(N, n, generator=gen, dtype=DTYPE)
     lo, hi = domain[:, 0], domain[:, 1]
     finite = torch.isfinite(lo) & torch.isfinite(hi)
     box = lo + u * (hi - lo)
+    if bool(finite.all()):  # a bounded X draws nothing more (its seeded samples are as before)
+        return torch.minimum(torch.maximum(box, lo), hi)
+    far = torch.rand(N, n, generator=gen, dtype=DTYPE)
     wide = x_star + 10.0 * torch.tan(math.pi * (u - 0.5)).clamp(-1e6, 1e6)
-    out = x_star + torch.sign(u - 0.5) * 10.0 ** (12.0 * far * FAR_SHARE)
+    # far out along the side that is unbounded: up on [lo, inf), down on (-inf, hi], either on R
+    way = torch.where(torch.isinf(hi) & ~torch.isinf(lo), 1.0, torch.where(torch.isinf(lo) & ~torch.isinf(hi), -1.0,
+                                                                           torch.sign(u - 0.5)))
+    out = x_star + way * 10.0 ** (12.0 * far * FAR_SHARE)
     wide = torch.where(far < 1.0 / FAR_SHARE, out, wide)
     x = torch.where(finite, box, wide)
     return torch.minimum(torch.maximum(x, lo), hi)

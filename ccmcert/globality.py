@@ -6,7 +6,7 @@ The branch and bound cuts an unbounded side into a bounded piece and a half-line
 is not finite (a polynomial of an unbounded state in df/dx, or a metric whose Mdot carries the
 unbounded flow), every later half-line inherits it: no split can finish, and the search ends
 UNKNOWN at once with `unbounded_failure`'s reason instead of spending its budget. So does a
-half-line beyond FAR_END that still fails: on a quadrant such as (-inf, -a] x [a, inf) the
+half-line beyond FAR_END from x*, along a side the bound depends on, that still fails: on a quadrant such as (-inf, -a] x [a, inf) the
 network's slopes span [alpha, 1] however far out it starts, so its bound stops improving.
 
 `constant_metric_obstruction` says when no constant metric M > 0 and no controller of
@@ -43,10 +43,13 @@ def _unbounded_entries(loop: ClosedLoop, box: Interval) -> list[str]:
     return [f"df_{i + 1}/d{states[j]}" for i, j in zip(*torch.nonzero(bad, as_tuple=True))]
 
 
-def _far_tail(boxes: Tensor) -> Tensor:
-    """(N, n, 2) -> (N,) whether a box is a half-line beyond FAR_END on some side."""
+def _far_tail(boxes: Tensor, x_star: Tensor, sides: Tensor) -> Tensor:
+    """(N, n, 2) -> (N,) whether a box is a half-line beyond FAR_END from x* along one of the
+    `sides` (n,) the bound depends on: cuts along a side it does not depend on never help, and
+    there the other sides' cuts decide."""
     lo, hi = boxes[..., 0], boxes[..., 1]
-    return ((torch.isinf(hi) & (lo >= FAR_END)) | (torch.isinf(lo) & (hi <= -FAR_END))).any(-1)
+    far = (torch.isinf(hi) & (lo - x_star >= FAR_END)) | (torch.isinf(lo) & (x_star - hi >= FAR_END))
+    return (far & sides).any(-1)
 
 
 def _cause(loop: ClosedLoop, box: Interval) -> str:
@@ -69,7 +72,7 @@ def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | 
     (N, n, 2) has a non-finite bound, or is a half-line beyond FAR_END that still fails; else None."""
     unbounded = torch.isinf(boxes).flatten(1).any(1)
     stuck = unbounded & ~torch.isfinite(bounds)
-    far = _far_tail(boxes) & torch.isfinite(bounds)
+    far = _far_tail(boxes, loop.plant.x_star, loop.varies_along()) & torch.isfinite(bounds)
     if bool(stuck.any()):
         i = int(torch.nonzero(stuck)[0])
         box = Interval(boxes[i:i + 1, :, 0], boxes[i:i + 1, :, 1])
@@ -77,7 +80,7 @@ def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | 
                "cut of an unbounded side leaves a half-line that inherits it, so no partition of X can finish")
     elif bool(far.any()):
         i = int(torch.nonzero(far)[0])
-        why = (f"the half-line box {_shown(boxes[i])}, beyond {FAR_END:g} from 0, still has lambda_max(Q) <= "
+        why = (f"the half-line box {_shown(boxes[i])}, beyond {FAR_END:g} from x*, still has lambda_max(Q) <= "
                f"{float(bounds[i]):.4g} and no better: cutting further out does not tighten it (on a quadrant the "
                "network's slopes span [alpha, 1] however far out), so no partition of X can finish; a smaller "
                "network part or a bounded domain may certify")

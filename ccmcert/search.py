@@ -264,14 +264,14 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
             st.margins.append(b[ok].numpy())
             failing, scores = level[~ok], _scores(obligations, b[~ok])
             if failing.shape[0]:
-                stuck = st.stuck(failing, b[~ok])
-                if stuck is not None:
-                    return stuck
                 i = int(scores.argmax())
                 st.worst_box, st.worst_bound = failing[i].tolist(), float(scores[i])
                 found = _refute(obligations, centres(failing))
                 if found is not None:
                     return st.falsified(found[0], centres(failing[found[1]][None])[0], found[2])
+                stuck = st.stuck(failing, b[~ok])  # after the refutation: a counterexample says more
+                if stuck is not None:
+                    return stuck
             progress.update(st.certified, boxes=st.examined, depth=st.depth, pending=int(failing.shape[0]))
             why = _why_stop(st, failing.shape[0], should_stop) if failing.shape[0] else None
             if why is not None:

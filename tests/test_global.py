@@ -475,3 +475,21 @@ def test_on_an_unbounded_domain_the_loss_holds_the_global_enclosure_and_it_pulls
     loss, stats = box_loss(loop, torch.zeros(1, 2, dtype=D), 0.01, hb)
     loss.backward()
     assert stats["open_bound_max"] > 0 and float(loop.controller.W_o.grad.abs().max()) > 0
+
+
+def test_a_half_line_far_from_zero_along_a_side_the_bound_ignores_still_certifies():
+    """Regression (a review's reproducer): the far-tail stop once fired at the root for
+    x1 in [2e9, inf), although Q does not depend on x1 and cuts of x2 certify."""
+    spec = loads_system("""
+name: far
+states: [x1, x2]
+inputs: [u]
+f: [-(x1 - 3.0e9), -x2 - 0.6*x2*sin(x2)]
+g: [[0], [1]]
+equilibrium: {x: [3.0e9, 0]}
+domain: {x1: [2.0e9, .inf], x2: [-1, 1]}
+certificate: {method: box, rho: 0.05, metric: constant}
+""")
+    loop = linear_closed_loop(spec, np.zeros((1, 2)), np.eye(2), 0.05)
+    rep = region_search(loop, loop.plant.domain, 1e-6, 20_000, 40)
+    assert rep.verdict == CERTIFIED, rep.reason
