@@ -210,7 +210,8 @@ def test_a_parameter_box_inside_the_threshold_is_certified_and_widened_is_falsif
     fals = falsify(wide, wide.plant.domain, wide.plant.x_star, 2000, seed=0)
     assert fals["counterexample"] and fals["worst_p"][0] > 1.5
     # the nominal value alone contracts: the counterexample needs the parameter sampling
-    assert float(wide.lambda_max(torch.tensor([fals["worst_x"]], dtype=D))[0]) < 0
+    with torch.no_grad():
+        assert float(wide.lambda_max(torch.tensor([fals["worst_x"]], dtype=D))[0]) < 0
 
 
 @pytest.fixture(scope="module")
