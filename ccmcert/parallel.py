@@ -323,17 +323,29 @@ class _Local:
         started them would otherwise wait seconds for their imports at its end)."""
         if self._ex is None:
             return
+        procs = list(getattr(self._ex, "_processes", {}).values())
         if not all(f.done() for f in self._warming):
             stop = getattr(self._ex, "terminate_workers", None)  # Python 3.14
             if stop is not None:
                 stop()
             else:
-                for proc in list(getattr(self._ex, "_processes", {}).values()):
+                for proc in procs:
                     proc.terminate()
             self._ex.shutdown(wait=False, cancel_futures=True)
         else:
             self._ex.shutdown(wait=True, cancel_futures=True)
+        _reap(procs)
         self._ex, self._warming = None, []
+
+
+def _reap(procs: list, grace: float = 5.0) -> None:
+    """Wait for terminated workers; one still alive after `grace` seconds (a SIGTERM that landed
+    while it was starting up) is killed, so that no worker outlives its pool."""
+    for proc in procs:
+        proc.join(timeout=grace)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=grace)
 
 
 def _result(future):
