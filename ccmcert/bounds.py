@@ -164,7 +164,7 @@ def _affine_forms(loop: ClosedLoop, box: Interval, pres: list[Interval]) -> tupl
     box gets the forms of the degenerate box [0, 0] in its place, with an infinite error (never
     used: its interval is the whole line and its centre is marked unusable). The infinite ends
     never enter the arithmetic, so no gradient meets inf - inf or 0 * inf."""
-    bounded = torch.isfinite(box.lo).all(-1) & torch.isfinite(box.hi).all(-1)
+    bounded = iv.bounded_rows(box)
     if not bool(bounded.all()):
         b2 = bounded[:, None]
         box = Interval(torch.where(b2, box.lo, torch.zeros_like(box.lo)), torch.where(b2, box.hi, torch.zeros_like(box.hi)))
@@ -194,7 +194,7 @@ def _where_box(mask: Tensor, a: Interval, b: Interval) -> Interval:
 def _centre_point(box: Interval) -> Tensor:
     """The point the metric is centred at: the box's midpoint, or on an unbounded box a finite
     point inside it (any point of the box keeps the centred form sound)."""
-    bounded = (torch.isfinite(box.lo) & torch.isfinite(box.hi)).all(-1, keepdim=True)
+    bounded = iv.bounded_rows(box)[:, None]
     if bool(bounded.all()):
         return box.mid
     return torch.where(bounded, box.mid, iv.inside_point(box.lo, box.hi))

@@ -53,7 +53,7 @@ def pre_activation(W: Tensor, b: Tensor, z: Interval) -> Interval:
     products. Round-off: gamma_(k+1) of the magnitudes of W c + b, gamma_k of |W| r, and the
     two roundings of c +- r; NaN (from 0 * inf) becomes the whole line. Boxes with an infinite
     side take `_pre_activation_unbounded`."""
-    finite = torch.isfinite(z.lo).all(-1) & torch.isfinite(z.hi).all(-1)
+    finite = iv.bounded_rows(z)
     if bool(finite.all()):
         return _pre_activation_bounded(W, b, z)
     f2 = finite[:, None]

@@ -67,12 +67,14 @@ def _cause(loop: ClosedLoop, box: Interval) -> str:
     return "the enclosure of the metric that depends on x, or of its Mdot, is not finite there"
 
 
-def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor) -> str | None:
+def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor, sides: Tensor | None = None) -> str | None:
     """The reason no split can finish (module docstring), if some unbounded box among `boxes`
-    (N, n, 2) has a non-finite bound, or is a half-line beyond FAR_END that still fails; else None."""
+    (N, n, 2) has a non-finite bound, or is a half-line beyond FAR_END along one of the `sides`
+    the bound depends on (default `loop.varies_along()`) that still fails; else None."""
     unbounded = torch.isinf(boxes).flatten(1).any(1)
     stuck = unbounded & ~torch.isfinite(bounds)
-    far = _far_tail(boxes, loop.plant.x_star, loop.varies_along()) & torch.isfinite(bounds)
+    sides = loop.varies_along() if sides is None else sides
+    far = _far_tail(boxes, loop.plant.x_star, sides) & torch.isfinite(bounds)
     if bool(stuck.any()):
         i = int(torch.nonzero(stuck)[0])
         box = Interval(boxes[i:i + 1, :, 0], boxes[i:i + 1, :, 1])

@@ -70,6 +70,11 @@ def outward(lo: Tensor, hi: Tensor) -> Interval:
     return Interval(lo, hi)
 
 
+def bounded_rows(a: Interval) -> Tensor:
+    """(B, k) -> (B,) whether every entry of a row of intervals has finite ends."""
+    return torch.isfinite(a.lo).all(-1) & torch.isfinite(a.hi).all(-1)
+
+
 def inside_point(lo: Tensor, hi: Tensor) -> Tensor:
     """A finite point of each interval [lo, hi] (docs/theory.md 10.1): the midpoint (lo + hi) / 2
     of a bounded one; 0 on the whole line; lo + max(1, |lo|) on [lo, inf) and hi - max(1, |hi|)

@@ -209,7 +209,7 @@ class _Search:
     def stuck(self, failing: Tensor, b: Tensor) -> Report | None:
         """UNKNOWN at once where an unbounded box has a non-finite bound (ccmcert.globality)."""
         k = next((i for i, ob in enumerate(self.obligations) if isinstance(ob, Contraction)), None)
-        why = None if k is None else unbounded_failure(self.obligations[k].loop, failing, b[:, k])
+        why = None if k is None else unbounded_failure(self.obligations[k].loop, failing, b[:, k], self.sides)
         if why is None:
             return None
         return self.report(UNKNOWN, why, evidence={"boxes": self.examined, "depth": self.depth,
