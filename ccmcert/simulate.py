@@ -191,18 +191,21 @@ def _saturated(plant, ctrl):
 # ------------------------------------------------------- initial conditions
 
 
+def _directions(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
+    """N uniform unit vectors (N, n)."""
+    z = torch.randn(N, n, generator=gen, dtype=DTYPE)
+    return z / z.norm(dim=1, keepdim=True).clamp(min=1e-300)
+
+
 def _sample_ball(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
     """Uniform in the unit ball (N, n)."""
-    z = torch.randn(N, n, generator=gen, dtype=DTYPE)
-    z = z / z.norm(dim=1, keepdim=True).clamp(min=1e-300)
-    return z * torch.rand(N, 1, generator=gen, dtype=DTYPE) ** (1.0 / n)
+    return _directions(n, N, gen) * torch.rand(N, 1, generator=gen, dtype=DTYPE) ** (1.0 / n)
 
 
 def _far_starts(n: int, N: int, gen: torch.Generator) -> torch.Tensor:
     """N offsets in uniform directions at distances log-uniform in [1, GLOBAL_RADIUS], the first
     at GLOBAL_RADIUS: a global certificate is tried far from x*."""
-    z = torch.randn(N, n, generator=gen, dtype=DTYPE)
-    z = z / z.norm(dim=1, keepdim=True).clamp(min=1e-300)
+    z = _directions(n, N, gen)
     r = GLOBAL_RADIUS ** torch.rand(N, 1, generator=gen, dtype=DTYPE)
     r[:1] = GLOBAL_RADIUS
     return z * r
