@@ -179,6 +179,7 @@ class _Search:
     worst_bound: float = -math.inf
     unbounded_leaves: int = 0
     sides: Tensor | None = None  # the sides worth cutting (split_sides)
+    split_rate: float = 0.0  # seconds the last level's split choice took per failing box
     bits: list = field(default_factory=list)
     dims: list = field(default_factory=list)
     margins: list = field(default_factory=list)
@@ -234,8 +235,12 @@ def _delta(obligations) -> float | None:
 
 
 def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str | None:
+    """Why the search stops before splitting `failing` boxes, or None. The time limit counts the
+    split choice ahead, at the last level's rate per box: a level of a wide system can take
+    minutes, and the clock is read only between levels."""
     b = st.budget
-    if (b.time_limit is not None and time.time() - st.t0 > b.time_limit) or should_stop():
+    ahead = st.split_rate * failing
+    if (b.time_limit is not None and time.time() - st.t0 + ahead > b.time_limit) or should_stop():
         return "the time limit (or an interruption)"
     if st.examined + 2 * failing > b.max_boxes:
         return f"the box budget ({b.max_boxes})"
@@ -278,8 +283,10 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
                 return st.out_of_budget(failing, scores, why)
             st.bits.append((~ok).to(torch.uint8).numpy())
             if failing.shape[0]:
+                t_split = time.time()
                 dims, level, level_b = choose_splits(obligations, evaluator, failing, st.domain, budget.split_rule,
                                                      st.sides)
+                st.split_rate = (time.time() - t_split) / failing.shape[0]
                 st.dims.append(dims.to(torch.uint8).numpy())
             else:
                 level = failing

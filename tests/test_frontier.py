@@ -4,6 +4,8 @@ a plant whose df/dx reads a few states is never cut along the others, with the s
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -12,6 +14,8 @@ from ccmcert.search import split_sides
 from ccmcert.spec import loads_system
 from ccmcert.train import build_loop
 from problems import linear_closed_loop
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SYSTEM = """
 name: four
@@ -55,3 +59,49 @@ def test_the_split_choice_cuts_only_those_sides_and_reports_the_bounds_of_its_cu
     assert bool((wide == 0).all())
     every, _, _ = choose_splits(obs, ev, boxes, loop.plant.domain, "widest")  # all sides: the widest
     assert bool((every != 0).any())
+
+
+class _Clock:
+    """A stand-in for the time module whose clock moves `per_box` seconds for each box bounded."""
+
+    def __init__(self, real, per_box: float):
+        self.real, self.per_box, self.offset = real, per_box, 0.0
+
+    def time(self) -> float:
+        return self.real() + self.offset
+
+
+class _SlowEvaluator:
+    def __init__(self, inner, clock: _Clock):
+        self.inner, self.clock = inner, clock
+
+    def bounds(self, obligations, boxes):
+        self.clock.offset += self.clock.per_box * boxes.shape[0]
+        return self.inner.bounds(obligations, boxes)
+
+
+def test_the_time_limit_counts_the_split_choice_ahead(monkeypatch):
+    """A level's split choice costs 2 bounds per box and side; the search reads the clock only
+    between levels, so it must stop before a choice that would end past the limit (a 10-state
+    training round overran its verifier's limit by minutes)."""
+    import time as real_time
+
+    from ccmcert import search as search_mod
+    from ccmcert.obligations import InProcess
+    from ccmcert.search import Budget, search
+
+    text = (ROOT / "systems" / "pendulum.yaml").read_text().replace("omega: [-4, 4]", "omega: [-32, 32]")
+    spec = loads_system(text.replace("theta: [pi/4 - 1.5, pi/4 + 1.5]", "theta: [pi/4 - pi, pi/4 + pi]"))
+    loop, _ = build_loop(spec)
+    obs = [Contraction(loop, 1e-6)]
+    free = search(obs, loop.plant.domain, Budget(100_000, 30), loop.rho)
+    assert free.certified and free.evidence["depth"] >= 4  # several levels of splits without a limit
+
+    clock = _Clock(real_time.time, per_box=1.0)
+    monkeypatch.setattr(search_mod, "time", clock)
+    limit = 12.0
+    rep = search(obs, loop.plant.domain, Budget(100_000, 30, time_limit=limit), loop.rho,
+                 evaluator=_SlowEvaluator(InProcess(256), clock))
+    assert not rep.certified and "time limit" in rep.reason
+    assert rep.seconds <= limit  # on the moved clock: no split choice began that would end past it
+    assert rep.evidence["depth"] >= 1  # it did split while the next choice fitted (1 + 4 s of 12)
