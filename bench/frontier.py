@@ -7,12 +7,16 @@ bench/out/frontier.json.
     python bench/frontier.py pendulum vanderpol       # some
     python bench/frontier.py --time-limit 60 pendulum # training seconds per network run (default 120)
 
-Linear side (bench/lmi.py's design and check): the polytopic contraction LMI over the Jacobian
-samples of each domain, the network output zero, checked by ccmcert's branch and bound. The
-domain x* + s (X - x*) is scanned over SCALES upwards at the file's rho, and rho over the
-bench/lmi.RATES from the file's rho upwards on the file's X, each until the first rate or scale
-that is not certified (the linear parts are designed for the rate, so a lower rate is not always
-easier: the scan starts at the file's).
+Linear side: the strongest linear designs ccmcert has, each with the network output zero and
+checked by ccmcert's branch and bound with bench/lmi.py's budget (MAX_BOXES, TIME_LIMIT s):
+the linear parts training itself starts from (ccmcert.prestabilize.candidates: the roundest-
+metric LMI, the LQR), then bench/lmi.py's margin-maximising LMI at two gain bounds. The first
+that certifies names the column's tag (lmi-round, lqr, lmi-margin). The domain x* + s (X - x*)
+is scanned over SCALES upwards at the file's rho, and rho over the bench/lmi.RATES from the
+file's rho upwards on the file's X, each until the first rate or scale that is not certified
+(the linear parts are designed for the rate, so a lower rate is not always easier: the scan
+starts at the file's). An early version checked bench/lmi.py's design alone, which certifies
+less than the roundest-metric one on quadrotor10_wide (scale 0.5 against 0.625).
 
 Network side: `ccmcert.train` with the file's defaults (the linear part it picks, then the
 network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tagged
@@ -23,12 +27,15 @@ from the first scale (rate) where the linear controller failed, upwards, while i
 too (training keeps the linear part where it is certified), so the network's frontier is at
 least the linear one.
 
-The scans are coarse (a factor 2 per step): the table gives the last certified grid point, not a
-sharp threshold.
+The scans are coarse (steps of 1/8 up to the file's X, then a factor 2): the table gives the
+last certified grid point, not a sharp threshold. `--linear-only` scans the linear side alone.
+Rows are merged into bench/out/frontier.json by system name, so runs on a few systems add up.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 import time
 
@@ -37,12 +44,14 @@ import torch
 import yaml
 
 from _common import ROOT, machine, table, write_json
+from ccmcert import prestabilize as ps
 from ccmcert import synthesis as sy
+from ccmcert.search import region_search
 from ccmcert.spec import load_system, loads_system
-from ccmcert.train import record_from_training, train
-from lmi import POINTS, RATES, certified_design, skipped
+from ccmcert.train import build_loop, record_from_training, train
+from lmi import MAX_BOXES, POINTS, RATES, TIME_LIMIT, certified_design, skipped
 
-SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+SCALES = (0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 2.0, 4.0, 8.0)
 TRIES = 2
 
 
@@ -70,10 +79,25 @@ def with_rate(spec, rho: float):
     return _rewritten(spec, change)
 
 
-def linear_ok(spec) -> bool:
+def candidate_ok(spec, pre) -> bool:
+    """Whether one of training's linear parts (ccmcert.prestabilize), alone, certifies `spec`."""
+    if pre.K is None:
+        return False
+    lin = ps.linear_part(build_loop(spec, 0, pre)[0])
+    c = spec.certificate
+    return region_search(lin, lin.plant.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT).certified
+
+
+def linear_ok(spec) -> str:
+    """Which linear design certifies `spec` ("" if none): training's candidates first, then
+    bench/lmi.py's margin-maximising design."""
+    auto = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, prestabilize="auto"))
+    for pre in ps.candidates(auto):
+        if candidate_ok(spec, pre):
+            return "lmi-round" if pre.kind == "lmi" else pre.kind
     samples = sy.jacobian_samples(spec, POINTS)
     _, rep, _ = certified_design(spec, samples, spec.certificate.rho)
-    return rep is not None and rep.certified
+    return "lmi-margin" if rep is not None and rep.certified else ""
 
 
 def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:
@@ -88,17 +112,18 @@ def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:
     return bool(final.report.certified), time.perf_counter() - t, kind
 
 
-def frontier(variants: list, time_limit: float) -> dict:
-    """The last grid point each side certifies along one axis (`variants`: (value, spec) upwards)."""
-    lin, first_fail = None, None
+def frontier(variants: list, time_limit: float | None) -> dict:
+    """The last grid point each side certifies along one axis (`variants`: (value, spec) upwards);
+    the network side is skipped where `time_limit` is None."""
+    lin, first_fail, design = None, None, ""
     for i, (v, sp) in enumerate(variants):
-        if linear_ok(sp):
-            lin = v
-        else:
+        which = linear_ok(sp)
+        if not which:
             first_fail = i
             break
-    out = {"linear": lin, "network": lin, "network_s": [], "kind": ""}
-    if first_fail is None:
+        lin, design = v, which
+    out = {"linear": lin, "design": design, "network": lin if time_limit else "not run", "network_s": [], "kind": ""}
+    if first_fail is None or time_limit is None:
         return out
     for v, sp in variants[first_fail:first_fail + TRIES]:
         ok, secs, kind = network_ok(sp, time_limit)
@@ -109,7 +134,7 @@ def frontier(variants: list, time_limit: float) -> dict:
     return out
 
 
-def row(path, time_limit: float) -> dict:
+def row(path, time_limit: float | None) -> dict:
     spec = load_system(path)
     out = {"system": spec.name, "n": spec.n, "file_rho": spec.certificate.rho}
     if skipped(spec):
@@ -119,8 +144,8 @@ def row(path, time_limit: float) -> dict:
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
     rates = [r for r in RATES if r >= spec.certificate.rho]  # upwards from the file's rate
     rt = frontier([(r, with_rate(spec, r)) for r in rates], time_limit)
-    out.update(lin_scale=sc["linear"], net_scale=f"{sc['network']} {sc['kind']}".strip(), lin_rho=rt["linear"],
-               net_rho=f"{rt['network']} {rt['kind']}".strip(),
+    out.update(lin_scale=f"{sc['linear']} {sc['design']}".strip(), net_scale=f"{sc['network']} {sc['kind']}".strip(),
+               lin_rho=f"{rt['linear']} {rt['design']}".strip(), net_rho=f"{rt['network']} {rt['kind']}".strip(),
                net_train_s=sc["network_s"] + rt["network_s"], seconds=round(time.perf_counter() - t, 1))
     return out
 
@@ -133,6 +158,9 @@ def main() -> None:
         i = args.index("--time-limit")
         time_limit = float(args[i + 1])
         args = args[:i] + args[i + 2:]
+    if "--linear-only" in args:
+        args.remove("--linear-only")
+        time_limit = None
     paths = [ROOT / "systems" / f"{n}.yaml" for n in args] if args else sorted((ROOT / "systems").glob("*.yaml"))
     rows = []
     for p in paths:
@@ -142,8 +170,16 @@ def main() -> None:
                        "seconds", "note"]))
     print("scales:", SCALES, "rates:", RATES, "training seconds per network run:", time_limit)
     print("machine:", machine())
-    print("wrote", write_json("frontier", {"rows": rows, "machine": machine(), "scales": SCALES, "rates": RATES,
-                                           "time_limit": time_limit}))
+    print("wrote", write_json("frontier", merged(rows, time_limit)))
+
+
+def merged(rows: list[dict], time_limit: float | None) -> dict:
+    """This run's rows over those of earlier runs in bench/out/frontier.json (by system name)."""
+    old = ROOT / "bench" / "out" / "frontier.json"
+    kept = json.loads(old.read_text()).get("rows", []) if old.exists() else []
+    new = {r["system"] for r in rows}
+    run = {"machine": machine(), "scales": SCALES, "rates": RATES, "time_limit": time_limit}
+    return {"rows": [r for r in kept if r["system"] not in new] + [{**r, **run} for r in rows], **run}
 
 
 if __name__ == "__main__":
