@@ -23,9 +23,10 @@ network), verified as `ccmcert train` does (`record_from_training`: verify's ver
 "net" where the certificate's network output is not zero and "lin" where training kept a
 linear part alone (LQR where the LMI failed, say), tried
 from the first scale (rate) where the linear controller failed, upwards, while it certifies
-(at most TRIES points). A scale or rate the linear controller certifies the network certifies
-too (training keeps the linear part where it is certified), so the network's frontier is at
-least the linear one.
+(at most TRIES points). The network's column starts at the linear one: below it training
+keeps a certified linear part of its own candidates (the roundest-metric LMI, the LQR), but not
+lmi.py's margin design, which training does not try (a point tagged lmi-margin is one where
+`ccmcert train` may still have to train).
 
 The scans are coarse (steps of 1/8 up to the file's X, then a factor 2): the table gives the
 last certified grid point, not a sharp threshold. `--linear-only` scans the linear side alone.
