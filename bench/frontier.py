@@ -95,10 +95,21 @@ def linear_ok(spec) -> str:
     auto = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, prestabilize="auto"))
     for pre in ps.candidates(auto):
         if candidate_ok(spec, pre):
-            return "lmi-round" if pre.kind == "lmi" else pre.kind
+            return design_tag(pre)
     samples = sy.jacobian_samples(spec, POINTS)
     _, rep, _ = certified_design(spec, samples, spec.certificate.rho)
     return "lmi-margin" if rep is not None and rep.certified else ""
+
+
+def design_tag(pre) -> str:
+    """lqr, lmi-ellipsoid (the invariant ellipsoid under input limits), lmi-round (the roundest
+    metric) or lmi-margin (prestabilize's fallback to the margin design)."""
+    if pre.kind != "lmi":
+        return pre.kind
+    info = pre.lmi or {}
+    if info.get("design") == "invariant ellipsoid":
+        return "lmi-ellipsoid"
+    return "lmi-round" if "roundest" in str(info.get("message", "")) else "lmi-margin"
 
 
 def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:
@@ -123,7 +134,11 @@ def frontier(variants: list, time_limit: float | None) -> dict:
             first_fail = i
             break
         lin, design = v, which
-    out = {"linear": lin, "design": design, "network": lin if time_limit else "not run", "network_s": [], "kind": ""}
+    # the network's entry is a point training certified past the linear one, else "none past"
+    out = {"linear": lin, "design": design, "network": "not run" if time_limit is None else "none past",
+           "network_s": [], "kind": ""}
+    if first_fail is None:
+        out["network"] = "grid end"
     if first_fail is None or time_limit is None:
         return out
     for v, sp in variants[first_fail:first_fail + TRIES]:
@@ -174,13 +189,26 @@ def main() -> None:
     print("wrote", write_json("frontier", merged(rows, time_limit)))
 
 
+RUN_FIELDS = ("machine", "scales", "rates", "time_limit")
+NETWORK_FIELDS = ("net_scale", "net_rho", "net_train_s")
+
+
 def merged(rows: list[dict], time_limit: float | None) -> dict:
-    """This run's rows over those of earlier runs in bench/out/frontier.json (by system name)."""
-    old = ROOT / "bench" / "out" / "frontier.json"
-    kept = json.loads(old.read_text()).get("rows", []) if old.exists() else []
-    new = {r["system"] for r in rows}
+    """This run's rows over those of earlier runs in bench/out/frontier.json (by system name),
+    each row with the settings of the run that made it; a --linear-only run keeps a row's
+    earlier network columns (with that run's settings under network_run)."""
+    path = ROOT / "bench" / "out" / "frontier.json"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    kept = {r["system"]: {**{k: old[k] for k in RUN_FIELDS if k in old}, **r} for r in old.get("rows", [])}
     run = {"machine": machine(), "scales": SCALES, "rates": RATES, "time_limit": time_limit}
-    return {"rows": [r for r in kept if r["system"] not in new] + [{**r, **run} for r in rows], **run}
+    for r in rows:
+        was = kept.get(r["system"], {})
+        new = {**r, **run}
+        if time_limit is None and was.get("time_limit") is not None and "net_scale" in was:
+            new.update({k: was[k] for k in NETWORK_FIELDS if k in was})
+            new["network_run"] = {k: was.get(k) for k in RUN_FIELDS}
+        kept[r["system"]] = new
+    return {"rows": list(kept.values()), **run}
 
 
 if __name__ == "__main__":

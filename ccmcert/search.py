@@ -171,7 +171,7 @@ class _Search:
     budget: Budget
     evaluator: object
     rho: float
-    t0: float = field(default_factory=time.time)
+    t0: float = field(default_factory=lambda: time.time())  # read through the module (tests move it)
     examined: int = 0
     depth: int = 0
     certified: float = 0.0
@@ -239,9 +239,12 @@ def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str
     split choice ahead, at the last level's rate per box: a level of a wide system can take
     minutes, and the clock is read only between levels."""
     b = st.budget
-    ahead = st.split_rate * failing
-    if (b.time_limit is not None and time.time() - st.t0 + ahead > b.time_limit) or should_stop():
+    used, ahead = time.time() - st.t0, st.split_rate * failing
+    if (b.time_limit is not None and used > b.time_limit) or should_stop():
         return "the time limit (or an interruption)"
+    if b.time_limit is not None and used + ahead > b.time_limit:
+        return (f"the time limit ({b.time_limit:g} s: the next split choice, about {ahead:.0f} s at the last "
+                f"level's rate, would end past it)")
     if st.examined + 2 * failing > b.max_boxes:
         return f"the box budget ({b.max_boxes})"
     if st.depth >= b.max_depth:

@@ -102,6 +102,7 @@ def test_the_time_limit_counts_the_split_choice_ahead(monkeypatch):
     limit = 12.0
     rep = search(obs, loop.plant.domain, Budget(100_000, 30, time_limit=limit), loop.rho,
                  evaluator=_SlowEvaluator(InProcess(256), clock))
-    assert not rep.certified and "time limit" in rep.reason
+    assert not rep.certified and "next split choice" in rep.reason
+    assert rep.evidence["open_boxes"] > 0 and rep.evidence["certified_fraction"] < 1.0
     assert rep.seconds <= limit  # on the moved clock: no split choice began that would end past it
     assert rep.evidence["depth"] >= 1  # it did split while the next choice fitted (1 + 4 s of 12)
