@@ -1,8 +1,10 @@
 """certificate.region: grow: the largest certified sub-box of X, scaled about x* (docs/theory.md,
-section 8.2). Training runs on x* + s (X - x*) for growing s, each scale warm-started from the
-last certified state, and stops at the first scale it cannot certify; the certificate is the last
-certified one, and its file records s (field domain_scale), so that `verify` rebuilds the
-sub-box from the embedded system file and checks the claim there, never trusting the box.
+section 8.2). Training runs on x* + s (X - x*) for growing s and stops at the first scale it
+cannot certify; the certificate is the last certified one, and its file records s (field
+domain_scale), so that `verify` rebuilds the sub-box from the embedded system file and checks
+the claim there, never trusting the box. A scale starts fresh (its own linear designs for the
+sub-box, ccmcert.prestabilize) while the last certificate was a linear part alone, and is
+warm-started from the last certified state once a network was needed.
 """
 
 from __future__ import annotations
@@ -33,6 +35,13 @@ def _warm(result: TrainResult, spec) -> dict:
             "elapsed": 0.0, "history": [], "system_yaml": spec.source}
 
 
+def _linear_alone(result: TrainResult) -> bool:
+    """Whether a certified scale needed no training (its linear part alone was certified): the
+    next scale then tries the linear designs for its own sub-box, which may certify it at once,
+    where weights warm-started from a smaller box would need rounds of training."""
+    return result.rounds == 0
+
+
 def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
          max_memory: int | None = None, scales: tuple = SCALES, workers=None) -> Grown:
     """Train on growing sub-boxes of X (module docstring) within `time_limit` seconds in all."""
@@ -44,10 +53,12 @@ def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, sh
         left = limit - (time.time() - t0)
         if left <= 0:
             break
+        fresh = last is None or _linear_alone(last[2])
         result = train(sub, seed=seed, time_limit=left, progress=progress, should_stop=should_stop,
-                       resume=None if last is None else _warm(last[2], sub), max_memory=max_memory, workers=workers)
+                       resume=None if fresh else _warm(last[2], sub), max_memory=max_memory, workers=workers)
         verdict = "interrupted" if result.interrupted else result.report.verdict
-        steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds})
+        steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds, "rounds": result.rounds,
+                      "start": "fresh" if fresh else "warm"})
         if result.interrupted or not result.report.certified:
             if last is None:
                 return Grown(None, sub, result, tuple(steps))

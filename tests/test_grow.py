@@ -94,3 +94,15 @@ def test_a_scale_without_region_grow_is_refused(cubic, tmp_path):
 def test_the_verdict_names_the_sub_box(cubic):
     res = verify_certificate(load_certificate(cubic))
     assert "sub-box x* + 0.25 (X - x*) = [[-0.5, 0.5]]" in res.report.reason
+
+
+def test_scales_the_linear_part_certifies_start_fresh():
+    """While a scale's linear part alone is certified (0 rounds), the next scale starts fresh with
+    the linear designs for its own sub-box; the first scale that needs training comes after."""
+    from ccmcert.grow import grow
+
+    grown = grow(loads_system(CUBIC), time_limit=60)
+    steps = grown.steps
+    assert grown.scale == 0.25 and [st["scale"] for st in steps] == [0.125, 0.25, 0.375]
+    assert [st["start"] for st in steps] == ["fresh", "fresh", "fresh"]
+    assert [st["rounds"] for st in steps[:2]] == [0, 0] and steps[2]["verdict"] != "CERTIFIED"
