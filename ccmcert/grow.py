@@ -2,9 +2,10 @@
 section 8.2). Training runs on x* + s (X - x*) for growing s and stops at the first scale it
 cannot certify; the certificate is the last certified one, and its file records s (field
 domain_scale), so that `verify` rebuilds the sub-box from the embedded system file and checks
-the claim there, never trusting the box. A scale starts fresh (its own linear designs for the
-sub-box, ccmcert.prestabilize) while the last certificate was a linear part alone, and is
-warm-started from the last certified state once a network was needed.
+the claim there, never trusting the box. Every scale starts fresh, from the linear designs
+for its own sub-box (ccmcert.prestabilize): measured on quadrotor10_wide, the LMI designed for
+each sub-box certifies up to 5/8 at once, and training from the design for 6/8 certified it,
+where weights warm-started from the 5/8 certificate were FALSIFIED (docs/results.md).
 """
 
 from __future__ import annotations
@@ -28,20 +29,6 @@ class Grown:
     steps: tuple
 
 
-def _warm(result: TrainResult, spec) -> dict:
-    """A warm start from a certified state (no optimizer, no open boxes: a new domain)."""
-    loop = result.loop
-    return {"controller": loop.controller.state_dict(), "metric": loop.metric.state_dict(), "round": 0,
-            "elapsed": 0.0, "history": [], "system_yaml": spec.source}
-
-
-def _linear_alone(result: TrainResult) -> bool:
-    """Whether a certified scale needed no training (its linear part alone was certified): the
-    next scale then tries the linear designs for its own sub-box, which may certify it at once,
-    where weights warm-started from a smaller box would need rounds of training."""
-    return result.rounds == 0
-
-
 def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
          max_memory: int | None = None, scales: tuple = SCALES, workers=None) -> Grown:
     """Train on growing sub-boxes of X (module docstring) within `time_limit` seconds in all."""
@@ -53,12 +40,10 @@ def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, sh
         left = limit - (time.time() - t0)
         if left <= 0:
             break
-        fresh = last is None or _linear_alone(last[2])
         result = train(sub, seed=seed, time_limit=left, progress=progress, should_stop=should_stop,
-                       resume=None if fresh else _warm(last[2], sub), max_memory=max_memory, workers=workers)
+                       max_memory=max_memory, workers=workers)
         verdict = "interrupted" if result.interrupted else result.report.verdict
-        steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds, "rounds": result.rounds,
-                      "start": "fresh" if fresh else "warm"})
+        steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds, "rounds": result.rounds})
         if result.interrupted or not result.report.certified:
             if last is None:
                 return Grown(None, sub, result, tuple(steps))
