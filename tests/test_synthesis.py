@@ -191,7 +191,7 @@ def test_training_starts_from_the_lmi_and_stops_where_the_linear_controller_suff
     assert pre["kind"] == "lmi" and pre["lmi"]["feasible"], pre["message"]
     assert pre["baseline"]["verdict"] == "CERTIFIED"
     assert final.report.certified and result.rounds == 0
-    assert float(result.loop.controller.W_o.abs().max()) == 0.0  # the network adds nothing
+    assert float(result.loop.controller.W_o.detach().abs().max()) == 0.0  # the network adds nothing
     assert np.allclose(result.loop.controller.K.numpy(), pre["K"])
 
 
