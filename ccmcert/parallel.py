@@ -80,8 +80,11 @@ def plant_fingerprint(plant) -> dict:
 
 
 def _system(plant) -> dict:
+    """The system file's text and the plant's domain, which is a sub-box of the text's under
+    certificate.region grow (spec.grown), with what the rebuilt plant must reproduce."""
     spec = plant.spec
-    return {"yaml": spec.source, "path": spec.path, "fingerprint": plant_fingerprint(plant)}
+    return {"yaml": spec.source, "path": spec.path, "domain": plant.domain.clone(),
+            "fingerprint": plant_fingerprint(plant)}
 
 
 def loop_description(loop: ClosedLoop) -> dict:
@@ -134,10 +137,12 @@ _LOCK = threading.Lock()
 
 
 def _plant(system: dict):
-    key = hashlib.sha256(system["yaml"].encode()).hexdigest()
+    domain = system["domain"].to(DTYPE)
+    key = hashlib.sha256(system["yaml"].encode() + domain.numpy().tobytes()).hexdigest()
     plant = _PLANTS.get(key)
     if plant is None:
-        plant = loads_system(system["yaml"], system["path"]).plant
+        spec = loads_system(system["yaml"], system["path"])
+        plant = spec.with_overrides(domain=domain.numpy().copy()).plant  # the caller's (sub-)box
         _PLANTS.clear()
         _PLANTS[key] = plant
     mine = plant_fingerprint(plant)
