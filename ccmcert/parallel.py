@@ -11,7 +11,8 @@ small to pay for the transfer runs here.
 Workers never receive pickled closures or compiled functions: they get a description made of
 plain data (the system file's text, each module's config and state dict, rho, delta), saved
 with `torch.save` and read back with `weights_only=True`, and rebuild the obligations once per
-description (the plant once per system text). The rebuilt plant is compared with this
+description (the plant once per system text and domain: under certificate.region grow the
+domain is a sub-box of the text's, sent with it). The rebuilt plant is compared with this
 process's on a fingerprint, and each worker checks that it runs the same ccmcert code, torch
 and casadi, with the same float settings, before it computes anything (docs/cluster.md).
 """

@@ -228,7 +228,7 @@ def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, 
                               "delete it or train without --resume")
         loop.controller.load_state_dict(resume["controller"])
         loop.metric.load_state_dict(resume["metric"])
-        if "optimizer" in resume:  # a checkpoint (a warm start from another domain has none)
+        if "optimizer" in resume:  # a checkpoint (a resume dict without one starts a fresh optimizer)
             s.opt.load_state_dict(resume["optimizer"])
         s.start_round, elapsed0 = int(resume["round"]), float(resume["elapsed"])
         s.hard = resume.get("hard_boxes", s.hard)

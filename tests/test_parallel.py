@@ -340,3 +340,16 @@ def test_obligations_the_pool_cannot_send_are_computed_here(pool):
     assert ev.described and "--workers 1" in ev.described and ev.stats["remote_batches"] == 0
     with pytest.raises(parallel.NotDescribable):
         parallel.Dask(4, pool).bounds([_Half()], boxes)
+
+
+def test_a_grown_sub_box_is_rebuilt_on_the_callers_domain():
+    """certificate.region grow: the caller's plant lies on a sub-box of the text's X; the worker
+    rebuilds that plant (it refused before: 'differs from the caller's in domain')."""
+    spec = load_system(ROOT / "systems/vanderpol.yaml").grown(0.5)
+    loop, _ = build_loop(spec)
+    obs = [Contraction(loop, 1e-6)]
+    again = parallel.rebuild(parallel.unpack(parallel.pack(parallel.obligations_description(obs))[1]))
+    assert torch.equal(again[0].loop.plant.domain, loop.plant.domain)
+    assert not torch.equal(loop.plant.domain, load_system(ROOT / "systems/vanderpol.yaml").plant.domain)
+    boxes = torch.tensor([[[-0.5, 0.0], [0.1, 0.4]], [[0.2, 0.3], [-1.0, -0.9]]], dtype=torch.float64)
+    assert torch.equal(InProcess(4).bounds(again, boxes), InProcess(4).bounds(obs, boxes))
