@@ -6,8 +6,9 @@ The branch and bound cuts an unbounded side into a bounded piece and a half-line
 is not finite (a polynomial of an unbounded state in df/dx, or a metric whose Mdot carries the
 unbounded flow), every later half-line inherits it: no split can finish, and the search ends
 UNKNOWN at once with `unbounded_failure`'s reason instead of spending its budget. So does a
-half-line beyond FAR_END from x*, along a side the bound depends on, that still fails: on a quadrant such as (-inf, -a] x [a, inf) the
-network's slopes span [alpha, 1] however far out it starts, so its bound stops improving.
+half-line beyond FAR_END from x*, along a side the bound depends on, that still fails: on a
+quadrant such as (-inf, -a] x [a, inf) the network's slopes span [alpha, 1] however far out it
+starts, so its bound stops improving.
 
 `constant_metric_obstruction` says when no constant metric M > 0 and no controller of
 ccmcert's class can contract on X, whatever the weights: along a line x* + t e_k inside X on
