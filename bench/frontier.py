@@ -6,6 +6,7 @@ bench/out/frontier.json.
     python bench/frontier.py                          # every shipped system (hours on 2 cores)
     python bench/frontier.py pendulum vanderpol       # some
     python bench/frontier.py --time-limit 60 pendulum # training seconds per network run (default 120)
+    python bench/frontier.py --obstruction-only       # only the const_m columns (a minute)
 
 Linear side: the strongest linear designs ccmcert has, each with the network output zero and
 checked by ccmcert's branch and bound with bench/lmi.py's budget (MAX_BOXES, TIME_LIMIT s):
@@ -28,6 +29,11 @@ keeps a certified linear part of its own candidates (the roundest-metric LMI, th
 lmi.py's margin design, which training does not try (a point tagged lmi-margin is one where
 `ccmcert train` may still have to train).
 
+Limit of the constant metric (columns const_m_scale, const_m_rho): the first grid point at
+which ccmcert.obstruction proves that no constant metric contracts, whatever the controller
+(a dual certificate on the grid of df/dx's coordinates): a network with a constant metric
+certifies nothing there or beyond, so a gain past it needs a metric that varies with x.
+
 The scans are coarse (steps of 1/8 up to the file's X, then a factor 2): the table gives the
 last certified grid point, not a sharp threshold. `--linear-only` scans the linear side alone.
 Rows are merged into bench/out/frontier.json by system name, so runs on a few systems add up.
@@ -47,6 +53,7 @@ import yaml
 from _common import ROOT, machine, table, write_json
 from ccmcert import prestabilize as ps
 from ccmcert import synthesis as sy
+from ccmcert.obstruction import constant_metric_obstruction
 from ccmcert.search import region_search
 from ccmcert.spec import load_system, loads_system
 from ccmcert.train import build_loop, record_from_training, train
@@ -150,11 +157,33 @@ def frontier(variants: list, time_limit: float | None) -> dict:
     return out
 
 
-def row(path, time_limit: float | None) -> dict:
+def first_obstructed(variants: list) -> str:
+    """The first grid point (upwards) at which no constant metric contracts, whatever the
+    controller (ccmcert.obstruction): no network with a constant metric certifies it or beyond;
+    "n/a" where the test does not apply (g(x), Ker(g^T) not on state axes)."""
+    for v, sp in variants:
+        ob = constant_metric_obstruction(sp)
+        if ob is None:
+            return "n/a"
+        if ob.proved:
+            return f"{v:g}"
+    return "none on the grid"
+
+
+def obstruction_columns(spec) -> dict:
+    rates = [r for r in RATES if r >= spec.certificate.rho]
+    return {"const_m_scale": first_obstructed([(s, scaled(spec, s)) for s in SCALES]),
+            "const_m_rho": first_obstructed([(r, with_rate(spec, r)) for r in rates])}
+
+
+def row(path, time_limit: float | None, obstruction_only: bool = False) -> dict:
     spec = load_system(path)
     out = {"system": spec.name, "n": spec.n, "file_rho": spec.certificate.rho}
     if skipped(spec):
         out["note"] = skipped(spec)
+        return out
+    out.update(obstruction_columns(spec))
+    if obstruction_only:
         return out
     t = time.perf_counter()
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
@@ -177,32 +206,40 @@ def main() -> None:
     if "--linear-only" in args:
         args.remove("--linear-only")
         time_limit = None
+    only = "--obstruction-only" in args
+    if only:
+        args.remove("--obstruction-only")
     paths = [ROOT / "systems" / f"{n}.yaml" for n in args] if args else sorted((ROOT / "systems").glob("*.yaml"))
     rows = []
     for p in paths:
-        rows.append(row(p, time_limit))
+        rows.append(row(p, time_limit, only))
         print(rows[-1], flush=True)
-    print(table(rows, ["system", "n", "file_rho", "lin_scale", "net_scale", "lin_rho", "net_rho", "net_train_s",
-                       "seconds", "note"]))
+    print(table(rows, ["system", "n", "file_rho", "lin_scale", "net_scale", "const_m_scale", "lin_rho", "net_rho",
+                       "const_m_rho", "net_train_s", "seconds", "note"]))
     print("scales:", SCALES, "rates:", RATES, "training seconds per network run:", time_limit)
+    print("const_m_*: the first grid point where no constant metric contracts with any controller (ccmcert.obstruction)")
     print("machine:", machine())
-    print("wrote", write_json("frontier", merged(rows, time_limit)))
+    print("wrote", write_json("frontier", merged(rows, time_limit, only)))
 
 
 RUN_FIELDS = ("machine", "scales", "rates", "time_limit")
 NETWORK_FIELDS = ("net_scale", "net_rho", "net_train_s")
 
 
-def merged(rows: list[dict], time_limit: float | None) -> dict:
+def merged(rows: list[dict], time_limit: float | None, obstruction_only: bool = False) -> dict:
     """This run's rows over those of earlier runs in bench/out/frontier.json (by system name),
     each row with the settings of the run that made it; a --linear-only run keeps a row's
-    earlier network columns (with that run's settings under network_run)."""
+    earlier network columns (with that run's settings under network_run), an --obstruction-only
+    run all of its other columns."""
     path = ROOT / "bench" / "out" / "frontier.json"
     old = json.loads(path.read_text()) if path.exists() else {}
     kept = {r["system"]: {**{k: old[k] for k in RUN_FIELDS if k in old}, **r} for r in old.get("rows", [])}
     run = {"machine": machine(), "scales": SCALES, "rates": RATES, "time_limit": time_limit}
     for r in rows:
         was = kept.get(r["system"], {})
+        if obstruction_only:
+            kept[r["system"]] = {**was, **r}
+            continue
         new = {**r, **run}
         if time_limit is None and was.get("time_limit") is not None and "net_scale" in was:
             new.update({k: was[k] for k in NETWORK_FIELDS if k in was})

@@ -251,6 +251,8 @@ def train(
     else:
         out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
         out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
+        if result.report is not None and "obstruction" in result.report.evidence:
+            out.print(f"training: {escape(result.report.reason)}")
         if scale is not None:
             out.print(render.grown(scale, trained.domain, spec.domain))
         t = render.roa_table(report.roa)

@@ -44,6 +44,8 @@ def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, sh
                        max_memory=max_memory, workers=workers)
         verdict = "interrupted" if result.interrupted else result.report.verdict
         steps.append({"scale": s, "verdict": str(verdict), "seconds": result.seconds, "rounds": result.rounds})
+        if not result.interrupted and "obstruction" in result.report.evidence:
+            steps[-1]["why"] = "no constant metric can"  # ccmcert.obstruction: the larger scales cannot either
         if result.interrupted or not result.report.certified:
             if last is None:
                 return Grown(None, sub, result, tuple(steps))

@@ -241,8 +241,11 @@ def _region_volume(roa: dict | None) -> float | None:
 
 def grow_steps(steps) -> str:
     """certificate.region grow: the verdict at each scale of X."""
-    shown = ", ".join(f"{st['scale']:g}: {st['verdict']}" for st in steps)
-    return f"grow (scale of X about x*: verdict): {shown}"
+    def one(st) -> str:
+        notes = [f"{st['rounds']} rounds"] if st.get("rounds") else []
+        notes += [st["why"]] if st.get("why") else []
+        return f"{st['scale']:g}: {st['verdict']}" + (f" ({', '.join(notes)})" if notes else "")
+    return f"grow (scale of X about x*: verdict): {', '.join(one(st) for st in steps)}"
 
 
 def grown(scale: float, sub, domain) -> str:

@@ -217,19 +217,19 @@ def random_samples(spec, count: int, seed: int = 0, domain: np.ndarray | None = 
 # ---------------------------------------------------------------- the solver layer
 
 
-def _cvxpy():
+def cvxpy_module():
     """cvxpy, imported on first use: it takes over a second to import, and most commands
     never solve an SDP."""
     import cvxpy
     return cvxpy
 
 
-def _solve(problem) -> tuple[str, str, str]:
+def solve_sdp(problem) -> tuple[str, str, str]:
     """Solve with Clarabel, else SCS: (cvxpy status, solver used, what went wrong first).
     The next solver is tried only when one raises or stops without an answer (an
     inaccurate infeasibility, an iteration limit); a solver exception is reported, never
     raised."""
-    cp = _cvxpy()
+    cp = cvxpy_module()
     trouble = ""
     for name in SOLVERS:
         if name not in cp.installed_solvers():
@@ -332,7 +332,7 @@ def robust_contraction_lmi(A_samples, B, rho: float, w_min: float = 1.0, w_max: 
 
     Monotone in rho: a solution at rho is one at every smaller rate (2 rho W grows with
     rho), so feasibility can be bisected (`largest_feasible_rho`)."""
-    cp = _cvxpy()
+    cp = cvxpy_module()
     A, B = _checked_inputs(A_samples, B, rho)
     if not 0.0 < w_min <= w_max or not y_max > 0.0:
         raise ConfigError(f"need 0 < w_min <= w_max and y_max > 0, got w_min={w_min}, w_max={w_max}, y_max={y_max}")
@@ -342,7 +342,7 @@ def robust_contraction_lmi(A_samples, B, rho: float, w_min: float = 1.0, w_max: 
     cons = [_contraction_lmi(As, Bs, rho, W, Y) + t * eye << 0 for As, Bs in zip(A, B)]
     cons += [W >> w_min * eye, W << w_max * eye, cp.norm(Y, "fro") <= y_max]
     t0 = time.perf_counter()
-    status, solver, trouble = _solve(cp.Problem(cp.Maximize(t), cons))
+    status, solver, trouble = solve_sdp(cp.Problem(cp.Maximize(t), cons))
     secs = time.perf_counter() - t0
     if status not in _SOLVED or W.value is None:
         return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver, secs,
@@ -381,7 +381,7 @@ def conditioned_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_ma
     its margin t grows with W: a thin metric, a thin sub-level ellipsoid and a large overshoot
     sqrt(m+/m-). This one keeps a scale-free margin instead, Q <= -2 extra M, the same
     relative slack for the verifier whatever the scale of M. Feasible when kappa <= kappa_max."""
-    cp = _cvxpy()
+    cp = cvxpy_module()
     A, B = _checked_inputs(A_samples, B, rho)
     n, m = B.shape[1:]
     W, Y, kappa = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
@@ -389,7 +389,7 @@ def conditioned_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_ma
     cons = [_contraction_lmi(As, Bs, rho + extra, W, Y) << 0 for As, Bs in zip(A, B)]
     cons += [W >> eye, W << kappa * eye, kappa <= kappa_max, cp.norm(Y, "fro") <= y_max]
     t0 = time.perf_counter()
-    status, solver, trouble = _solve(cp.Problem(cp.Minimize(kappa), cons))
+    status, solver, trouble = solve_sdp(cp.Problem(cp.Minimize(kappa), cons))
     secs = time.perf_counter() - t0
     if status not in _SOLVED or W.value is None:
         return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver, secs,
@@ -515,7 +515,7 @@ def invariant_ellipsoid_lmi(A_samples, B, rho: float, u_star, u_bounds, half_wid
     max over E of |K_j (x - x*)| = sqrt(K_j W K_j') = sqrt(Y_j W^-1 Y_j'). With contraction in
     the constant metric M = W^-1 the sublevel set E is forward invariant, and no input
     saturates inside it. `margin` is in W-coordinates: lambda_max(Q) <= -margin / lambda_max(W)^2."""
-    cp = _cvxpy()
+    cp = cvxpy_module()
     A, B = _checked_inputs(A_samples, B, rho)
     n, m = B.shape[1:]
     ubar = input_margins(u_star, u_bounds)
@@ -528,7 +528,7 @@ def invariant_ellipsoid_lmi(A_samples, B, rho: float, u_star, u_bounds, half_wid
     cons += [cp.bmat([[np.array([[ubar[j] ** 2]]), Y[j:j + 1, :]], [Y[j:j + 1, :].T, W]]) >> 0 for j in range(m)]
     cons += [cp.diag(W) <= h ** 2]
     t0 = time.perf_counter()
-    status, solver, trouble = _solve(cp.Problem(cp.Maximize(cp.log_det(W)), cons))
+    status, solver, trouble = solve_sdp(cp.Problem(cp.Maximize(cp.log_det(W)), cons))
     secs = time.perf_counter() - t0
     if status not in _SOLVED or W.value is None:
         return EllipsoidResult(False, rho, None, None, None, None, 1.0, 0.0, -math.inf, math.nan, None, ubar, status,

@@ -32,7 +32,8 @@ from .objective import region_loss
 from .parallel import Backend, Workers
 from .prestabilize import (Prestabilization, candidates, linear_part, lqr_first, prestabilize, region_volume,
                            with_baseline)
-from .report import FALSIFIED, NullProgress, Report
+from .obstruction import constant_metric_obstruction
+from .report import FALSIFIED, UNKNOWN, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
 from .gridbound import grid_bound
@@ -419,6 +420,9 @@ def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, ma
     if s.baseline is not None and s.baseline.evidence.get("unbounded_failure"):
         # an unbounded box no split can finish, for any weights (ccmcert.globality): nothing to train
         return _falsified_or(s, s.baseline, 0)
+    hopeless = _obstructed(s)
+    if hopeless is not None:
+        return _falsified_or(s, hopeless, 0)
     rounds, report, rnd, last_ckpt = method.rounds(s), None, s.start_round, time.time()
     progress.start(float(rounds), "training")
     for rnd in range(s.start_round, rounds):
@@ -443,6 +447,25 @@ def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, ma
     if report is None:
         return _interrupted(s, checkpoint, rnd + 1)
     return _falsified_or(s, report, rnd + 1)
+
+
+def _obstructed(s: _Session) -> Report | None:
+    """UNKNOWN, before any round, where the linear part's baseline failed and no constant metric
+    can contract on X at the rate with any controller (ccmcert.obstruction): no weights of the
+    network can make the certificate true, so training would spend its time for nothing."""
+    spec, base = s.spec, s.baseline
+    if base is None or base.certified or spec.certificate.method != "box" or spec.certificate.metric != "constant":
+        return None
+    ob = constant_metric_obstruction(spec, s.loop.rho)
+    if ob is None or not ob.proved:
+        return None
+    heaviest = ", ".join(f"{spec.states[k]} = {v:.4g}" for k, v in enumerate(ob.heaviest[0]) if v != spec.x_star[k])
+    why = (f"{ob.message}; training stopped before its first round, since no network can make a constant-metric "
+           f"certificate true here (the certificate weighs most at {heaviest or 'x*'}). A metric that varies with "
+           "the state (certificate.metric: neural), a lower rate or a smaller domain may certify")
+    evidence = {**base.evidence, "obstruction": {"kappa": ob.kappa, "margin": ob.margin, "states": ob.states,
+                                                 "heaviest": ob.heaviest.tolist(), "seconds": round(ob.seconds, 3)}}
+    return Report(UNKNOWN, "box", s.loop.rho, why, evidence=evidence)
 
 
 def _method(s: _Session):

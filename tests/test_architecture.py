@@ -18,7 +18,7 @@ LAYERS = {
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
     "claims": ["obligations", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
-    "design": ["lqr", "synthesis", "prestabilize"],
+    "design": ["lqr", "synthesis", "obstruction", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["objective", "train", "grow", "simulate", "figures", "codegen", "export"],
     "interface": ["render", "cli", "__init__"],

@@ -1,0 +1,128 @@
+"""ccmcert.obstruction: where no constant metric can contract with any controller, proved by a
+dual certificate; checked on systems whose answer is known by hand, against sampled metrics, and
+on the issue-14 quadrotor whose full region it rules out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ccmcert import obstruction as ob
+from ccmcert.report import CERTIFIED, UNKNOWN
+from ccmcert.spec import load_system, loads_system
+from ccmcert.synthesis import grid_points, jacobians_at
+from ccmcert.train import train
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+# xdot1 = -x1 + x2^2 (unactuated), xdot2 = u. With V = e1, (CF) is 2 (rho - 1) W11 + 4 x2 W12 < 0 on
+# x2 in [-1, 1]; its values at x2 = +-1 add up to 4 (rho - 1) W11: impossible for rho >= 1, and
+# W = I satisfies it for rho < 1. So a constant metric exists exactly below rho* = 1, whatever u is.
+SQUARE = """name: square
+states: [x1, x2]
+inputs: [u]
+f: [-x1 + x2**2, 0]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0], u: [0]}}
+domain: {{x1: [-1, 1], x2: [-1, 1]}}
+certificate: {{rho: {rho}}}
+controller: {{hidden: [8]}}
+train: {{rounds: 2, steps: 10, batch: 128, falsify: 500, time_limit: 60}}
+"""
+
+
+def _square(rho: float):
+    return loads_system(SQUARE.format(rho=rho), "square.yaml")
+
+
+def _worst_cf(spec, W: np.ndarray, rho: float) -> float:
+    """max over the grid states of lambda_max(V^T (A W + W A^T + 2 rho W) V)."""
+    V = spec.kernel
+    A = jacobians_at(spec, grid_points(spec, 5))
+    L = V.T @ (A @ W + W @ A.transpose(0, 2, 1) + 2 * rho * W) @ V
+    return float(np.linalg.eigvalsh(L).max())
+
+
+def test_the_known_threshold_of_the_square_system():
+    above = ob.constant_metric_obstruction(_square(1.25))
+    assert above is not None and above.proved, above.message
+    assert above.kappa > 1e6 and "no constant metric" in above.message
+    below = ob.constant_metric_obstruction(_square(0.75))
+    assert below is not None and not below.proved and below.margin <= 0
+    assert _worst_cf(_square(0.75), np.eye(2), 0.75) < 0  # W = I: the hand solution below rho*
+
+
+def test_a_proof_holds_for_every_sampled_metric():
+    """Where the obstruction is proved, every sampled W (condition numbers up to 1e4) fails (CF)
+    at some grid state: the claim checked directly, without the dual."""
+    spec, rho = _square(1.25), 1.25
+    res = ob.constant_metric_obstruction(spec)
+    assert res.proved
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        Q, _ = np.linalg.qr(rng.normal(size=(2, 2)))
+        W = Q @ np.diag(np.exp(rng.uniform(0, np.log(min(res.kappa, 1e4)), 2))) @ Q.T
+        assert _worst_cf(spec, W, rho) >= 0
+
+
+@pytest.mark.parametrize("f, rho", [("[-x1 + x2**2, 0]", 0.75),  # below rho* = 1
+                                    ("[x1 + x2, 0]", 5.0)])       # unstable but controllable: any rate
+def test_the_check_never_proves_a_feasible_case_whatever_the_solver_says(f, rho):
+    """Where a metric W exists, no dual certificate can pass the float64 check for cond(W):
+    random positive semidefinite Z_i (what a broken solver might return), zeros and negations
+    included. In the second system G_uu > 0 for every Z: only the off-diagonal block G_au keeps
+    the check honest."""
+    spec = loads_system(SQUARE.format(rho=rho).replace("[-x1 + x2**2, 0]", f), "sq.yaml")
+    W = _feasible(f, rho)
+    assert _worst_cf(spec, W, rho) < 0
+    known = np.linalg.cond(W)  # a true proof covers only condition numbers below this one's
+    assert not ob.constant_metric_obstruction(spec).proved
+    A = jacobians_at(spec, grid_points(spec, 5))
+    unact = np.flatnonzero(spec.kernel.any(axis=1))
+    rng = np.random.default_rng(1)
+    trials = [[np.zeros((1, 1)) for _ in A], [-np.ones((1, 1)) for _ in A]]
+    trials += [[rng.exponential(size=(1, 1)) * rng.integers(0, 2) for _ in A] for _ in range(200)]
+    for Z in trials:
+        margin, off = ob._checked(A, unact, rho, Z)
+        kappa = np.inf if off == 0 else margin / (2 * np.sqrt(2) * off)
+        assert not (margin > 0 and kappa >= known), (margin, off, known)
+
+
+def _feasible(f: str, rho: float) -> np.ndarray:
+    """A metric satisfying (CF), by hand: W = I below rho* = 1 for the square system; for
+    xdot1 = x1 + x2, (CF) is 2 (1 + rho) W11 + 2 W12 < 0, met by W12 = -(2 + rho) W11."""
+    if "x2**2" in f:
+        return np.eye(2)
+    return np.array([[1.0, -(2.0 + rho)], [-(2.0 + rho), (2.0 + rho) ** 2 + 1.0]])
+
+
+def test_where_the_test_does_not_apply():
+    state_g = loads_system(SQUARE.format(rho=0.5).replace("g: [[0], [1]]", "g: [[0], [1 + x1**2/2]]"), "sq.yaml")
+    assert "depends on the state" in ob.applies(state_g)
+    assert ob.constant_metric_obstruction(state_g) is None
+    mixed = loads_system(SQUARE.format(rho=0.5).replace("g: [[0], [1]]", "g: [[1], [1]]"), "sq.yaml")
+    assert "unactuated" in ob.applies(mixed) and ob.constant_metric_obstruction(mixed) is None
+    full = loads_system(SQUARE.format(rho=0.5).replace("g: [[0], [1]]", "g: [[1, 0], [0, 1]]")
+                        .replace("inputs: [u]", "inputs: [u, w]").replace("u: [0]", "u: [0, 0]"), "sq.yaml")
+    assert "full row rank" in ob.applies(full)
+
+
+def test_the_steep_quadrotors_full_region_is_ruled_out_and_a_smaller_box_is_not():
+    """issue 14: systems/quadrotor_hcd_steep.yaml on its X needs a state-dependent metric; on
+    x* + 0.875 (X - x*) a constant one may still do (the LMI there is feasible on the grid)."""
+    spec = load_system("systems/quadrotor_hcd_steep.yaml")
+    full = ob.constant_metric_obstruction(spec)
+    assert full.proved and full.kappa > 1e6, full.message
+    corner = full.heaviest[0]
+    assert corner[6] == pytest.approx(spec.domain[6, 0])  # the thrust at its minimum
+    assert abs(corner[7]) == pytest.approx(np.pi / 3) and abs(corner[8]) == pytest.approx(np.pi / 3)
+    assert not ob.constant_metric_obstruction(spec.grown(0.875)).proved
+
+
+def test_training_stops_at_once_where_no_constant_metric_can():
+    res = train(_square(1.25))
+    assert res.rounds == 0 and res.report.verdict != CERTIFIED
+    assert res.report.evidence["obstruction"]["kappa"] > 1e6  # kept when the falsifier also finds a point
+    if res.report.verdict == UNKNOWN:
+        assert "no constant metric" in res.report.reason and "certificate.metric: neural" in res.report.reason
+    assert "obstruction" not in train(_square(0.75)).report.evidence
