@@ -14,19 +14,23 @@ at finitely many states x_i of X, no constant-metric certificate at rate rho exi
 training one is hopeless: the region needs a smaller box, a lower rate or a metric that varies
 with the state. The proof is a dual certificate, checked here in float64 with outward margins:
 matrices Z_i >= 0 with G = sum_i L_i*(Z_i) (L_i*(Z) = A_i^T S + S A_i + 2 rho S, S = V Z V^T)
-such that ⟨G, W⟩ > 0 for every W > 0 of condition number below kappa, while (CF) at every x_i
-gives ⟨G, W⟩ = sum_i ⟨Z_i, L_i(W)⟩ < 0. With V a set of unit vectors (the unactuated
-states: g has zero rows there), G is zero on the actuated block, its unactuated block G_uu is
-positive definite and its off-diagonal block G_au is (numerically) zero; then
+such that <G, W> > 0 for every W > 0 of condition number below kappa, while (CF) at every x_i
+gives <G, W> = sum_i <Z_i, L_i(W)> < 0. With V a set of unit vectors (the unactuated
+states: g has zero rows there), G is zero on the actuated block, and with G_uu >= c I, c > 0,
+and W_au = W_aa^1/2 C W_uu^1/2 (|C|_2 <= 1 for W > 0), T = tr W_uu >= r lambda_min(W):
 
-    ⟨G, W⟩ >= lambda_min(G_uu) r lambda_min(W) - 2 |G_au|_F sqrt(n) lambda_max(W) > 0
+    <G, W> = <G_uu, W_uu> + 2 <G_au, W_au> >= c T - 2 |G_au|_F sqrt(lambda_max(W) T) > 0
 
-for cond(W) < kappa = lambda_min(G_uu) r / (2 sqrt(n) |G_au|_F). The SDP that finds the Z_i
-is solved by cvxpy + Clarabel; the check does not trust it (`_checked`).
+for cond(W) < kappa = r c^2 / (4 |G_au|_F^2) (`condition_bound`). The SDP that finds the Z_i
+is solved by cvxpy + Clarabel; the check does not trust it (`_checked`): df/dx at the x_i is
+the plant's outward-rounded enclosure on point boxes, G's rounding is bounded, and the
+eigenvalue solvers get explicit margins.
 
-The states x_i are the grid of `synthesis.grid_points` (points of X, the nominal parameters:
-the certificate must hold there too). Applies where g is constant and Ker(g^T) is spanned by
-unit vectors (`spec.kernel` exact); elsewhere, or for grids past MAX_STATES, the answer is None.
+The states x_i are the grid of `synthesis.grid_points` inside the domain (the nominal
+parameters: the certificate must hold there too). A proof covers only metrics of cond(M) below
+kappa; it counts as `proved` from KAPPA_MIN on, and every message names its kappa. Applies
+where g is constant and Ker(g^T) is spanned by unit vectors (`spec.kernel` exact); elsewhere,
+or for grids past MAX_STATES, the answer is None.
 
 Library rules: nothing here prints; the result is a frozen dataclass; only bad input raises.
 """
@@ -38,15 +42,16 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from .errors import ConfigError, one_line
-from .synthesis import cvxpy_module, grid_points, jacobians_at, solve_sdp
+from .interval import Interval
+from .synthesis import cvxpy_module, grid_points, jacobian_dependencies, solve_sdp
 
 MAX_STATES = 1000      # grid states past which the SDP (seconds per hundred states) is not worth a run's start
 EPS = float(np.finfo(np.float64).eps)
-JACOBIAN_REL = 1e-13   # allowance for df/dx's evaluation at the grid states, relative to 1 + |A_ij| (~450 ulps)
-KAPPA_MIN = 1e4        # a proof for cond(M) below this is weak (a thin metric might still do): not `proved`;
-                       # ten times the bound of the LMI designs ccmcert starts from (synthesis: 1000)
+KAPPA_MIN = 1e8        # a proof for cond(M) below this is not `proved`: a thinner metric might still do. Training's
+                       # metrics start at cond(M) <= 1000 (synthesis), and none certified past 1e3 on the shipped files
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,7 +97,10 @@ def constant_metric_obstruction(spec, rho: float | None = None, domain: np.ndarr
         return None
     if len(x) > MAX_STATES:
         return None
-    A = jacobians_at(spec, x)
+    x = _inside(spec, x, spec.domain if domain is None else np.asarray(domain, dtype=np.float64))
+    A, dA = _jacobians(spec, x)
+    if A is None:
+        return None
     unact = np.flatnonzero(spec.kernel.any(axis=1))
     t0 = time.perf_counter()
     Z, status, solver = _dual(A, unact, rho)
@@ -100,14 +108,48 @@ def constant_metric_obstruction(spec, rho: float | None = None, domain: np.ndarr
     if Z is None:
         return Obstruction(False, rho, math.nan, math.nan, len(x), x[:0], solver, secs,
                            one_line(f"the dual SDP was not solved ({status})"))
-    margin, off = _checked(A, unact, rho, Z)
-    r, n = len(unact), spec.n
-    kappa = math.inf if off == 0.0 else margin * r / (2.0 * math.sqrt(n) * off)
+    margin, off = _checked(A, dA, unact, rho, Z)
+    kappa = condition_bound(margin, off, len(unact))
     proved = margin > 0.0 and kappa >= KAPPA_MIN
     weight = np.array([np.trace(z) for z in Z])
     heaviest = x[np.argsort(-weight, kind="stable")[:3]]
     return Obstruction(proved, rho, kappa if proved else math.nan, margin, len(x), heaviest, solver, secs,
                        _message(proved, rho, kappa, margin, len(x)))
+
+
+def condition_bound(margin: float, off: float, r: int) -> float:
+    """kappa with <G, W> > 0 for every W > 0 of cond(W) < kappa, from lambda_min(G_uu) >= margin > 0
+    and |G_au|_2 <= off (module docstring): r margin^2 / (4 off^2); inf for off = 0."""
+    if not margin > 0.0:
+        return math.nan
+    return math.inf if off == 0.0 else r * margin * margin / (4.0 * off * off)
+
+
+def _inside(spec, x: np.ndarray, domain: np.ndarray) -> np.ndarray:
+    """The grid states whose coordinates df/dx depends on lie in `domain` (grid_points adds x*,
+    which a domain passed here need not hold; the other coordinates do not change df/dx)."""
+    dep = list(jacobian_dependencies(spec))
+    if not dep:
+        return x
+    ok = ((x[:, dep] >= domain[dep, 0]) & (x[:, dep] <= domain[dep, 1])).all(axis=1)
+    return x[ok]
+
+
+def _jacobians(spec, x: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """df/dx at the states x, nominal parameters, as the midpoint and the width of the plant's
+    outward-rounded interval enclosure on the point boxes (so df/dx's evaluation error is bounded,
+    not assumed): (A, dA) with |df/dx - A| <= dA entrywise; (None, None) if not finite."""
+    plant = spec.plant
+    xt = torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float64)
+    p = None
+    if plant.p_nominal.numel():
+        pn = plant.p_nominal.expand(len(x), -1)
+        p = Interval(pn, pn)
+    J = plant.jacobian_box(Interval(xt, xt), p)
+    lo, hi = J.lo.detach().numpy().astype(np.float64), J.hi.detach().numpy().astype(np.float64)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return None, None
+    return 0.5 * (lo + hi), (hi - lo)  # the full width: more than the distance from the rounded midpoint
 
 
 def _message(proved: bool, rho: float, kappa: float, margin: float, states: int) -> str:
@@ -154,31 +196,34 @@ def _embed(Z, unact: np.ndarray, n: int):
     return E @ Z @ E.T
 
 
-def _checked(A: np.ndarray, unact: np.ndarray, rho: float, Z: list[np.ndarray]) -> tuple[float, float]:
+def _checked(A: np.ndarray, dA: np.ndarray, unact: np.ndarray, rho: float, Z: list[np.ndarray]) -> tuple[float, float]:
     """From the solver's Z_i, a certificate that holds in exact arithmetic: (a lower bound on
     lambda_min(G_uu), an upper bound on |G_au|_F) for the exact G of matrices S_i >= 0 and the
     exact df/dx at the grid states.
 
     Each Z_i is shifted by its eigenvalues' rounding (and more) to be positive semidefinite;
     G = sum_i S_i A_i + (S_i A_i)^T + 2 rho S_i is formed in float64 with the standard bound
-    gamma_k sum |terms| (k = n + samples + 4) on its rounding, plus |S_i| |dA_i| for df/dx's
-    evaluation (|dA_i| <= JACOBIAN_REL (1 + |A_i|)) and the eigenvalue solver's error."""
+    gamma_k sum |terms| (k = n + samples + 4) on its rounding, plus |S_i| dA_i for df/dx's
+    enclosure (|df/dx(x_i) - A_i| <= dA_i) and a margin for the eigenvalue solver's error
+    (LAPACK's is backward stable: p(r) eps |G_uu|; 16 r eps |G_uu|_F is used, and 16 r eps for
+    the eigenvalues of each Z_i)."""
     n, r, K = A.shape[1], len(unact), len(A)
     G, mag, jac = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
-    for Ai, Zi in zip(A, Z):
+    for Ai, dAi, Zi in zip(A, dA, Z):
+        Zi = 0.5 * (Zi + Zi.T)
         lam = np.linalg.eigvalsh(Zi)
-        shift = max(0.0, -float(lam[0])) + 8.0 * r * EPS * max(1.0, float(np.abs(lam).max()))
+        shift = max(0.0, -float(lam[0])) + 16.0 * r * EPS * max(1.0, float(np.abs(lam).max()))
         S = _embed(Zi + shift * np.eye(r), unact, n)  # the entries copied: S is exactly V Z V^T
         SA, absSA = S @ Ai, np.abs(S) @ np.abs(Ai)
         G += SA.T + SA + 2.0 * rho * S
         mag += absSA.T + absSA + 2.0 * rho * np.abs(S)
-        d = np.abs(S) @ (JACOBIAN_REL * (1.0 + np.abs(Ai)))
+        d = np.abs(S) @ dAi
         jac += d + d.T
     k = n + K + 4
     err = k * EPS / (1.0 - k * EPS) * mag + 1.01 * jac + EPS * np.abs(G)  # the last: the symmetrization
     Gs = 0.5 * (G + G.T)
     uu = np.ix_(unact, unact)
-    eig_err = 4.0 * r * EPS * float(np.linalg.norm(Gs[uu]))
+    eig_err = 16.0 * r * EPS * float(np.linalg.norm(Gs[uu]))
     margin = float(np.linalg.eigvalsh(Gs[uu])[0]) - float(np.linalg.norm(err[uu])) - eig_err
     act = np.setdiff1d(np.arange(n), unact)
     if not act.size:

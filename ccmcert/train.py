@@ -460,9 +460,10 @@ def _obstructed(s: _Session) -> Report | None:
     if ob is None or not ob.proved:
         return None
     heaviest = ", ".join(f"{spec.states[k]} = {v:.4g}" for k, v in enumerate(ob.heaviest[0]) if v != spec.x_star[k])
-    why = (f"{ob.message}; training stopped before its first round, since no network can make a constant-metric "
-           f"certificate true here (the certificate weighs most at {heaviest or 'x*'}). A metric that varies with "
-           "the state (certificate.metric: neural), a lower rate or a smaller domain may certify")
+    why = (f"{ob.message}; training stopped before its first round, since no network can make a certificate "
+           f"with a constant metric of that conditioning true here (the dual weighs most at {heaviest or 'x*'}). "
+           "A metric that varies with the state (certificate.metric: neural), a lower rate or a smaller domain "
+           "may certify")
     evidence = {**base.evidence, "obstruction": {"kappa": ob.kappa, "margin": ob.margin, "states": ob.states,
                                                  "heaviest": ob.heaviest.tolist(), "seconds": round(ob.seconds, 3)}}
     return Report(UNKNOWN, "box", s.loop.rho, why, evidence=evidence)
