@@ -492,7 +492,7 @@ def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     if fals["counterexample"]:
         at, named = parameters_named(s.loop.plant, fals.get("worst_p"))
         evidence = {**report.evidence, **named}
-        why = f"; {report.reason}" if report.evidence.get("unbounded_failure") else ""
+        why = f"; {report.reason}" if report.evidence.get("unbounded_failure") or "obstruction" in report.evidence else ""
         report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
                         f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
                         f"at x = {fals['worst_x']}{at}{why}", evidence=evidence, counterexample=fals["worst_x"],

@@ -2,7 +2,9 @@ name: quadrotor_hcd_steep
 description: >
   systems/quadrotor_hcd.yaml (the model of arXiv 2603.28011) with roll and pitch up to +- pi/3, at
   rate 0.1: no linear controller with a constant metric satisfies the contraction LMI on a grid of
-  this region (issue 14's table: margin -0.44); the peer's LQR weights, defaults otherwise.
+  this region (issue 14's table: margin -0.44), and no constant metric contracts there with any
+  controller (ccmcert.obstruction proves it on the grid, docs/theory.md 8.3); so the region is
+  grown towards X (certificate.region: grow). The peer's LQR weights, defaults otherwise.
 states: [px, py, pz, vx, vy, vz, f, phi, theta, psi]
 inputs: [u1, u2, u3, u4]
 parameters: {grav: 9.81}
@@ -42,5 +44,5 @@ domain:
   phi: [-pi/3, pi/3]
   theta: [-pi/3, pi/3]
   psi: [-pi/2, pi/2]
-certificate: {rho: 0.1}
+certificate: {rho: 0.1, region: grow}
 controller: {lqr: {Q: [0.25, 0.25, 0.25, 1, 1, 1, 1, 1, 1, 1], R: [1, 1, 1, 1]}}
