@@ -247,7 +247,8 @@ def train(
                      "checks": [dataclasses.asdict(c) for c in final.checks],
                      "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, "seconds": result.seconds,
                      "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history,
-                     "prestabilization": result.prestabilization})
+                     "prestabilization": result.prestabilization,
+                     "training_report": result.report.to_dict() if result.report is not None else None})
     else:
         out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
         out.print(render.linear_baseline(result.prestabilization, report, result.rounds))

@@ -4,6 +4,8 @@ on the issue-14 quadrotor whose full region it rules out."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -185,3 +187,19 @@ def test_training_stops_at_once_where_no_constant_metric_can():
     if res.report.verdict == UNKNOWN:
         assert "no constant metric" in res.report.reason and "certificate.metric: neural" in res.report.reason
     assert "obstruction" not in train(_square(0.75)).report.evidence
+
+
+def test_the_command_says_why_it_stopped(tmp_path):
+    from typer.testing import CliRunner
+
+    from ccmcert.cli import app
+
+    sysf = tmp_path / "square.yaml"
+    sysf.write_text(SQUARE.format(rho=1.25))
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", str(sysf), "-o", str(tmp_path / "sq.pt"), "--json"])
+    assert r.exit_code == 1, r.output
+    data = json.loads(r.stdout[r.stdout.index("{"):])
+    assert data["rounds"] == 0 and data["training_report"]["evidence"]["obstruction"]["states"] > 0
+    r = runner.invoke(app, ["train", str(sysf), "-o", str(tmp_path / "sq.pt")])
+    assert r.exit_code == 1 and "training: " in r.output and "no constant metric" in r.output
