@@ -7,7 +7,8 @@ for a shipped system on x* + s (X - x*), the least cond(W) of a constant dual me
 at every state of synthesis.grid_points, and ccmcert.obstruction's verdict (a proof that the
 first is infeasible). The two condition numbers bound the metric either controller class needs on
 the grid: where they are close, a network has little room over the linear controller with a
-constant metric, and where the obstruction is proved, none at all.
+constant metric, and where the obstruction is proved, none at all with a metric of cond(M)
+below the proof's kappa.
 
     python bench/obstruction.py quadrotor_hcd_steep 0.75 0.875 1
 """
@@ -28,7 +29,8 @@ KAPPA_MAX, Y_MAX = 1e7, 1e5  # bounds that keep the SDPs bounded, far past what 
 
 
 def least_condition(spec, common_gain: bool) -> float:
-    """min kappa: I <= W <= kappa I and the LMI above on the grid (nan: infeasible for kappa <= KAPPA_MAX)."""
+    """min kappa: I <= W <= kappa I and the LMI above on the grid (inf: infeasible for kappa <= KAPPA_MAX;
+    nan: the solvers gave no answer)."""
     cp = sy.cvxpy_module()
     A = sy.jacobians_at(spec, sy.grid_points(spec, 5))
     n, m, V = spec.n, spec.m, spec.kernel
@@ -39,6 +41,8 @@ def least_condition(spec, common_gain: bool) -> float:
         P = L - spec.g @ Y - Y.T @ spec.g.T if common_gain else V.T @ L @ V
         cons.append(0.5 * (P + P.T) << 0)
     status, _, _ = sy.solve_sdp(cp.Problem(cp.Minimize(k), cons))
+    if status == "infeasible":
+        return float("inf")
     return float(k.value) if status in ("optimal", "optimal_inaccurate") and k.value is not None else float("nan")
 
 
@@ -57,7 +61,7 @@ def main() -> None:
                      "states": "" if ob is None else ob.states})
         print(rows[-1], flush=True)
     print(table(rows, list(rows[0])))
-    print("nan: no such W with cond <= 1e7 on the grid")
+    print("inf: no such W with cond <= 1e7 on the grid; nan: the SDP solvers gave no answer")
 
 
 if __name__ == "__main__":

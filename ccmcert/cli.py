@@ -56,12 +56,15 @@ def _fail(exc: Exception) -> None:
 
 
 class RichProgress:
-    """Adapter from the library's progress protocol to a rich progress bar."""
+    """Adapter from the library's progress protocol to a rich progress bar. Where the console is
+    not a terminal (a log file, CI), the bar is not drawn, so each training round is a line
+    (`round_lines`; off for --json, whose stdout is for machines and whose stderr stays quiet)."""
 
-    def __init__(self, console: Console, enabled: bool = True):
-        self.console, self.enabled = console, enabled
+    def __init__(self, console: Console, enabled: bool = True, round_lines: bool = True):
+        self.console, self.enabled, self.round_lines = console, enabled, round_lines
         self._p: Progress | None = None
         self._task = None
+        self._last_round = None
 
     def start(self, total=None, description: str = "") -> None:
         if not self.enabled:
@@ -78,6 +81,11 @@ class RichProgress:
                          if k in ("round", "loss", "sampled_max", "certified_fraction", "boxes", "depth", "pending",
                                   "rows_ok", "rows_max"))
         self._p.update(self._task, completed=completed, info=info)
+        if self.round_lines and not self.console.is_terminal and fields.get("round", self._last_round) != self._last_round:
+            self._last_round = fields["round"]
+            rest = "  ".join(part for part in info.split("  ") if not part.startswith("round="))
+            took = f" ({fields['elapsed']:.1f} s)" if isinstance(fields.get("elapsed"), float) else ""
+            self.console.print(f"training round {fields['round']}{took}: {rest}", soft_wrap=True, markup=False)
 
     def stop(self) -> None:
         if self._p is not None:
@@ -222,12 +230,12 @@ def train(
     with _stop_on_signals() as stop:
         try:
             if spec.certificate.region == "grow":
-                grown = grow(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                grown = grow(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console, round_lines=not as_json),
                              should_stop=stop.is_set, max_memory=_mib(max_memory), workers=spread)
                 result, scale, trained = grown.result, grown.scale, grown.spec
                 console.print(render.grow_steps(grown.steps))
             else:
-                result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console),
+                result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console, round_lines=not as_json),
                                    should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
                                    max_memory=_mib(max_memory), workers=spread)
                 scale, trained = None, spec

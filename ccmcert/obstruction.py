@@ -91,15 +91,19 @@ def constant_metric_obstruction(spec, rho: float | None = None, domain: np.ndarr
     if applies(spec) is not None:
         return None
     rho = float(spec.certificate.rho if rho is None else rho)
+    if domain is not None:
+        domain = np.asarray(domain, dtype=np.float64)
+        if domain.shape != (spec.n, 2) or np.isnan(domain).any() or (domain[:, 0] > domain[:, 1]).any():
+            raise ConfigError(f"the domain must be {spec.n} intervals [lo, hi] with lo <= hi, got {domain.tolist()}")
     try:
         x = grid_points(spec, points, domain)
     except ConfigError:  # an unbounded coordinate df/dx depends on, or a grid past synthesis.MAX_SAMPLES
         return None
     if len(x) > MAX_STATES:
         return None
-    x = _inside(spec, x, spec.domain if domain is None else np.asarray(domain, dtype=np.float64))
-    A, dA = _jacobians(spec, x)
-    if A is None:
+    x = _inside(spec, x, spec.domain if domain is None else domain)
+    A, dA = _jacobians(spec, x) if len(x) else (None, None)
+    if A is None:  # no state to test, or df/dx not finite there
         return None
     unact = np.flatnonzero(spec.kernel.any(axis=1))
     t0 = time.perf_counter()
@@ -119,7 +123,8 @@ def constant_metric_obstruction(spec, rho: float | None = None, domain: np.ndarr
 
 def condition_bound(margin: float, off: float, r: int) -> float:
     """kappa with <G, W> > 0 for every W > 0 of cond(W) < kappa, from lambda_min(G_uu) >= margin > 0
-    and |G_au|_2 <= off (module docstring): r margin^2 / (4 off^2); inf for off = 0."""
+    and |G_au|_F <= off (the Frobenius norm: the bound uses it; module docstring):
+    r margin^2 / (4 off^2); inf for off = 0."""
     if not margin > 0.0:
         return math.nan
     return math.inf if off == 0.0 else r * margin * margin / (4.0 * off * off)

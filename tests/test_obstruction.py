@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ccmcert import obstruction as ob
+from ccmcert.errors import ConfigError
 from ccmcert.report import CERTIFIED, UNKNOWN
 from ccmcert.spec import load_system, loads_system
 from ccmcert.synthesis import grid_points, jacobians_at
@@ -203,3 +204,25 @@ def test_the_command_says_why_it_stopped(tmp_path):
     assert data["rounds"] == 0 and data["training_report"]["evidence"]["obstruction"]["states"] > 0
     r = runner.invoke(app, ["train", str(sysf), "-o", str(tmp_path / "sq.pt")])
     assert r.exit_code == 1 and "training: " in r.output and "no constant metric" in r.output
+
+
+def test_the_condition_bound_holds_with_six_unactuated_states():
+    """r = 6 (the quadrotors): for G = [[0, e], [e^T, c I_6]] the least cond(W) of a W > 0 with
+    <G, W> <= 0, by an SDP, must not be below the bound (r^2 in place of r would be, by 1.5x)."""
+    import cvxpy as cp
+
+    c, s, r = 1.0, 0.1, 6
+    G = np.zeros((r + 1, r + 1))
+    G[1:, 1:] = c * np.eye(r)
+    G[0, 1], G[1, 0] = s, s
+    W, k = cp.Variable((r + 1, r + 1), symmetric=True), cp.Variable()
+    cp.Problem(cp.Minimize(k), [W >> np.eye(r + 1), W << k * np.eye(r + 1), cp.trace(G @ W) <= 0]).solve(solver="CLARABEL")
+    assert ob.condition_bound(c, s, r) < 0.99 * k.value
+
+
+def test_a_bad_domain_is_refused():
+    spec = _square(1.25)
+    with pytest.raises(ConfigError, match="lo <= hi"):
+        ob.constant_metric_obstruction(spec, domain=np.array([[-1.0, 1.0], [1.0, -1.0]]))
+    with pytest.raises(ConfigError, match="lo <= hi"):
+        ob.constant_metric_obstruction(spec, domain=np.array([[np.nan, 1.0], [-1.0, 1.0]]))
