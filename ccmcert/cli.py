@@ -258,17 +258,23 @@ def train(
                      "prestabilization": result.prestabilization,
                      "training_report": result.report.to_dict() if result.report is not None else None})
     else:
-        out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
-        out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
-        if result.report is not None and "obstruction" in result.report.evidence:
-            out.print(f"training: {escape(result.report.reason)}")
-        if scale is not None:
-            out.print(render.grown(scale, trained.domain, spec.domain))
-        t = render.roa_table(report.roa)
-        if t is not None:
-            out.print(t)
-        out.print(f"wrote {output}")
+        _print_trained(spec, result, report, scale, trained, output)
     raise typer.Exit(EXIT_OK if report.certified else EXIT_NOT_CERTIFIED)
+
+
+def _print_trained(spec, result, report, scale, trained, output: Path) -> None:
+    """train's human-readable result: the verdict, the linear baseline, why training stopped where
+    no constant metric can, the grown sub-box, the region, the file written."""
+    out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
+    out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
+    if result.report is not None and "obstruction" in result.report.evidence:
+        out.print(f"training: {escape(result.report.reason)}")
+    if scale is not None:
+        out.print(render.grown(scale, trained.domain, spec.domain))
+    t = render.roa_table(report.roa)
+    if t is not None:
+        out.print(t)
+    out.print(f"wrote {output}")
 
 
 @app.command()
