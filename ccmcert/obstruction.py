@@ -46,6 +46,7 @@ import torch
 
 from .errors import ConfigError, one_line
 from .interval import Interval
+from .spec import scaled_domain
 from .synthesis import cvxpy_module, grid_points, jacobian_dependencies, solve_sdp
 
 MAX_STATES = 1000      # grid states past which the SDP (seconds per hundred states) is not worth a run's start
@@ -119,6 +120,24 @@ def constant_metric_obstruction(spec, rho: float | None = None, domain: np.ndarr
     heaviest = x[np.argsort(-weight, kind="stable")[:3]]
     return Obstruction(proved, rho, kappa if proved else math.nan, margin, len(x), heaviest, solver, secs,
                        _message(proved, rho, kappa, margin, len(x)))
+
+
+def unobstructed_scale(spec, rho: float | None = None, steps: int = 5) -> float | None:
+    """Where on x* + s (X - x*) a constant metric may still do: bisection over s in (0, 1] for
+    `steps` steps, the last s at which the obstruction was not proved (None if it was proved at
+    every s tried, or does not apply). Advice for the user (the obstruction need not be
+    monotone in s on the grid): each s it returns was tested and not proved."""
+    lo, hi, best = 0.0, 1.0, None
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        ob = constant_metric_obstruction(spec, rho, scaled_domain(spec.domain, spec.x_star, mid))
+        if ob is None:
+            return best
+        if ob.proved:
+            hi = mid
+        else:
+            lo, best = mid, mid
+    return best
 
 
 def condition_bound(margin: float, off: float, r: int) -> float:

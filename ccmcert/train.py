@@ -32,7 +32,7 @@ from .objective import region_loss
 from .parallel import Backend, Workers
 from .prestabilize import (Prestabilization, candidates, linear_part, lqr_first, prestabilize, region_volume,
                            with_baseline)
-from .obstruction import constant_metric_obstruction
+from .obstruction import constant_metric_obstruction, unobstructed_scale
 from .report import FALSIFIED, UNKNOWN, NullProgress, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
@@ -463,10 +463,22 @@ def _obstructed(s: _Session) -> Report | None:
     why = (f"{ob.message}; training stopped before its first round, since no network can make a certificate "
            f"with a constant metric of that conditioning true here (the dual weighs most at {heaviest or 'x*'}). "
            "A metric that varies with the state (certificate.metric: neural), a lower rate or a smaller domain "
-           "may certify")
+           f"may certify{_smaller_domain_hint(spec, s.loop.rho)}")
     evidence = {**base.evidence, "obstruction": {"kappa": ob.kappa, "margin": ob.margin, "states": ob.states,
                                                  "heaviest": ob.heaviest.tolist(), "seconds": round(ob.seconds, 3)}}
     return Report(UNKNOWN, "box", s.loop.rho, why, evidence=evidence)
+
+
+def _smaller_domain_hint(spec, rho: float) -> str:
+    """Where a grown region may still get a constant-metric certificate (not for region: grow,
+    whose sub-boxes are the file's business)."""
+    if spec.certificate.region == "grow":
+        return ""
+    s = unobstructed_scale(spec, rho)
+    if s is None:
+        return ""
+    return (f": it is not proved on x* + {s:g} (X - x*), and certificate.region: grow trains on growing "
+            "sub-boxes of X")
 
 
 def _method(s: _Session):

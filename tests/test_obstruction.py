@@ -226,3 +226,16 @@ def test_a_bad_domain_is_refused():
         ob.constant_metric_obstruction(spec, domain=np.array([[-1.0, 1.0], [1.0, -1.0]]))
     with pytest.raises(ConfigError, match="lo <= hi"):
         ob.constant_metric_obstruction(spec, domain=np.array([[np.nan, 1.0], [-1.0, 1.0]]))
+
+
+def test_the_scale_up_to_which_a_constant_metric_may_do():
+    """xdot1 = -x1 + x2^2 + x1 x2^2: (CF) = 2 (rho - 1 + x2^2) W11 + 4 x2 (1 + x1) W12, whose values
+    at x2 = +-s, x1 = 0 add up to 4 (rho - 1 + s^2) W11: at rho = 0.75 no constant metric once
+    s >= 1/2. The bisection over x* + s (X - x*) lands at the hand threshold."""
+    spec = loads_system(SQUARE.format(rho=0.75).replace("[-x1 + x2**2, 0]", "[-x1 + x2**2 + x1*x2**2, 0]"), "s.yaml")
+    assert ob.constant_metric_obstruction(spec).proved
+    s = ob.unobstructed_scale(spec, steps=6)
+    assert 0.45 < s <= 0.5
+    assert ob.unobstructed_scale(_square(1.25)) is None  # rho >= 1: no scale helps
+    res = train(spec)
+    assert res.rounds == 0 and "certificate.region: grow" in res.report.reason
