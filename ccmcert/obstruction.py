@@ -52,7 +52,7 @@ from .synthesis import cvxpy_module, grid_points, jacobian_dependencies, solve_s
 MAX_STATES = 1000      # grid states past which the SDP (seconds per hundred states) is not worth a run's start
 EPS = float(np.finfo(np.float64).eps)
 KAPPA_MIN = 1e8        # a proof for cond(M) below this is not `proved`: a thinner metric might still do. Training's
-                       # metrics start at cond(M) <= 1000 (synthesis), and none certified past 1e3 on the shipped files
+                       # metrics start at cond(M) <= 1000 (the synthesis designs), five decades below
 
 
 @dataclass(frozen=True, eq=False)
