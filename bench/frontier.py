@@ -170,10 +170,15 @@ def first_obstructed(variants: list) -> str:
     return "none on the grid"
 
 
+def rates_from(spec) -> list:
+    """bench/lmi.RATES from the file's rate upwards (the linear parts are designed for the rate,
+    so the scans start at the file's)."""
+    return [r for r in RATES if r >= spec.certificate.rho]
+
+
 def obstruction_columns(spec) -> dict:
-    rates = [r for r in RATES if r >= spec.certificate.rho]
     return {"const_m_scale": first_obstructed([(s, scaled(spec, s)) for s in SCALES]),
-            "const_m_rho": first_obstructed([(r, with_rate(spec, r)) for r in rates])}
+            "const_m_rho": first_obstructed([(r, with_rate(spec, r)) for r in rates_from(spec)])}
 
 
 def row(path, time_limit: float | None, obstruction_only: bool = False) -> dict:
@@ -187,8 +192,7 @@ def row(path, time_limit: float | None, obstruction_only: bool = False) -> dict:
         return out
     t = time.perf_counter()
     sc = frontier([(s, scaled(spec, s)) for s in SCALES], time_limit)
-    rates = [r for r in RATES if r >= spec.certificate.rho]  # upwards from the file's rate
-    rt = frontier([(r, with_rate(spec, r)) for r in rates], time_limit)
+    rt = frontier([(r, with_rate(spec, r)) for r in rates_from(spec)], time_limit)
     out.update(lin_scale=f"{sc['linear']} {sc['design']}".strip(), net_scale=f"{sc['network']} {sc['kind']}".strip(),
                lin_rho=f"{rt['linear']} {rt['design']}".strip(), net_rho=f"{rt['network']} {rt['kind']}".strip(),
                net_train_s=sc["network_s"] + rt["network_s"], seconds=round(time.perf_counter() - t, 1))

@@ -77,13 +77,13 @@ class RichProgress:
     def update(self, completed=None, **fields) -> None:
         if self._p is None:
             return
-        info = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items()
-                         if k in ("round", "loss", "sampled_max", "certified_fraction", "boxes", "depth", "pending",
-                                  "rows_ok", "rows_max"))
-        self._p.update(self._task, completed=completed, info=info)
+        shown = {k: f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items()
+                 if k in ("round", "loss", "sampled_max", "certified_fraction", "boxes", "depth", "pending",
+                          "rows_ok", "rows_max")}
+        self._p.update(self._task, completed=completed, info="  ".join(shown.values()))
         if self.round_lines and not self.console.is_terminal and fields.get("round", self._last_round) != self._last_round:
             self._last_round = fields["round"]
-            rest = "  ".join(part for part in info.split("  ") if not part.startswith("round="))
+            rest = "  ".join(v for k, v in shown.items() if k != "round")
             took = f" ({fields['elapsed']:.1f} s)" if isinstance(fields.get("elapsed"), float) else ""
             self.console.print(f"training round {fields['round']}{took}: {rest}", soft_wrap=True, markup=False)
 

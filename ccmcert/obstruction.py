@@ -190,13 +190,14 @@ def _dual(A: np.ndarray, unact: np.ndarray, rho: float) -> tuple[list[np.ndarray
     cp = cvxpy_module()
     n, r = A.shape[1], len(unact)
     act = np.setdiff1d(np.arange(n), unact)
+    E = np.zeros((n, r))  # V: the unit vectors of the unactuated states, so S = E Z E^T
+    E[unact, np.arange(r)] = 1.0
     Z = [cp.Variable((r, r), PSD=True) for _ in A]
     c = cp.Variable()
     G = 0
     for Ai, Zi in zip(A, Z):
-        Au = Ai[np.ix_(unact, np.arange(n))]  # rows of the unactuated states: S A = V Z (V^T A)
-        SA = Zi @ Au                           # (r, n): the nonzero rows of S A
-        G = G + _embed_rows(SA, unact, n).T + _embed_rows(SA, unact, n) + 2.0 * rho * _embed(Zi, unact, n)
+        SA = E @ (Zi @ Ai[unact, :])  # S A = E Z (E^T A): only the unactuated rows are nonzero
+        G = G + SA.T + SA + 2.0 * rho * (E @ Zi @ E.T)
     G = 0.5 * (G + G.T)
     cons = [sum(cp.trace(Zi) for Zi in Z) == 1, G[np.ix_(unact, unact)] >> c * np.eye(r)]
     if act.size:
@@ -205,19 +206,6 @@ def _dual(A: np.ndarray, unact: np.ndarray, rho: float) -> tuple[list[np.ndarray
     if any(Zi.value is None for Zi in Z):
         return None, trouble or status, solver
     return [0.5 * (np.asarray(Zi.value) + np.asarray(Zi.value).T) for Zi in Z], status, solver
-
-
-def _embed_rows(rows, unact: np.ndarray, n: int):
-    """The (n, n) matrix with `rows` (r, n) at the unactuated rows, zero elsewhere (cvxpy or numpy)."""
-    E = np.zeros((n, len(unact)))
-    E[unact, np.arange(len(unact))] = 1.0
-    return E @ rows
-
-
-def _embed(Z, unact: np.ndarray, n: int):
-    E = np.zeros((n, len(unact)))
-    E[unact, np.arange(len(unact))] = 1.0
-    return E @ Z @ E.T
 
 
 def _checked(A: np.ndarray, dA: np.ndarray, unact: np.ndarray, rho: float, Z: list[np.ndarray]) -> tuple[float, float]:
@@ -237,7 +225,8 @@ def _checked(A: np.ndarray, dA: np.ndarray, unact: np.ndarray, rho: float, Z: li
         Zi = 0.5 * (Zi + Zi.T)
         lam = np.linalg.eigvalsh(Zi)
         shift = max(0.0, -float(lam[0])) + 16.0 * r * EPS * max(1.0, float(np.abs(lam).max()))
-        S = _embed(Zi + shift * np.eye(r), unact, n)  # the entries copied: S is exactly V Z V^T
+        S = np.zeros((n, n))
+        S[np.ix_(unact, unact)] = Zi + shift * np.eye(r)  # the entries copied: S is exactly V Z V^T
         SA, absSA = S @ Ai, np.abs(S) @ np.abs(Ai)
         G += SA.T + SA + 2.0 * rho * S
         mag += absSA.T + absSA + 2.0 * rho * np.abs(S)
