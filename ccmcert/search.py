@@ -34,6 +34,7 @@ REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have
 INTERPRETER_BYTES = 256 << 20  # the interpreter, torch and the model itself
 RECHECK_GROUP = 4096  # leaves the re-check hands an evaluator at once (levels kept apart: the same batches)
+MAX_ASPECT = 16  # `best` cuts no side thinner than 1/16 of the box's widest side (shares of the domain)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,15 @@ def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: s
     `best` tries every side and keeps the one whose worse child has the smaller score
     (ties to the widest scaled side): it costs n bound evaluations per box instead of
     one, and stops the search from splitting coordinates the bound does not depend on.
+    It looks one cut ahead only, so a side whose halves each bound as badly as the whole
+    (theta in [-a, a] for cos theta) is never chosen while another side's cut gains a little:
+    a side already MAX_ASPECT times thinner than the box's widest tried side is not cut again.
+    Measured (docs/theory.md 5.3): a high-gain linear design for the steep quadrotor on
+    x* + 0.875 (X - x*) stayed at 98.4% after 155,000 boxes, its open boxes 0.001 wide in phi
+    and whole in theta, and is certified with 1,000 leaves with the cap; the wide quadrotor's
+    at 0.875 goes from 79% after 139,000 boxes to certified with 9,300 leaves (16 s) at 16
+    (19,000 at 24, 39,000 at 32, 79% at 64); its network at 0.75 takes 1,549 leaves instead
+    of 1,104.
     `widest` bisects the widest side, measured as its share of the domain's (`proof.shares`).
     Only the `sides` the bounds depend on are tried (`split_sides`; all by default): cutting
     another leaves both children with the parent's bound. Either way the chosen sides are
@@ -135,6 +145,8 @@ def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: s
     kid_bounds = [untried if kb is None else kb for kb in kid_bounds]
     S = torch.stack(scores, dim=1)  # (N, n)
     S = torch.where(torch.isnan(S), torch.full_like(S, math.inf), S)
+    thin = width * MAX_ASPECT < width.max(dim=1, keepdim=True).values  # never the widest side
+    S = torch.where(thin, torch.full_like(S, math.inf), S)
     best = S.min(dim=1, keepdim=True).values
     tie = S <= best  # sides achieving the best score
     dims = torch.where(tie, width, torch.full_like(width, -1.0)).argmax(dim=1)

@@ -4,6 +4,7 @@ a plant whose df/dx reads a few states is never cut along the others, with the s
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -106,3 +107,40 @@ def test_the_time_limit_counts_the_split_choice_ahead(monkeypatch):
     assert rep.evidence["open_boxes"] > 0 and rep.evidence["certified_fraction"] < 1.0
     assert rep.seconds <= limit  # on the moved clock: no split choice began that would end past it
     assert rep.evidence["depth"] >= 1  # it did split while the next choice fitted (1 + 4 s of 12)
+
+
+TWO_SIDES = """
+name: two_sides
+states: [a, b, c]
+inputs: [u]
+f: [b, -sin(a) - b + 0.3*cos(c), -c]
+g: [[0], [1], [0]]
+equilibrium: {x: [0, 0, 0]}
+domain: {a: [-2, 2], b: [-2, 2], c: [-2, 2]}
+certificate: {method: box, rho: 0.1, metric: constant}
+"""
+
+
+def test_best_cuts_no_side_far_thinner_than_the_widest(monkeypatch):
+    """`best` looks one cut ahead, so it can thin one side without end while another never
+    bounds better halved; past search.MAX_ASPECT the thin side is not cut again, and the
+    greedy choice without the cap does cut it on the same boxes (the test can fail)."""
+    from ccmcert import search
+    from ccmcert.obligations import InProcess
+
+    spec = loads_system(TWO_SIDES)
+    loop = linear_closed_loop(spec, np.array([[1.0, 2.0, 0.0]]), np.eye(3), 0.1)
+    obs, ev = [Contraction(loop, 1e-6)], InProcess(256)
+    sides = split_sides(obs, 3)
+    assert sides.tolist() == [True, False, True]  # sin(a) and cos(c)
+    gen = torch.Generator().manual_seed(1)
+    centre = -1.5 + 3.0 * torch.rand(64, 3, generator=gen, dtype=torch.float64)
+    half = torch.tensor([1.0 / (4 * search.MAX_ASPECT), 0.5, 0.5], dtype=torch.float64)  # a: 1/128 of c
+    boxes = torch.stack([centre - half, centre + half], -1)
+    monkeypatch.setattr(search, "MAX_ASPECT", math.inf)
+    greedy, _, _ = search.choose_splits(obs, ev, boxes, loop.plant.domain, "best", sides)
+    assert bool((greedy == 0).any())  # the thin side still scores best somewhere
+    monkeypatch.undo()
+    capped, kids, b = search.choose_splits(obs, ev, boxes, loop.plant.domain, "best", sides)
+    assert bool((capped == 2).all())  # the cap: only c, the wide side the bound reads
+    assert torch.equal(b, ev.bounds(obs, kids))
