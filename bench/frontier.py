@@ -100,8 +100,8 @@ def linear_ok(spec) -> str:
     """Which linear design certifies `spec` ("" if none): training's candidates first, then
     bench/lmi.py's margin-maximising design."""
     auto = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, prestabilize="auto"))
-    for pre in ps.candidates(auto):
-        if candidate_ok(spec, pre):
+    for pre in [*ps.candidates(auto), ps.high_gain(auto)]:
+        if pre is not None and candidate_ok(spec, pre):
             return design_tag(pre)
     samples = sy.jacobian_samples(spec, POINTS)
     _, rep, _ = certified_design(spec, samples, spec.certificate.rho)
@@ -110,13 +110,15 @@ def linear_ok(spec) -> str:
 
 def design_tag(pre) -> str:
     """lqr, lmi-ellipsoid (the invariant ellipsoid under input limits), lmi-round (the roundest
-    metric) or lmi-margin (prestabilize's fallback to the margin design)."""
+    metric), lmi-gain (the high-gain design, no bound on the gain) or lmi-margin
+    (prestabilize's fallback to the margin design)."""
     if pre.kind != "lmi":
         return pre.kind
     info = pre.lmi or {}
     if info.get("design") == "invariant ellipsoid":
         return "lmi-ellipsoid"
-    return "lmi-round" if "roundest" in str(info.get("message", "")) else "lmi-margin"
+    message = str(info.get("message", ""))
+    return "lmi-round" if "roundest" in message else "lmi-gain" if "high-gain" in message else "lmi-margin"
 
 
 def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:

@@ -91,8 +91,9 @@ def _input_matrices(spec, samples) -> np.ndarray:
 
 
 def _design(spec, samples):
-    """The roundest metric with a scale-free margin of half the rate, else a tenth of it, else
-    the margin-maximising design (synthesis.py); the last result says why where none is feasible."""
+    """The roundest metric with a scale-free margin of half the rate, else a tenth of it (the
+    gain bounded, |Y|_F <= 1000); else the margin-maximising design (synthesis.py); the last
+    result says why where none is feasible."""
     from . import synthesis
 
     B, rho = _input_matrices(spec, samples), spec.certificate.rho
@@ -103,9 +104,33 @@ def _design(spec, samples):
     return synthesis.robust_contraction_lmi(samples.A, B, rho)
 
 
-def _lmi(spec, samples) -> Prestabilization:
+def high_gain(spec) -> Prestabilization | None:
+    """The high-gain design (synthesis.high_gain_contraction_lmi: no gain bound, feasible wherever
+    any controller is with a constant metric, docs/theory.md 8.3), which `auto` tries after the
+    `candidates` where none of them certifies X alone: for a constant g without input limits
+    (its gains saturate any actuator), at a margin of the rate, else a tenth of it; None where
+    it does not apply or is infeasible on the samples."""
+    from . import synthesis
+
+    if spec.controller.prestabilize != "auto" or spec.input_bounds is not None or spec.n > AUTO_MAX_STATES:
+        return None
+    try:
+        samples = _samples(spec)
+        if samples.B is not None:
+            return None
+        rho = spec.certificate.rho
+        for extra in (rho, 0.1 * rho):
+            found = _lmi(spec, samples, lambda: synthesis.high_gain_contraction_lmi(samples.A, spec.g, rho, extra))
+            if found.kind == "lmi":
+                return found
+    except (ImportError, ConfigError):  # no cvxpy, or no samples of df/dx
+        return None
+    return None
+
+
+def _lmi(spec, samples, design=None) -> Prestabilization:
     t0 = time.perf_counter()
-    res = _design(spec, samples)
+    res = _design(spec, samples) if design is None else design()
     info = {"feasible": res.feasible, "margin": res.margin, "samples": res.samples, "covers": samples.covers,
             "solver": res.solver, "seconds": time.perf_counter() - t0, "message": res.message,
             "cond_M": float(np.linalg.cond(res.M)) if res.M is not None else None}

@@ -406,6 +406,82 @@ def conditioned_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_ma
                      secs, len(A), one_line(msg))
 
 
+def high_gain_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_max: float = 1000.0,
+                              factor: float = 2.0) -> LmiResult:
+    """A linear feedback without a gain bound, for a constant B (docs/theory.md 8.3): the
+    roundest W with V'(A W + W A' + 2 (rho + extra) W) V <= 0 on the samples, V an orthonormal
+    basis of Ker(B'), and the gain K = (gamma / 2) B' W^-1 (Y = (gamma / 2) B'), with gamma
+    `factor` times the least gamma making A W + W A' + (2 rho + extra) W - gamma B B' < 0 on
+    every sample (Finsler's lemma, in closed form by the Schur complement below).
+
+    The first condition does not involve the controller: where it holds, this linear design
+    satisfies LMI-c wherever any controller (a network) could with a constant metric; where
+    no W satisfies it, ccmcert.obstruction can prove so. The gains are large (the margin in
+    Ker(B') is all the design keeps): it is tried after the bounded designs and never under
+    input limits (ccmcert.prestabilize)."""
+    cp = cvxpy_module()
+    A, Bs = _checked_inputs(A_samples, B, rho)
+    if not np.allclose(Bs, Bs[0]):
+        raise ConfigError("the high-gain design needs a constant B (g independent of x)")
+    B = Bs[0]
+    n = B.shape[0]
+    V = _null_basis(B.T)
+    W, kappa = cp.Variable((n, n), symmetric=True), cp.Variable()
+    eye = np.eye(n)
+    cons = [_symmetric(V.T @ (As @ W + W @ As.T + 2.0 * (rho + extra) * W) @ V) << 0 for As in A]
+    cons += [W >> eye, W << kappa * eye, kappa <= kappa_max]
+    t0 = time.perf_counter()
+    status, solver, trouble = solve_sdp(cp.Problem(cp.Minimize(kappa), cons))
+    if status not in _SOLVED or W.value is None:
+        return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver,
+                         time.perf_counter() - t0, len(A),
+                         one_line(f"no metric with cond <= {kappa_max:g} contracts at rate {rho + extra:g} in "
+                                  f"Ker(g') on the samples, whatever the controller ({trouble or status})"))
+    Wv = 0.5 * (np.asarray(W.value) + np.asarray(W.value).T)
+    gamma = factor * _least_gamma(A, B, V, Wv, rho + 0.5 * extra)
+    Yv = 0.5 * gamma * B.T
+    K, M = _gain_and_metric(Wv, Yv)
+    checked = -lmi_residual(A, B, rho, Wv, Yv)
+    secs = time.perf_counter() - t0
+    feasible = bool(math.isfinite(gamma) and checked > 0.0)
+    msg = (f"LMI feasible at rho={rho:g}: the high-gain design (no bound on |K|), the metric of least cond "
+           f"contracting at {rho + extra:.4g} in Ker(g') on {len(A)} Jacobian samples, cond(M)={np.linalg.cond(M):.3g}, "
+           f"|K|={np.linalg.norm(K):.3g} [{solver}, {secs:.2f} s]"
+           if feasible else f"the high-gain LMI at rho={rho:g} misses the samples by {-checked:.3g}")
+    return LmiResult(feasible, rho, checked, checked, rate_bound(rho, checked, Wv), K, M, Wv, Yv, status, solver,
+                     secs, len(A), one_line(msg))
+
+
+def _symmetric(L):
+    return 0.5 * (L + L.T)
+
+
+def _null_basis(Bt: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of Ker(Bt) (n, n - rank), from the SVD."""
+    _, sv, vt = np.linalg.svd(Bt)
+    rank = int((sv > sv.max() * max(Bt.shape) * np.finfo(float).eps).sum()) if sv.size else 0
+    return vt[rank:].T
+
+
+def _least_gamma(A: np.ndarray, B: np.ndarray, V: np.ndarray, W: np.ndarray, rate: float) -> float:
+    """The least gamma with X_s - gamma B B' < 0 for every sample, X_s = A_s W + W A_s' + 2 rate W:
+    in the basis [V, U] (U spans range(B)), with X11 = V'XV < 0, it is lambda_max of
+    G^-1/2 (X22 - X21 X11^-1 X12) G^-1/2 with G = U'BB'U (inf where some X11 is not < 0)."""
+    U = _null_basis(V.T)  # the orthogonal complement of Ker(B'): range(B)
+    G = U.T @ B @ B.T @ U
+    g, E = np.linalg.eigh(G)
+    Gih = E @ np.diag(g ** -0.5) @ E.T
+    worst = 0.0
+    for As in A:
+        X = As @ W + W @ As.T + 2.0 * rate * W
+        X11, X12, X22 = V.T @ X @ V, V.T @ X @ U, U.T @ X @ U
+        if np.linalg.eigvalsh(X11)[-1] >= 0.0:
+            return math.inf
+        S = X22 - X12.T @ np.linalg.solve(X11, X12)
+        worst = max(worst, float(np.linalg.eigvalsh(Gih @ S @ Gih)[-1]))
+    return worst
+
+
 # --------------------------------------------------------------- the rate scan
 
 

@@ -30,8 +30,8 @@ from .falsify import falsify, parameters_named, sample_boxes, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
 from .parallel import Backend, Workers
-from .prestabilize import (Prestabilization, candidates, linear_part, lqr_first, prestabilize, region_volume,
-                           with_baseline)
+from .prestabilize import (Prestabilization, candidates, high_gain, linear_part, lqr_first, prestabilize,
+                           region_volume, with_baseline)
 from .obstruction import constant_metric_obstruction, unobstructed_scale
 from .report import FALSIFIED, UNKNOWN, NullProgress, Report
 from .search import plan_batch, region_search
@@ -178,7 +178,7 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
         if rep is not None and rep.certified:
             return loop, pre, rep
     best = None
-    for pre in candidates(spec):
+    for pre in _linear_parts(spec):
         loop, pre = build_loop(spec, seed, pre)
         pre, rep = with_baseline(pre, loop, max_memory, backend)
         if rep is not None and rep.certified and spec.input_bounds is None:
@@ -187,6 +187,15 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
         if best is None or score > best[0]:
             best = (score, loop, pre, rep)
     return best[1], best[2], best[3]
+
+
+def _linear_parts(spec):
+    """The candidates (ccmcert.prestabilize), then, only if none of them certified X alone (the
+    caller stops at the first that does), the high-gain design: its SDP is not solved otherwise."""
+    yield from candidates(spec)
+    high = high_gain(spec)
+    if high is not None:
+        yield high
 
 
 def _baseline_score(pre: Prestabilization, rep, loop=None) -> tuple:

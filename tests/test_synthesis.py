@@ -221,3 +221,56 @@ certificate: {method: thm2}
     found = candidates(spec)
     assert [c.kind for c in found] == ["lqr"]
     assert "unbounded" in found[0].message
+
+
+# ----------------------------------------------- the high-gain design (docs/theory.md 8.3)
+
+# xdot1 = -x1 + x2^2, xdot2 = u on [-1, 1]^2: a constant metric contracts with some controller
+# exactly for rho < 1 (tests/test_obstruction.py derives it); by Finsler's lemma one linear gain
+# then does, so the high-gain design must reach up to that threshold and not past it.
+SQUARE = """name: square
+states: [x1, x2]
+inputs: [u]
+f: [-x1 + x2**2, 0]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0], u: [0]}}
+domain: {{x1: [-1, 1], x2: [-1, 1]}}
+certificate: {{rho: {rho}}}
+"""
+
+
+def test_the_high_gain_design_reaches_the_threshold_of_any_controller():
+    spec = loads_system(SQUARE.format(rho=0.9))
+    samples = sy.jacobian_samples(spec, 5)
+    res = sy.high_gain_contraction_lmi(samples.A, spec.g, 0.9, 0.05)
+    assert res.feasible, res.message
+    assert sy.lmi_residual(samples.A, spec.g, 0.9, res.W, res.Y) < 0  # LMI-c on every sample
+    loop = linear_closed_loop(spec, res.K, res.M, 0.9)
+    rep = region_search(loop, loop.plant.domain, 1e-6, 20_000, 30)
+    assert rep.verdict == CERTIFIED, rep.reason
+    rng = np.random.default_rng(0)  # Q < 0 off the samples too, in float64
+    for x2 in rng.uniform(-1, 1, 200):
+        A = np.array([[-1.0, 2 * x2], [0.0, 0.0]]) - np.asarray(spec.g) @ res.K
+        Q = res.M @ A + A.T @ res.M + 1.8 * res.M
+        assert np.linalg.eigvalsh(Q)[-1] < 0
+    above = sy.high_gain_contraction_lmi(samples.A, spec.g, 1.0, 0.05)
+    assert not above.feasible and "whatever the controller" in above.message
+
+
+def test_the_high_gain_design_refuses_a_varying_g():
+    A = np.zeros((2, 2, 2))
+    B = np.stack([np.array([[0.0], [1.0]]), np.array([[0.0], [2.0]])])
+    with pytest.raises(ConfigError, match="constant B"):
+        sy.high_gain_contraction_lmi(A, B, 0.1, 0.01)
+
+
+def test_auto_tries_the_high_gain_design_only_where_it_applies():
+    from ccmcert import prestabilize as ps
+
+    spec = loads_system(SQUARE.format(rho=0.9))
+    high = ps.high_gain(spec)
+    assert high is not None and high.kind == "lmi" and "high-gain" in high.message
+    limited = loads_system(SQUARE.format(rho=0.9) + "input_bounds: {u: [-1, 1]}\n")
+    assert ps.high_gain(limited) is None  # its gains would saturate
+    lqr = loads_system(SQUARE.format(rho=0.9) + "controller: {prestabilize: lqr}\n")
+    assert ps.high_gain(lqr) is None
