@@ -31,8 +31,9 @@ from . import lqr
 from .errors import ConfigError
 
 DTYPE = torch.float64
-BASELINE_MAX_BOXES = 20_000
-BASELINE_TIME = 30.0  # seconds the verifier may spend on the linear baseline
+BASELINE_MAX_BOXES = 20_000  # per BASELINE_TIME seconds
+BASELINE_TIME = 30.0  # seconds the verifier may spend on the linear baseline, at least
+BASELINE_TIME_MAX, BASELINE_SHARE = 60.0, 1 / 15  # a long run gives each baseline up to 1/15 of its time
 PROBE_MAX_BOXES, PROBE_TIME = 2_000, 1.5  # auto's LQR-first probe: certified at once, or on to the LMI
 
 
@@ -210,22 +211,34 @@ def linear_part(loop):
     return ClosedLoop(loop.plant, ctrl, loop.metric, loop.rho)
 
 
-def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, backend=None, probe: bool = False):
-    """The verifier on the linear controller alone (`linear_part`), on X, on the workers of
-    `backend` (ccmcert.parallel.Backend) if given; returns the prestabilization with the
-    baseline's summary, and the verifier's report (None without a linear part). `probe` gives
-    it the small budget of auto's LQR-first check (PROBE_MAX_BOXES, PROBE_TIME)."""
+def baseline_time(time_limit: float | None) -> float:
+    """Seconds for one baseline of a run of `time_limit` seconds: BASELINE_TIME, and up to
+    BASELINE_TIME_MAX for long runs (measured: quadrotor10_wide's LMI design on x* + 0.875 (X - x*)
+    needs 18,615 boxes, 26 to 100 s on 2 cores, and the 900 s run trained a network instead)."""
+    if time_limit is None:
+        return BASELINE_TIME
+    return min(BASELINE_TIME_MAX, max(BASELINE_TIME, BASELINE_SHARE * float(time_limit)))
+
+
+def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, backend=None, probe: bool = False,
+                  seconds: float = BASELINE_TIME):
+    """The verifier on the linear controller alone (`linear_part`), on X, within `seconds` (and
+    BASELINE_MAX_BOXES per BASELINE_TIME of them), on the workers of `backend`
+    (ccmcert.parallel.Backend) if given; returns the prestabilization with the baseline's
+    summary, and the verifier's report (None without a linear part). `probe` gives it the small
+    budget of auto's LQR-first check (PROBE_MAX_BOXES, PROBE_TIME)."""
     from .obligations import Contraction
     from .search import region_search
 
     if pre.K is None:
         return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
     cert = loop.plant.spec.certificate
-    lin, budget = linear_part(loop), min(cert.max_boxes, PROBE_MAX_BOXES if probe else BASELINE_MAX_BOXES)
+    boxes = PROBE_MAX_BOXES if probe else int(BASELINE_MAX_BOXES * seconds / BASELINE_TIME)
+    lin, budget = linear_part(loop), min(cert.max_boxes, boxes)
     evaluator = None if backend is None else backend.evaluator([Contraction(lin, cert.delta)], loop.plant.n, budget,
                                                                max_memory)
     rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth,
-                        time_limit=PROBE_TIME if probe else BASELINE_TIME,
+                        time_limit=PROBE_TIME if probe else seconds,
                         max_memory=max_memory, evaluator=evaluator)
     ev = rep.evidence
     baseline = {"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,

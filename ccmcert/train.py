@@ -30,8 +30,8 @@ from .falsify import falsify, parameters_named, sample_boxes, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
 from .parallel import Backend, Workers
-from .prestabilize import (Prestabilization, candidates, high_gain, linear_part, lqr_first, prestabilize,
-                           region_volume, with_baseline)
+from .prestabilize import (Prestabilization, baseline_time, candidates, high_gain, linear_part, lqr_first,
+                           prestabilize, region_volume, with_baseline)
 from .obstruction import constant_metric_obstruction, unobstructed_scale
 from .report import FALSIFIED, UNKNOWN, NullProgress, Report
 from .search import plan_batch, region_search
@@ -164,7 +164,8 @@ class _Session:
         return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
 
 
-def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backend | None = None):
+def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backend | None = None,
+           time_limit: float | None = None):
     """The untrained loop with the linear part training starts from, and the verifier's report on
     that linear part alone (box method, fresh runs): of the candidates (ccmcert.prestabilize), the
     first whose linear controller certifies X, else the one that certifies the most of it."""
@@ -177,10 +178,10 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
         pre, rep = with_baseline(pre, loop, max_memory, backend, probe=True)
         if rep is not None and rep.certified:
             return loop, pre, rep
-    best = None
+    best, seconds = None, baseline_time(time_limit)
     for pre in _linear_parts(spec):
         loop, pre = build_loop(spec, seed, pre)
-        pre, rep = with_baseline(pre, loop, max_memory, backend)
+        pre, rep = with_baseline(pre, loop, max_memory, backend, seconds=seconds)
         if rep is not None and rep.certified and spec.input_bounds is None:
             return loop, pre, rep
         score = _baseline_score(pre, rep, loop)
@@ -226,7 +227,8 @@ def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, 
     """A fresh run, or one resumed from a checkpoint of the same system file."""
     cfg = spec.train
     torch.manual_seed(seed)
-    loop, pre, baseline = _start(spec, seed, max_memory, resume is None, backend)
+    loop, pre, baseline = _start(spec, seed, max_memory, resume is None, backend,
+                                 cfg.time_limit if time_limit is None else time_limit)
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
     s = _Session(spec, loop, pre.summary(), torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
                  cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop, backend,
