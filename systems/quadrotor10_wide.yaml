@@ -2,10 +2,10 @@ name: quadrotor10_wide
 description: >
   systems/quadrotor10.yaml's dynamics (the thrust direction turns with yaw) on the region of arXiv
   2603.28011 (p +- 10, v +- 5, f in grav (1 +- 1/3), phi, theta +- pi/8, psi +- pi/2) at rate
-  0.01. No linear controller with a constant metric satisfies the contraction LMI on a grid of this
-  region (issue 14's table: margin -0.57 at rate 0.1), so the certificate is the largest sub-box
-  x* + s (X - x*) that training certifies (region grow): the LMI for each sub-box certifies up to
-  s = 5/8, the trained network s = 6/8 (docs/results.md); defaults otherwise.
+  0.01. No constant metric contracts on this region with any controller (ccmcert.obstruction
+  proves it on the grid, docs/theory.md 8.3), so the certificate is the largest sub-box
+  x* + s (X - x*) that training certifies (region grow): the LMI designed for each sub-box
+  certifies up to s = 7/8 (docs/results.md); defaults otherwise.
 states: [px, py, pz, vx, vy, vz, f, phi, theta, psi]
 inputs: [df, dphi, dtheta, dpsi]
 parameters: {grav: 9.81}

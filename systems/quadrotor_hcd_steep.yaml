@@ -1,10 +1,10 @@
 name: quadrotor_hcd_steep
 description: >
   systems/quadrotor_hcd.yaml (the model of arXiv 2603.28011) with roll and pitch up to +- pi/3, at
-  rate 0.1: no linear controller with a constant metric satisfies the contraction LMI on a grid of
-  this region (issue 14's table: margin -0.44), and no constant metric contracts there with any
-  controller (ccmcert.obstruction proves it on the grid, docs/theory.md 8.3); so the region is
-  grown towards X (certificate.region: grow). The peer's LQR weights, defaults otherwise.
+  rate 0.1: no constant metric contracts on this region with any controller (ccmcert.obstruction
+  proves it on the grid, docs/theory.md 8.3), so the region is grown towards X
+  (certificate.region: grow); the LMI designed for each sub-box certifies up to 7/8 of X. The
+  peer's LQR weights, defaults otherwise.
 states: [px, py, pz, vx, vy, vz, f, phi, theta, psi]
 inputs: [u1, u2, u3, u4]
 parameters: {grav: 9.81}
