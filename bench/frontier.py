@@ -100,9 +100,12 @@ def linear_ok(spec) -> str:
     """Which linear design certifies `spec` ("" if none): training's candidates first, then
     bench/lmi.py's margin-maximising design."""
     auto = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, prestabilize="auto"))
-    for pre in [*ps.candidates(auto), ps.high_gain(auto)]:
-        if pre is not None and candidate_ok(spec, pre):
+    for pre in ps.candidates(auto):
+        if candidate_ok(spec, pre):
             return design_tag(pre)
+    high = ps.high_gain(auto)  # as training does: only after the candidates
+    if high is not None and candidate_ok(spec, high):
+        return design_tag(high)
     samples = sy.jacobian_samples(spec, POINTS)
     _, rep, _ = certified_design(spec, samples, spec.certificate.rho)
     return "lmi-margin" if rep is not None and rep.certified else ""

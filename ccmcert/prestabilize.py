@@ -106,8 +106,9 @@ def _design(spec, samples):
 
 
 def high_gain(spec) -> Prestabilization | None:
-    """The high-gain design (synthesis.high_gain_contraction_lmi: no gain bound, feasible wherever
-    any controller is with a constant metric, docs/theory.md 8.3), which `auto` tries after the
+    """The high-gain design (synthesis.high_gain_contraction_lmi: no gain bound; on a bounded X
+    feasible wherever any controller is with a constant metric of cond <= 1000 and a margin in
+    the rate, docs/theory.md 8.3), which `auto` tries after the
     `candidates` where none of them certifies X alone: for a constant g without input limits
     (its gains saturate any actuator), at a margin of the rate, else a tenth of it; None where
     it does not apply or is infeasible on the samples."""

@@ -414,30 +414,26 @@ def high_gain_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_max:
     `factor` times the least gamma making A W + W A' + (2 rho + extra) W - gamma B B' < 0 on
     every sample (Finsler's lemma, in closed form by the Schur complement below).
 
-    The first condition does not involve the controller: where it holds, this linear design
-    satisfies LMI-c wherever any controller (a network) could with a constant metric; where
-    no W satisfies it, ccmcert.obstruction can prove so. The gains are large (the margin in
-    Ker(B') is all the design keeps): it is tried after the bounded designs and never under
-    input limits (ccmcert.prestabilize)."""
-    cp = cvxpy_module()
+    The first condition does not involve the controller: where some W with cond(W) <= kappa_max
+    satisfies it at rate rho + extra, this linear design satisfies LMI-c on the samples, as
+    any controller (a network) with that metric would have to (on a bounded X, docs/theory.md
+    8.3); where no W satisfies it, ccmcert.obstruction can prove so where Ker(B') is spanned by
+    state axes. Fully actuated (Ker(B') = 0): W = I, the condition is empty. The gains are large
+    (the margin in Ker(B') is all the design keeps): it is tried after the bounded designs and
+    never under input limits (ccmcert.prestabilize)."""
     A, Bs = _checked_inputs(A_samples, B, rho)
     if not np.allclose(Bs, Bs[0]):
         raise ConfigError("the high-gain design needs a constant B (g independent of x)")
     B = Bs[0]
-    n = B.shape[0]
     V = _null_basis(B.T)
-    W, kappa = cp.Variable((n, n), symmetric=True), cp.Variable()
-    eye = np.eye(n)
-    cons = [_symmetric(V.T @ (As @ W + W @ As.T + 2.0 * (rho + extra) * W) @ V) << 0 for As in A]
-    cons += [W >> eye, W << kappa * eye, kappa <= kappa_max]
     t0 = time.perf_counter()
-    status, solver, trouble = solve_sdp(cp.Problem(cp.Minimize(kappa), cons))
-    if status not in _SOLVED or W.value is None:
+    Wv, status, solver, trouble = _kernel_metric(A, V, rho + extra, kappa_max)
+    if Wv is None:
+        reason = "infeasible: " if status == "infeasible" else "no answer: "
         return LmiResult(False, rho, math.nan, math.nan, math.nan, None, None, None, None, status, solver,
                          time.perf_counter() - t0, len(A),
                          one_line(f"no metric with cond <= {kappa_max:g} contracts at rate {rho + extra:g} in "
-                                  f"Ker(g') on the samples, whatever the controller ({trouble or status})"))
-    Wv = 0.5 * (np.asarray(W.value) + np.asarray(W.value).T)
+                                  f"Ker(g') on the samples, whatever the controller ({reason}{trouble or status})"))
     gamma = factor * _least_gamma(A, B, V, Wv, rho + 0.5 * extra)
     Yv = 0.5 * gamma * B.T
     K, M = _gain_and_metric(Wv, Yv)
@@ -450,6 +446,23 @@ def high_gain_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_max:
            if feasible else f"the high-gain LMI at rho={rho:g} misses the samples by {-checked:.3g}")
     return LmiResult(feasible, rho, checked, checked, rate_bound(rho, checked, Wv), K, M, Wv, Yv, status, solver,
                      secs, len(A), one_line(msg))
+
+
+def _kernel_metric(A: np.ndarray, V: np.ndarray, rate: float, kappa_max: float):
+    """The roundest W (I <= W <= kappa I, kappa <= kappa_max) with V'(A_s W + W A_s' + 2 rate W) V
+    <= 0 on the samples: (W, status, solver, trouble), W None where the solver gave none."""
+    n = A.shape[1]
+    if V.shape[1] == 0:
+        return np.eye(n), "optimal", "none (Ker(g') = 0)", ""
+    cp = cvxpy_module()
+    W, kappa = cp.Variable((n, n), symmetric=True), cp.Variable()
+    eye = np.eye(n)
+    cons = [_symmetric(V.T @ (As @ W + W @ As.T + 2.0 * rate * W) @ V) << 0 for As in A]
+    cons += [W >> eye, W << kappa * eye, kappa <= kappa_max]
+    status, solver, trouble = solve_sdp(cp.Problem(cp.Minimize(kappa), cons))
+    if status not in _SOLVED or W.value is None:
+        return None, status, solver, trouble
+    return 0.5 * (np.asarray(W.value) + np.asarray(W.value).T), status, solver, trouble
 
 
 def _symmetric(L):
@@ -467,7 +480,7 @@ def _least_gamma(A: np.ndarray, B: np.ndarray, V: np.ndarray, W: np.ndarray, rat
     """The least gamma with X_s - gamma B B' < 0 for every sample, X_s = A_s W + W A_s' + 2 rate W:
     in the basis [V, U] (U spans range(B)), with X11 = V'XV < 0, it is lambda_max of
     G^-1/2 (X22 - X21 X11^-1 X12) G^-1/2 with G = U'BB'U (inf where some X11 is not < 0)."""
-    U = _null_basis(V.T)  # the orthogonal complement of Ker(B'): range(B)
+    U = _null_basis(V.T) if V.shape[1] else np.eye(B.shape[0])  # the complement of Ker(B'): range(B)
     G = U.T @ B @ B.T @ U
     g, E = np.linalg.eigh(G)
     Gih = E @ np.diag(g ** -0.5) @ E.T
@@ -475,9 +488,9 @@ def _least_gamma(A: np.ndarray, B: np.ndarray, V: np.ndarray, W: np.ndarray, rat
     for As in A:
         X = As @ W + W @ As.T + 2.0 * rate * W
         X11, X12, X22 = V.T @ X @ V, V.T @ X @ U, U.T @ X @ U
-        if np.linalg.eigvalsh(X11)[-1] >= 0.0:
+        if V.shape[1] and np.linalg.eigvalsh(X11)[-1] >= 0.0:
             return math.inf
-        S = X22 - X12.T @ np.linalg.solve(X11, X12)
+        S = X22 - X12.T @ np.linalg.solve(X11, X12) if V.shape[1] else X22
         worst = max(worst, float(np.linalg.eigvalsh(Gih @ S @ Gih)[-1]))
     return worst
 

@@ -244,7 +244,9 @@ def test_the_high_gain_design_reaches_the_threshold_of_any_controller():
     samples = sy.jacobian_samples(spec, 5)
     res = sy.high_gain_contraction_lmi(samples.A, spec.g, 0.9, 0.05)
     assert res.feasible, res.message
-    assert sy.lmi_residual(samples.A, spec.g, 0.9, res.W, res.Y) < 0  # LMI-c on every sample
+    S = samples.A - np.asarray(spec.g) @ res.K  # Q = M (A - g K) + ... < 0 on every sample, from K and M alone
+    Q = res.M @ S + np.swapaxes(S, 1, 2) @ res.M + 1.8 * res.M
+    assert np.linalg.eigvalsh(Q)[:, -1].max() < 0
     loop = linear_closed_loop(spec, res.K, res.M, 0.9)
     rep = region_search(loop, loop.plant.domain, 1e-6, 20_000, 30)
     assert rep.verdict == CERTIFIED, rep.reason
@@ -253,8 +255,20 @@ def test_the_high_gain_design_reaches_the_threshold_of_any_controller():
         A = np.array([[-1.0, 2 * x2], [0.0, 0.0]]) - np.asarray(spec.g) @ res.K
         Q = res.M @ A + A.T @ res.M + 1.8 * res.M
         assert np.linalg.eigvalsh(Q)[-1] < 0
-    above = sy.high_gain_contraction_lmi(samples.A, spec.g, 1.0, 0.05)
-    assert not above.feasible and "whatever the controller" in above.message
+    near = sy.high_gain_contraction_lmi(samples.A, spec.g, 0.98, 0.01)  # rate 0.99 < 1: still feasible
+    assert near.feasible, near.message
+    above = sy.high_gain_contraction_lmi(samples.A, spec.g, 1.0, 0.001)  # rate 1.001: no W at all
+    assert not above.feasible and above.status == "infeasible" and "whatever the controller" in above.message
+
+
+def test_the_high_gain_design_of_a_fully_actuated_system():
+    """Ker(g') = 0: the controller-free condition is empty, W = I, and the gain alone contracts."""
+    A = np.array([[[0.5, 1.0], [0.0, 2.0]], [[1.0, 0.0], [3.0, -1.0]]])
+    B = np.array([[1.0, 0.2], [0.0, 2.0]])
+    res = sy.high_gain_contraction_lmi(A, B, 1.0, 0.5)
+    assert res.feasible and np.allclose(res.W, np.eye(2)), res.message
+    S = A - B @ res.K
+    assert np.linalg.eigvalsh(S + np.swapaxes(S, 1, 2) + 2.0 * np.eye(2))[:, -1].max() < 0
 
 
 def test_the_high_gain_design_refuses_a_varying_g():
@@ -274,3 +288,17 @@ def test_auto_tries_the_high_gain_design_only_where_it_applies():
     assert ps.high_gain(limited) is None  # its gains would saturate
     lqr = loads_system(SQUARE.format(rho=0.9) + "controller: {prestabilize: lqr}\n")
     assert ps.high_gain(lqr) is None
+    varying = loads_system(SQUARE.format(rho=0.9).replace("g: [[0], [1]]", "g: [[0], [1 + x1**2]]"))
+    assert ps.high_gain(varying) is None  # g(x): Ker(g') moves, the design does not apply
+
+
+def test_training_solves_the_high_gain_design_only_after_the_candidates_fail(monkeypatch):
+    from ccmcert import train as tr
+
+    spec = loads_system(SQUARE.format(rho=0.5))
+    monkeypatch.setattr(tr, "high_gain", lambda spec: pytest.fail("solved although a candidate certified"))
+    parts = tr._linear_parts(spec)
+    first = next(parts)  # the caller stops here when this one certifies X
+    assert first.kind in ("lmi", "lqr")
+    with pytest.raises(pytest.fail.Exception):
+        list(parts)  # asked for more: only then is the high-gain design solved
