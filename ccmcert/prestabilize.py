@@ -107,14 +107,15 @@ def _design(spec, samples):
 
 def high_gain(spec) -> Prestabilization | None:
     """The high-gain design (synthesis.high_gain_contraction_lmi: no gain bound; on a bounded X
-    feasible wherever any controller is with a constant metric of cond <= 1000 and a margin in
-    the rate, docs/theory.md 8.3), which `auto` tries after the
-    `candidates` where none of them certifies X alone: for a constant g without input limits
-    (its gains saturate any actuator), at a margin of the rate, else a tenth of it; None where
-    it does not apply or is infeasible on the samples."""
+    feasible wherever any controller is with a constant metric of cond <= 1000, up to a margin
+    in the rate; docs/theory.md 8.3), which `auto` tries after the `candidates` where none of
+    them certifies X alone: for a constant g, no input limits (its gains saturate any
+    actuator) and a metric that starts from its M (not `identity`), at a margin of the rate,
+    else a tenth of it; None where it does not apply or is infeasible on the samples."""
     from . import synthesis
 
-    if spec.controller.prestabilize != "auto" or spec.input_bounds is not None or spec.n > AUTO_MAX_STATES:
+    if (spec.controller.prestabilize != "auto" or spec.input_bounds is not None or spec.n > AUTO_MAX_STATES
+            or spec.certificate.metric == "identity"):
         return None
     try:
         samples = _samples(spec)

@@ -288,6 +288,8 @@ def test_auto_tries_the_high_gain_design_only_where_it_applies():
     assert ps.high_gain(limited) is None  # its gains would saturate
     lqr = loads_system(SQUARE.format(rho=0.9) + "controller: {prestabilize: lqr}\n")
     assert ps.high_gain(lqr) is None
+    identity = loads_system(SQUARE.format(rho=0.9).replace("certificate: {", "certificate: {metric: identity, "))
+    assert ps.high_gain(identity) is None  # the loop would not use its metric
     varying = loads_system(SQUARE.format(rho=0.9).replace("g: [[0], [1]]", "g: [[0], [1 + x1**2]]"))
     assert ps.high_gain(varying) is None  # g(x): Ker(g') moves, the design does not apply
 
