@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 import torch
 
 from .errors import ConfigError, one_line
@@ -425,7 +426,7 @@ def high_gain_contraction_lmi(A_samples, B, rho: float, extra: float, kappa_max:
     if not np.allclose(Bs, Bs[0]):
         raise ConfigError("the high-gain design needs a constant B (g independent of x)")
     B = Bs[0]
-    V = _null_basis(B.T)
+    V = scipy.linalg.null_space(B.T)  # orthonormal, (n, n - rank B)
     t0 = time.perf_counter()
     Wv, status, solver, trouble = _kernel_metric(A, V, rho + extra, kappa_max)
     if Wv is None:
@@ -469,18 +470,11 @@ def _symmetric(L):
     return 0.5 * (L + L.T)
 
 
-def _null_basis(Bt: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of Ker(Bt) (n, n - rank), from the SVD."""
-    _, sv, vt = np.linalg.svd(Bt)
-    rank = int((sv > sv.max() * max(Bt.shape) * np.finfo(float).eps).sum()) if sv.size else 0
-    return vt[rank:].T
-
-
 def _least_gamma(A: np.ndarray, B: np.ndarray, V: np.ndarray, W: np.ndarray, rate: float) -> float:
     """The least gamma with X_s - gamma B B' < 0 for every sample, X_s = A_s W + W A_s' + 2 rate W:
     in the basis [V, U] (U spans range(B)), with X11 = V'XV < 0, it is lambda_max of
     G^-1/2 (X22 - X21 X11^-1 X12) G^-1/2 with G = U'BB'U (inf where some X11 is not < 0)."""
-    U = _null_basis(V.T) if V.shape[1] else np.eye(B.shape[0])  # the complement of Ker(B'): range(B)
+    U = scipy.linalg.null_space(V.T) if V.shape[1] else np.eye(B.shape[0])  # the complement of Ker(B'): range(B)
     G = U.T @ B @ B.T @ U
     g, E = np.linalg.eigh(G)
     Gih = E @ np.diag(g ** -0.5) @ E.T
