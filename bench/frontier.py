@@ -87,13 +87,20 @@ def with_rate(spec, rho: float):
     return _rewritten(spec, change)
 
 
-def candidate_ok(spec, pre) -> bool:
-    """Whether one of training's linear parts (ccmcert.prestabilize), alone, certifies `spec`."""
+def linear_report(spec, pre):
+    """The branch and bound's report on one of training's linear parts (ccmcert.prestabilize)
+    alone on `spec` (bench/lmi.py's budget), None without a linear part."""
     if pre.K is None:
-        return False
+        return None
     lin = ps.linear_part(build_loop(spec, 0, pre)[0])
     c = spec.certificate
-    return region_search(lin, lin.plant.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT).certified
+    return region_search(lin, lin.plant.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT)
+
+
+def candidate_ok(spec, pre) -> bool:
+    """Whether one of training's linear parts (ccmcert.prestabilize), alone, certifies `spec`."""
+    rep = linear_report(spec, pre)
+    return rep is not None and rep.certified
 
 
 def linear_ok(spec) -> str:

@@ -1,7 +1,7 @@
 """Every linear design ccmcert has, alone (network output zero), on x* + s (X - x*) of a shipped
 system: training's candidates (ccmcert.prestabilize.candidates: the roundest-metric LMI, the
 LQR), then the high-gain design that `auto` tries after them (prestabilize.high_gain), each
-checked by the branch and bound with bench/lmi.py's budget (MAX_BOXES, TIME_LIMIT s). Prints a
+checked by the branch and bound with bench/lmi.py's budget (frontier.linear_report). Prints a
 table: the design's message (cond(M), |K|), the verdict, seconds, boxes, leaves, and the share
 of the box certified.
 
@@ -17,11 +17,8 @@ import torch
 
 from _common import ROOT, machine, table
 from ccmcert import prestabilize as ps
-from ccmcert.search import region_search
 from ccmcert.spec import load_system
-from ccmcert.train import build_loop
-from frontier import scaled
-from lmi import MAX_BOXES, TIME_LIMIT
+from frontier import linear_report, scaled
 
 
 def designs(spec) -> list:
@@ -31,9 +28,8 @@ def designs(spec) -> list:
 def check(spec, pre) -> dict:
     if pre is None:
         return {"design": "high-gain", "message": "not tried: input limits, g(x), or infeasible on the samples"}
-    lin = ps.linear_part(build_loop(spec, 0, pre)[0])
-    c, t = spec.certificate, time.perf_counter()
-    rep = region_search(lin, lin.plant.domain, c.delta, MAX_BOXES, c.max_depth, time_limit=TIME_LIMIT)
+    t = time.perf_counter()
+    rep = linear_report(spec, pre)
     ev = rep.evidence
     cond = (pre.lmi or {}).get("cond_M")
     return {"design": pre.kind, "message": pre.message[:70], "verdict": str(rep.verdict),
