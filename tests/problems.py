@@ -14,6 +14,21 @@ from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
 
 
+# xdot1 = -x1 + x2^2 (unactuated), xdot2 = u on [-1, 1]^2. With V = e1, (CF) is 2 (rho - 1) W11 +
+# 4 x2 W12 < 0 on x2 in [-1, 1]; its values at x2 = +-1 add up to 4 (rho - 1) W11: impossible for
+# rho >= 1, and W = I satisfies it for rho < 1. So a constant metric exists exactly below rho* = 1,
+# whatever u is (docs/theory.md 8.3). A str.format template: SQUARE.format(rho=0.9).
+SQUARE = """name: square
+states: [x1, x2]
+inputs: [u]
+f: [-x1 + x2**2, 0]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0], u: [0]}}
+domain: {{x1: [-1, 1], x2: [-1, 1]}}
+certificate: {{rho: {rho}}}
+"""
+
+
 def linear_yaml(A: np.ndarray, B: np.ndarray, half_width: float = 1.0, rho: float = 0.1, method: str = "box",
                 metric: str = "identity") -> str:
     n, m = B.shape

@@ -16,20 +16,12 @@ from ccmcert.spec import load_system, loads_system
 from ccmcert.synthesis import grid_points, jacobians_at
 from ccmcert.train import train
 
+import problems
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-# xdot1 = -x1 + x2^2 (unactuated), xdot2 = u. With V = e1, (CF) is 2 (rho - 1) W11 + 4 x2 W12 < 0 on
-# x2 in [-1, 1]; its values at x2 = +-1 add up to 4 (rho - 1) W11: impossible for rho >= 1, and
-# W = I satisfies it for rho < 1. So a constant metric exists exactly below rho* = 1, whatever u is.
-SQUARE = """name: square
-states: [x1, x2]
-inputs: [u]
-f: [-x1 + x2**2, 0]
-g: [[0], [1]]
-equilibrium: {{x: [0, 0], u: [0]}}
-domain: {{x1: [-1, 1], x2: [-1, 1]}}
-certificate: {{rho: {rho}}}
-controller: {{hidden: [8]}}
+# problems.SQUARE: a constant metric exists exactly below rho* = 1, whatever u is (derived there).
+SQUARE = problems.SQUARE + """controller: {{hidden: [8]}}
 train: {{rounds: 2, steps: 10, batch: 128, falsify: 500, time_limit: 60}}
 """
 

@@ -16,7 +16,7 @@ from ccmcert.search import region_search
 from ccmcert.errors import ConfigError
 from ccmcert.spec import load_system, loads_system
 
-from problems import linear_closed_loop, linear_yaml
+from problems import SQUARE, linear_closed_loop, linear_yaml
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -225,18 +225,9 @@ certificate: {method: thm2}
 
 # ----------------------------------------------- the high-gain design (docs/theory.md 8.3)
 
-# xdot1 = -x1 + x2^2, xdot2 = u on [-1, 1]^2: a constant metric contracts with some controller
-# exactly for rho < 1 (tests/test_obstruction.py derives it); by Finsler's lemma one linear gain
-# then does, so the high-gain design must reach up to that threshold and not past it.
-SQUARE = """name: square
-states: [x1, x2]
-inputs: [u]
-f: [-x1 + x2**2, 0]
-g: [[0], [1]]
-equilibrium: {{x: [0, 0], u: [0]}}
-domain: {{x1: [-1, 1], x2: [-1, 1]}}
-certificate: {{rho: {rho}}}
-"""
+# problems.SQUARE: a constant metric contracts with some controller exactly for rho < 1; by
+# Finsler's lemma one linear gain then does, so the high-gain design must reach up to that
+# threshold and not past it.
 
 
 def test_the_high_gain_design_reaches_the_threshold_of_any_controller():
