@@ -114,13 +114,8 @@ def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: s
     one, and stops the search from splitting coordinates the bound does not depend on.
     It looks one cut ahead only, so a side whose halves each bound as badly as the whole
     (theta in [-a, a] for cos theta) is never chosen while another side's cut gains a little:
-    a side already MAX_ASPECT times thinner than the box's widest tried side is not cut again.
-    Measured (docs/theory.md 5.3): a high-gain linear design for the steep quadrotor on
-    x* + 0.875 (X - x*) stayed at 98.4% after 155,000 boxes, its open boxes 0.001 wide in phi
-    and whole in theta, and is certified with 1,000 leaves with the cap; the wide quadrotor's
-    at 0.875 goes from 79% after 139,000 boxes to certified with 9,300 leaves (16 s) at 16
-    (19,000 at 24, 39,000 at 32, 79% at 64); its network at 0.75 takes 1,549 leaves instead
-    of 1,104.
+    a side already MAX_ASPECT times thinner than the box's widest tried side is not cut again
+    (the measurements that chose 16 are in docs/theory.md 5.3).
     `widest` bisects the widest side, measured as its share of the domain's (`proof.shares`).
     Only the `sides` the bounds depend on are tried (`split_sides`; all by default): cutting
     another leaves both children with the parent's bound. Either way the chosen sides are
