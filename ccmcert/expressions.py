@@ -39,6 +39,35 @@ _BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: l
            ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
 
 
+class Stated(float):
+    """A number as the file wrote it: the float64 nearest its decimal, which f and g use, with the
+    decimal's exact value in `exact` (ccmcert.stated reads every other field from it)."""
+
+    exact: Fraction
+
+    def __new__(cls, value: float, exact: Fraction):
+        obj = super().__new__(cls, value)
+        obj.exact = exact
+        return obj
+
+
+def literal_value(value: int | float) -> Fraction:
+    """The exact value of a number of a file: a `Stated` decimal's, an int's, or a float's own."""
+    return value.exact if isinstance(value, Stated) else Fraction(value)
+
+
+def _stated_literals(tree: ast.AST, src: str) -> ast.AST:
+    """The float literals of an expression's text as `Stated` numbers (their decimals exact)."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and type(node.value) is float and math.isfinite(node.value):
+            segment = ast.get_source_segment(src, node)
+            try:
+                node.value = Stated(node.value, Fraction(segment.replace("_", "")))
+            except (AttributeError, ValueError):  # no segment: the float itself is what was written
+                pass
+    return tree
+
+
 def parse_tree(text: Any, path: str, key: str) -> ast.AST:
     """The syntax tree of one expression (a YAML number or string)."""
     if isinstance(text, bool) or text is None:
@@ -50,7 +79,7 @@ def parse_tree(text: Any, path: str, key: str) -> ast.AST:
             raise SpecError(path, key, f"number {shown(text)} is too large") from None
         if not math.isfinite(value):
             raise SpecError(path, key, f"value {shown(text)} is not finite")
-        return ast.Expression(ast.Constant(value))
+        return ast.Expression(ast.Constant(text if isinstance(text, Stated) else value))
     if not isinstance(text, str):
         raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {shown(text)}")
     src = text.strip()
@@ -59,7 +88,7 @@ def parse_tree(text: Any, path: str, key: str) -> ast.AST:
     if len(src) > MAX_EXPR_CHARS:
         raise SpecError(path, key, f"expression of {len(src)} characters is longer than the limit {MAX_EXPR_CHARS}")
     try:
-        return ast.parse(src, mode="eval")
+        return _stated_literals(ast.parse(src, mode="eval"), src)
     except SyntaxError as exc:
         raise SpecError(path, key, f"cannot parse expression {shown(src)}: {exc.msg}") from None
     except (RecursionError, MemoryError, ValueError) as exc:
@@ -154,22 +183,23 @@ def build(tree: ast.AST, names: dict[str, Any], path: str, key: str, text: Any =
         raise SpecError(path, key, f"expression {shown(_source(text))} is nested too deeply") from None
 
 
-def exact_constant(text: Any, params: dict, path: str, key: str) -> mpmath.mpf:
-    """A constant expression's value, its numbers and parameters taken as the float64 values the
-    parser makes of them: exactly (rational arithmetic) where it uses + - * / and integer powers,
-    else in mpmath at 60 and at 240 digits, which must agree to 1e-40 relative (a cancellation
-    deeper than that is refused). The expression must already have parsed (parse_expr names its
-    errors)."""
+def exact_constant(text: Any, params: dict, path: str, key: str) -> Fraction | mpmath.mpf:
+    """A constant expression's exact value: its numbers as the decimals the file wrote (`Stated`),
+    pi and e as the real constants, its parameters at the values in `params` (a Fraction, an mpf
+    or a float each). A Fraction
+    where the expression uses + - * / and integer powers only (exact), else an mpf from mpmath at
+    60 and at 240 digits, which must agree to 1e-40 relative (a cancellation deeper than that is
+    refused). The expression must already have parsed (parse_expr names its errors)."""
     tree = parse_tree(text, path, key)
-    rational = _rational(tree, {p: Fraction(float(v)) for p, v in params.items()})
+    params = {"pi": mpmath.pi, "e": mpmath.e, **params}  # the true constants, not their floats
+    rational = _rational(tree, params)
     if rational is not None:
-        with mpmath.workdps(FAITHFUL_DIGITS):
-            return mpmath.mpf(rational.numerator) / rational.denominator
+        return rational
     values = []
     for digits in (FAITHFUL_DIGITS, 4 * FAITHFUL_DIGITS):
         with mpmath.workdps(digits):
             try:
-                v, _ = _exact(tree, {p: mpmath.mpf(float(x)) for p, x in params.items()}, frozenset(), [mpmath.mpf(0)])
+                v, _ = _exact(tree, {p: _mp(x) for p, x in params.items()}, frozenset(), [mpmath.mpf(0)], _mp_literal)
             except _Undefined:
                 raise SpecError(path, key, f"{shown(_source(text))} has no real value") from None
             values.append(+v)
@@ -181,19 +211,33 @@ def exact_constant(text: Any, params: dict, path: str, key: str) -> mpmath.mpf:
     return values[1]
 
 
+def _mp(v) -> mpmath.mpf:
+    """A value at the current mpmath precision."""
+    return mpmath.mpf(v.numerator) / v.denominator if isinstance(v, Fraction) else mpmath.mpf(v)
+
+
+def _mp_literal(value: int | float) -> mpmath.mpf:
+    return _mp(literal_value(value))
+
+
+def _mp_float(value: int | float) -> mpmath.mpf:
+    return mpmath.mpf(float(value))
+
+
 _RATIONAL_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
                  ast.Div: lambda a, b: a / b}
 
 
 def _rational(node: ast.AST, values: dict) -> Fraction | None:
-    """The exact value of a tree of numbers, names, + - * / and integer powers (None for anything
-    else, or a division by zero)."""
+    """The exact value of a tree of numbers (as written), names whose values are Fractions, + - * /
+    and integer powers (None for anything else, or a division by zero)."""
     if isinstance(node, ast.Expression):
         return _rational(node.body, values)
     if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
-        return Fraction(float(node.value))
+        return literal_value(node.value)
     if isinstance(node, ast.Name):
-        return values.get(node.id, Fraction(CONSTANTS[node.id]) if node.id in CONSTANTS else None)
+        v = values.get(node.id, Fraction(CONSTANTS[node.id]) if node.id in CONSTANTS else None)
+        return v if isinstance(v, Fraction) else None
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
         v = _rational(node.operand, values)
         return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
@@ -240,30 +284,30 @@ class _Undefined(Exception):
     pass
 
 
-def _exact(node: ast.AST, values: dict, states: frozenset, peak: list) -> tuple[mpmath.mpf, bool]:
-    """The tree's value at the current mpmath precision, every constant the float64 the parser
-    makes of it, and whether it depends on the states; the largest magnitude of a sub-expression
+def _exact(node: ast.AST, values: dict, states: frozenset, peak: list, literal=_mp_float) -> tuple[mpmath.mpf, bool]:
+    """The tree's value at the current mpmath precision, every constant `literal` of it (the
+    float64 the parser makes of it, as f and g use it, by default), and whether it depends on the states; the largest magnitude of a sub-expression
     that does goes to peak[0] (the scale at which the folding must be exact). _Undefined where a
     real result does not exist."""
     if isinstance(node, ast.Expression):
-        return _exact(node.body, values, states, peak)
+        return _exact(node.body, values, states, peak, literal)
     dep = False
     if isinstance(node, ast.Constant):
-        v = mpmath.mpf(float(node.value))
+        v = literal(node.value)
     elif isinstance(node, ast.Name):
         v, dep = (values[node.id] if node.id in values else mpmath.mpf(CONSTANTS[node.id])), node.id in states
     elif isinstance(node, ast.UnaryOp):
-        v, dep = _exact(node.operand, values, states, peak)
+        v, dep = _exact(node.operand, values, states, peak, literal)
         v = -v if isinstance(node.op, ast.USub) else v
     elif isinstance(node, ast.BinOp):
-        (a, da), (b, db) = _exact(node.left, values, states, peak), _exact(node.right, values, states, peak)
+        (a, da), (b, db) = _exact(node.left, values, states, peak, literal), _exact(node.right, values, states, peak, literal)
         if isinstance(node.op, ast.Div) and b == 0:
             raise _Undefined
         if isinstance(node.op, ast.Pow) and ((a < 0 and not mpmath.isint(b)) or (a == 0 and b < 0)):
             raise _Undefined
         v, dep = _BINOPS[type(node.op)](a, b), da or db
     else:  # a call: the builder admitted only FUNCTIONS
-        a, dep = _exact(node.args[0], values, states, peak)
+        a, dep = _exact(node.args[0], values, states, peak, literal)
         if (node.func.id == "log" and a <= 0) or (node.func.id == "sqrt" and a < 0):
             raise _Undefined
         v = _MP_FUNCTIONS[node.func.id](a)

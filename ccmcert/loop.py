@@ -93,14 +93,15 @@ class ClosedLoop:
         return self.residual(Interval(pn, pn) if self.plant.uncertain else None)
 
     def _at_x_star(self, p: Interval | None):
-        """f(x*), g(x*) and u(x*) enclosed, each as the hull over a partition of the parameter box
+        """f(x*), g(x*) and u(x*) enclosed over the enclosure of the file's x* (ccmcert.stated), each
+        as the hull over a partition of the parameter box
         (PARAMETER_PIECES pieces in all), which keeps the dependency effect of interval
         arithmetic (m in both numerator and denominator, say) from inflating the residual."""
         plant = self.plant
         pb = _parameter_pieces(plant.p_box) if p is None and plant.uncertain else p
         k = 1 if pb is None else pb.lo.shape[0]
-        xs = plant.x_star[None].expand(k, -1)
-        box = Interval(xs, xs)
+        xb = plant.x_star_box  # the file's x* and its float, enclosed
+        box = Interval(xb[None, :, 0].expand(k, -1), xb[None, :, 1].expand(k, -1))
         with torch.no_grad():
             f_star = _hull(plant.f_box(box, pb))
             u_star = controller_value_box(self.controller, box[:1])[0]

@@ -15,6 +15,7 @@ from __future__ import annotations
 from functools import cached_property
 
 import casadi as ca
+import numpy as np
 import torch
 
 from . import affine as af
@@ -53,6 +54,10 @@ class Plant:
         self.kernel = torch.tensor(spec.kernel, dtype=DTYPE)  # (n, n - m): a basis of Ker(g(x*)^T)
         self.x_star = torch.tensor(spec.x_star, dtype=DTYPE)
         self.u_star = torch.tensor(spec.u_star, dtype=DTYPE)
+        # the file's x* enclosed, with the float x* (ccmcert.stated): what the residual at x* covers
+        box = np.stack([spec.x_star, spec.x_star], axis=1) if spec.x_star_box is None else spec.x_star_box
+        box = torch.tensor(box, dtype=DTYPE)
+        self.x_star_box = torch.stack([torch.minimum(box[:, 0], self.x_star), torch.maximum(box[:, 1], self.x_star)], 1)
         self.domain = torch.tensor(spec.domain, dtype=DTYPE)
         limits = spec.input_bounds
         self.input_bounds = None if limits is None else torch.tensor(limits, dtype=DTYPE)  # (m, 2) or None

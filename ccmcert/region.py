@@ -140,7 +140,8 @@ def region_of_attraction(loop: ClosedLoop, domain: Tensor, x_star: Tensor, resid
             out["ellipsoid"] = ell
     dist_spec = loop.plant.spec.disturbance
     if dist_spec is not None and "ellipsoid" in out:
-        E = torch.tensor(dist_spec["matrix"], dtype=DTYPE)
+        lo, hi = dist_spec["enclosure"]
+        E = iv.Interval(torch.tensor(lo, dtype=DTYPE), torch.tensor(hi, dtype=DTYPE))
         out["disturbance"] = tube(out["ellipsoid"]["level"], r_m, loop.rho, M.detach(), E, dist_spec["bound"])
     if not radius > 0:
         if "ellipsoid" not in out:

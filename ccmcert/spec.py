@@ -1,6 +1,7 @@
 """System files: YAML -> a frozen, validated `SystemSpec`.
 
-The file is parsed, never evaluated: YAML through `yaml.safe_load`, expressions
+The file is parsed, never evaluated: YAML through a `yaml.SafeLoader` that keeps each decimal as
+written (ccmcert.stated, which reads every number a file states exactly), expressions
 through Python's `ast` with a whitelist of node types, turned into CasADi SX.
 Everything is validated here, once; later code sees one canonical form. Every
 error names the file, the key and the bad value (docs/systems.md).
@@ -25,21 +26,13 @@ import yaml
 from . import equilibrium
 from .compile import CompiledExpr
 from .errors import SpecError, shown
-from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, exact_constant, inner_float, parse_expr, parse_tree
+from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_tree
 from .interval import Interval
+from .stated import Toward, enclosure, load_yaml, number, rounded, setting, value
 
 MAX_LAYERS, MAX_WIDTH = 16, 4096
 _RESERVED = set(FUNCTIONS) | set(CONSTANTS)
 FAITHFUL_POINTS = 8  # points of the domain at which every entry of f and g is checked (ccmcert.expressions)
-
-
-def _constant(expr: ca.SX, path: str, key: str) -> float:
-    if not expr.is_constant():
-        raise SpecError(path, key, f"must be a constant, got {expr}")
-    v = float(ca.evalf(expr))
-    if not math.isfinite(v):
-        raise SpecError(path, key, f"evaluates to {v}, not a finite number")
-    return v
 
 
 # --------------------------------------------------------------- configurations
@@ -84,6 +77,7 @@ class TrainConfig:
 
 _CONFIGS = {"certificate": CertificateConfig, "controller": ControllerConfig, "train": TrainConfig}
 _ZERO_ALLOWED = ("margin", "region_rounds")  # settings for which 0 is meaningful
+_ROUNDED = {("certificate", "rho"): Toward.UP}  # settings a claim states, from their decimals (ccmcert.stated)
 METHODS = ("box", "thm2")  # certificate.method: the branch and bound (default) or the corrected Theorem 2
 _CHOICES = {("certificate", "method"): METHODS,
             ("certificate", "metric"): ("identity", "constant", "neural"),
@@ -119,7 +113,7 @@ def build_config(cls, data: Any, path: str, section: str):
                 raise SpecError(path, where, f"expected a finite number, got {shown(v)}")
             if isinstance(default, int) and not float(v).is_integer():
                 raise SpecError(path, where, f"expected an integer, got {shown(v)}")
-            v = type(default)(v)
+            v = setting(v, _ROUNDED[section, k]) if (section, k) in _ROUNDED else type(default)(v)
             if v < 0 or (v == 0 and k not in _ZERO_ALLOWED):
                 raise SpecError(path, where, f"must be {'non-negative' if k in _ZERO_ALLOWED else 'positive'}, got {shown(v)}")
         elif isinstance(default, str):
@@ -205,7 +199,8 @@ class SystemSpec:
     p: ca.SX = field(default_factory=lambda: ca.SX.sym("p", 0))  # their symbols (P,)
     f_p: ca.SX | None = None   # f of (x, p) (None: f itself, no uncertain parameter)
     g_p: ca.SX | None = None   # g of (x, p), (n, m) (None: the constant g)
-    disturbance: dict | None = None  # {"matrix": (n, q) array E, "bound": w}: xdot = f + g u + E w, |w|_2 <= w
+    disturbance: dict | None = None  # {"matrix": (n, q) array E, "enclosure": (lo, hi) of E, "bound": w}: xdot = f + g u + E w, |w|_2 <= w
+    x_star_box: np.ndarray | None = None  # (n, 2): the file's x* enclosed ([x*, x*] where its value is a float)
 
     @property
     def n(self) -> int:
@@ -292,14 +287,13 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     name, description = _name_and_description(data, path)
     states, inputs = _states_and_inputs(data, path)
     n, m = len(states), len(inputs)
-    params, uncertain = _parameters(data.get("parameters") or {}, states, inputs, path)
+    params, uncertain, exact = _parameters(data.get("parameters") or {}, states, inputs, path)
     x = ca.SX.sym("x", n)
-    consts = {p: ca.SX(v) for p, v in params.items()}  # the nominal values
-    domain = _domain(data["domain"], states, consts, path)
+    domain = _domain(data["domain"], states, exact, path)
     dyn = _dynamics(data, x, states, m, params, uncertain, domain, path)
-    x_star, u_star, g_star = _equilibrium(data["equilibrium"], dyn.f, dyn.g, x, domain, consts, path)
-    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, params, consts, path, uncertain)
-    disturbance = _disturbance(data.get("disturbance"), n, params, consts, path, uncertain)
+    x_star, x_star_box, u_star, g_star = _equilibrium(data["equilibrium"], dyn.f, dyn.g, x, domain, exact, path)
+    limits = _input_bounds(data.get("input_bounds"), inputs, u_star, exact, path, uncertain)
+    disturbance = _disturbance(data.get("disturbance"), n, exact, path, uncertain)
     kernel = _left_kernel(g_star)
     certificate, controller, train = _settings(data, n, m, domain, kernel, path)
     if certificate.method == "thm2" and dyn.g_p is not None:
@@ -309,7 +303,7 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
                       x=x, f=dyn.f, g=g_star, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
                       certificate=certificate, controller=controller, train=train, source=text, path=str(path),
                       input_bounds=limits, uncertain=uncertain, p=dyn.p, f_p=dyn.f_p, g_p=dyn.g_p,
-                      disturbance=disturbance)
+                      disturbance=disturbance, x_star_box=x_star_box)
 
 
 def _states_and_inputs(data: dict, path: str) -> tuple[tuple, tuple]:
@@ -364,7 +358,7 @@ def _is_constant(expr: ca.SX, symbols: ca.SX) -> bool:
 def _read_yaml(text: str, path: str) -> dict:
     """The YAML mapping, with only known top-level keys and every required one."""
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "?"
@@ -391,28 +385,32 @@ def _name_and_description(data: dict, path: str) -> tuple[str, str]:
     return name, description
 
 
-def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> tuple[dict[str, float], dict]:
-    """The parameters' nominal values, and the intervals of those known to a tolerance.
+def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> tuple[dict[str, float], dict, dict]:
+    """The parameters' nominal values, the intervals of those known to a tolerance, and the exact
+    values of the others (Fraction or mpf: the other fields are evaluated with them).
 
-    A parameter is a number or an expression of earlier exact parameters, pi and e; or uncertain:
-    [lo, hi] (nominal: the midpoint) or {range: [lo, hi], nominal: v}. Interval bounds are the
-    exact values of their expressions rounded outwards, so that the box enclosed is never
-    smaller than the file's."""
+    A parameter is a number or an expression of earlier exact parameters, pi and e (its exact
+    value; f and g use the nearest float, as they do their own numbers); or uncertain: [lo, hi]
+    (nominal: the midpoint) or {range: [lo, hi], nominal: v}. Interval bounds are the exact values
+    of their expressions rounded outwards, so that the box enclosed is never smaller than the
+    file's (ccmcert.stated)."""
     if not isinstance(raw, dict):
         raise SpecError(path, "parameters", f"expected a mapping name: value, got {shown(raw)}")
     params: dict[str, float] = {}
     uncertain: dict[str, tuple[float, float]] = {}
+    exact: dict = {}
     for k, v in raw.items():
         key = f"parameters.{k}"
         if (not isinstance(k, str) or not k.isidentifier() or k in _RESERVED or k in states or k in inputs
                 or k.startswith("_") or keyword.iskeyword(k)):
             raise SpecError(path, key, f"{shown(k)} is not a usable parameter name")
-        exact = {p: q for p, q in params.items() if p not in uncertain}
         if isinstance(v, (list, dict)):
             uncertain[k], params[k] = _uncertain_parameter(v, exact, uncertain, path, key)
             continue
-        params[k] = _exact_parameter(v, exact, uncertain, path, key)
-    return params, uncertain
+        _refuse_uncertain_names(v, uncertain, path, key)
+        exact[k] = value(v, exact, path, key)
+        params[k] = rounded(exact[k], Toward.NEAREST)
+    return params, uncertain, exact
 
 
 def _refuse_uncertain_names(v: Any, uncertain: dict, path: str, key: str) -> None:
@@ -426,15 +424,10 @@ def _refuse_uncertain_names(v: Any, uncertain: dict, path: str, key: str) -> Non
                         "into f and g, or give the bound for the worst value)")
 
 
-def _exact_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> float:
-    if isinstance(v, float) and not math.isfinite(v):
-        raise SpecError(path, key, f"value {shown(v)} is not finite")
+def _stated(v: Any, exact: dict, uncertain: dict, path: str, key: str, toward: Toward) -> float:
+    """A number of the file that may use the exact parameters but no uncertain one (ccmcert.stated)."""
     _refuse_uncertain_names(v, uncertain, path, key)
-    checked = _Faithful(ca.SX.sym("x", 0), (), dict(exact), [[]], path)
-    val = _constant(checked.parse(v, {p: ca.SX(q) for p, q in exact.items()}, key), path, key)
-    if not math.isfinite(val):
-        raise SpecError(path, key, f"value {shown(v)} evaluates to {val}, not a finite number")
-    return val
+    return number(v, exact, path, key, toward)
 
 
 def _uncertain_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: str) -> tuple[tuple, float]:
@@ -449,20 +442,14 @@ def _uncertain_parameter(v: Any, exact: dict, uncertain: dict, path: str, key: s
         nominal_raw, v = v.get("nominal"), v["range"]
     if not isinstance(v, list) or len(v) != 2:
         raise SpecError(path, key, f"expected a number, [lo, hi] or {{range: [lo, hi], nominal: v}}, got {shown(v)}")
-    bounds = []
-    for j, e in enumerate(v):
-        if isinstance(e, float) and not math.isfinite(e):
-            raise SpecError(path, key, f"bound {shown(e)} is not a finite number")
-        _exact_parameter(e, exact, uncertain, path, key)  # named errors first
-        # the exact value of the expression of float64 numbers, rounded outwards, then one ulp
-        # further: a decimal literal (0.135) lies within half an ulp of the float YAML made of it
-        bounds.append(inner_float(exact_constant(e, exact, path, key), upward=(j == 1)))
+    # the exact values, rounded outwards, then one ulp further (a margin kept from 0.3)
+    bounds = [_stated(e, exact, uncertain, path, key, Toward.UP if j == 1 else Toward.DOWN) for j, e in enumerate(v)]
     if not bounds[0] < bounds[1]:
-        raise SpecError(path, key, f"empty or inverted interval [{bounds[0]}, {bounds[1]}] (a parameter known "
+        raise SpecError(path, key, f"empty or inverted interval {shown(v)} (a parameter known "
                         "exactly is written as one number)")
     lo, hi = math.nextafter(bounds[0], -math.inf), math.nextafter(bounds[1], math.inf)
-    nominal = 0.5 * (bounds[0] + bounds[1]) if nominal_raw is None else _exact_parameter(nominal_raw, exact, uncertain, path,
-                                                                            f"{key}.nominal")
+    nominal = 0.5 * (bounds[0] + bounds[1]) if nominal_raw is None else \
+        _stated(nominal_raw, exact, uncertain, path, f"{key}.nominal", Toward.NEAREST)
     if not lo <= nominal <= hi:
         raise SpecError(path, f"{key}.nominal", f"{nominal} lies outside the range [{lo}, {hi}]")
     return (lo, hi), nominal
@@ -516,8 +503,9 @@ def _input_matrix(raw: Any, names: dict, n: int, m: int, path: str, faithful: _F
     return ca.vertcat(*rows)
 
 
-def _domain(raw: Any, states: tuple, consts: dict, path: str) -> np.ndarray:
-    """One [lo, hi] per state; .inf / -.inf allowed."""
+def _domain(raw: Any, states: tuple, exact: dict, path: str) -> np.ndarray:
+    """One [lo, hi] per state, rounded outwards (the certificate covers the file's X); .inf / -.inf
+    allowed."""
     if not isinstance(raw, dict):
         raise SpecError(path, "domain", f"expected a mapping state: [lo, hi], got {shown(raw)}")
     for k in raw:
@@ -532,28 +520,26 @@ def _domain(raw: Any, states: tuple, consts: dict, path: str) -> np.ndarray:
         if not isinstance(pair, list) or len(pair) != 2:
             raise SpecError(path, key, f"expected [lo, hi], got {shown(pair)}")
         for j, e in enumerate(pair):
-            if isinstance(e, float) and math.isinf(e):
-                domain[i, j] = e
-            elif isinstance(e, float) and math.isnan(e):
-                raise SpecError(path, key, f"bound {shown(e)} is NaN")
-            else:
-                domain[i, j] = _constant(parse_expr(e, consts, path, key), path, key)
+            domain[i, j] = number(e, exact, path, key, Toward.UP if j == 1 else Toward.DOWN, infinite=True)
         if not domain[i, 0] < domain[i, 1]:
             raise SpecError(path, key, f"empty or inverted interval [{domain[i, 0]}, {domain[i, 1]}]")
     return domain
 
 
-def _constants(raw: Any, size: int, consts: dict, path: str, key: str) -> np.ndarray:
+def _enclosed(raw: Any, size: int, exact: dict, path: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """A vector of the file: its nearest floats and its enclosure (size, 2) (ccmcert.stated)."""
     if not isinstance(raw, list) or len(raw) != size:
         raise SpecError(path, key, f"expected {size} values, got {shown(raw)}")
-    return np.array([_constant(parse_expr(e, consts, path, f"{key}[{i}]"), path, f"{key}[{i}]")
-                     for i, e in enumerate(raw)])
+    box = np.array([enclosure(e, exact, path, f"{key}[{i}]") for i, e in enumerate(raw)]).reshape(size, 2)
+    near = np.array([number(e, exact, path, f"{key}[{i}]", Toward.NEAREST) for i, e in enumerate(raw)])
+    return near, box
 
 
-def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, consts: dict,
-                 path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x* inside the domain, u* (given, or by least squares) and g(x*) of full column rank, with
-    a sound bound of |f(x*) + g(x*) u*| that must be negligible at the nominal parameters
+def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, exact: dict,
+                 path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """x* inside the domain (the nearest floats, and the enclosure of the file's values), u*
+    (given, or by least squares) and g(x*) of full column rank, with a sound bound of
+    |f(x) + g(x) u| over both enclosures that must be negligible at the nominal parameters
     (ccmcert.equilibrium, docs/theory.md section 6)."""
     if not isinstance(raw, dict) or "x" not in raw:
         raise SpecError(path, "equilibrium", f"expected a mapping with key x (and optionally u), got {shown(raw)}")
@@ -561,8 +547,8 @@ def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, con
         if k not in ("x", "u"):
             raise SpecError(path, f"equilibrium.{k}", "unknown key; allowed: x, u")
     n, m = g.shape
-    x_star = _constants(raw["x"], n, consts, path, "equilibrium.x")
-    if not np.all((domain[:, 0] <= x_star) & (x_star <= domain[:, 1])):
+    x_star, x_box = _enclosed(raw["x"], n, exact, path, "equilibrium.x")
+    if not np.all((domain[:, 0] <= x_box[:, 0]) & (x_box[:, 1] <= domain[:, 1])):
         raise SpecError(path, "equilibrium.x", f"{x_star.tolist()} lies outside the domain {domain.tolist()}")
     f_star = np.array(ca.evalf(ca.substitute(f, x, ca.DM(x_star)))).reshape(n)
     g_star = np.array(ca.evalf(ca.substitute(g, x, ca.DM(x_star)))).reshape(n, m)
@@ -572,22 +558,24 @@ def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, con
         raise SpecError(path, "g", f"has rank {np.linalg.matrix_rank(g_star)} < {m} inputs at x*; g(x*) must have "
                         "full column rank")
     if "u" in raw:
-        u_star = _constants(raw["u"], m, consts, path, "equilibrium.u")
+        u_star, u_box = _enclosed(raw["u"], m, exact, path, "equilibrium.u")
     else:
         u_star = np.linalg.lstsq(g_star, -f_star, rcond=None)[0]
-    xs = torch.tensor(x_star, dtype=torch.float64)[None]
-    f_box = CompiledExpr(f, x, f"{path}: f").interval(Interval(xs, xs))
-    g_box = CompiledExpr(g, x, f"{path}: g").interval(Interval(xs, xs))
-    us = torch.tensor(u_star, dtype=torch.float64)
-    r = equilibrium.residual_bound(Interval(f_box.lo[0, :, 0], f_box.hi[0, :, 0]), g_box[0], Interval(us, us))
+        u_box = np.stack([u_star, u_star], axis=1)
+    xs = torch.tensor(x_box, dtype=torch.float64)
+    xs = Interval(xs[None, :, 0], xs[None, :, 1])
+    f_box = CompiledExpr(f, x, f"{path}: f").interval(xs)
+    g_box = CompiledExpr(g, x, f"{path}: g").interval(xs)
+    us = torch.tensor(u_box, dtype=torch.float64)
+    r = equilibrium.residual_bound(Interval(f_box.lo[0, :, 0], f_box.hi[0, :, 0]), g_box[0], Interval(us[:, 0], us[:, 1]))
     if not equilibrium.negligible(r):
         raise SpecError(path, "equilibrium", f"x* = {x_star.tolist()} is not an equilibrium: with u* = "
                         f"{u_star.tolist()}, " + equilibrium.not_an_equilibrium(r, float(np.abs(f_star).max()),
                                                                               "|f(x*) + g u*|"))
-    return x_star, u_star, g_star
+    return x_star, x_box, u_star, g_star
 
 
-def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, consts: dict,
+def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, exact: dict,
                   path: str, uncertain: dict) -> np.ndarray | None:
     """The actuator limits: input name -> [lo, hi] (expressions of the parameters), u* strictly
     inside; an input left out is unbounded. Absent means no limits. Each bound is the expression's
@@ -608,9 +596,7 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
             if isinstance(e, float) and not math.isfinite(e):
                 raise SpecError(path, key, f"bound {shown(e)} is not a finite number (leave the input out "
                                 "of input_bounds for no limit)")
-            _constant(parse_expr(e, consts, path, key), path, key)  # named errors first
-            _refuse_uncertain_names(e, uncertain, path, key)
-            out[inputs.index(k), j] = inner_float(exact_constant(e, params, path, key), upward=(j == 0))
+            out[inputs.index(k), j] = _stated(e, exact, uncertain, path, key, Toward.UP if j == 0 else Toward.DOWN)
         lo, hi = out[inputs.index(k)]
         if not lo < hi:
             raise SpecError(path, key, f"empty or inverted interval [{lo}, {hi}]")
@@ -623,9 +609,10 @@ def _input_bounds(raw: Any, inputs: tuple, u_star: np.ndarray, params: dict, con
     return out
 
 
-def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncertain: dict) -> dict | None:
+def _disturbance(raw: Any, n: int, exact: dict, path: str, uncertain: dict) -> dict | None:
     """disturbance: {matrix: E (n rows of q entries), bound: w}: xdot = f + g u + E w, |w|_2 <= w.
-    w is rounded upwards (the tube then covers every disturbance the file allows)."""
+    E is enclosed (its interval enters the gain; "matrix" holds the nearest floats, for rollouts)
+    and w is rounded upwards: the tube then covers every disturbance the file allows."""
     if raw is None:
         return None
     if not isinstance(raw, dict):
@@ -641,21 +628,17 @@ def _disturbance(raw: Any, n: int, params: dict, consts: dict, path: str, uncert
             len({len(r) for r in E}) != 1:
         raise SpecError(path, "disturbance.matrix", f"expected {n} rows (one per state) of equally many entries, "
                         f"got {shown(E)}")
-    for i, row in enumerate(E):
-        for j, e in enumerate(row):
-            _refuse_uncertain_names(e, uncertain, path, f"disturbance.matrix[{i}][{j}]")
-    matrix = np.array([[_constant(parse_expr(e, consts, path, f"disturbance.matrix[{i}][{j}]"), path,
-                                  f"disturbance.matrix[{i}][{j}]") for j, e in enumerate(row)]
-                       for i, row in enumerate(E)])
-    w = raw["bound"]
-    if isinstance(w, float) and not math.isfinite(w):
-        raise SpecError(path, "disturbance.bound", f"{shown(w)} is not a finite number")
-    value = _constant(parse_expr(w, consts, path, "disturbance.bound"), path, "disturbance.bound")
-    _refuse_uncertain_names(w, uncertain, path, "disturbance.bound")
-    if value < 0:
-        raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(w)}")
-    bound = inner_float(exact_constant(w, params, path, "disturbance.bound"), upward=True)
-    return {"matrix": matrix, "bound": bound}
+    keys = [[f"disturbance.matrix[{i}][{j}]" for j in range(len(row))] for i, row in enumerate(E)]
+    for row, row_keys in zip(E, keys):
+        for e, key in zip(row, row_keys):
+            _refuse_uncertain_names(e, uncertain, path, key)
+    box = np.array([[enclosure(e, exact, path, key) for e, key in zip(row, row_keys)] for row, row_keys in zip(E, keys)])
+    matrix = np.array([[number(e, exact, path, key, Toward.NEAREST) for e, key in zip(row, row_keys)]
+                       for row, row_keys in zip(E, keys)])
+    bound = _stated(raw["bound"], exact, uncertain, path, "disturbance.bound", Toward.UP)
+    if bound < 0:
+        raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(raw['bound'])}")
+    return {"matrix": matrix, "enclosure": (box[..., 0], box[..., 1]), "bound": bound}
 
 
 def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray, path: str):

@@ -28,20 +28,21 @@ Tensor = torch.Tensor
 GROW, SHRINK = ("gain", "tube_radius_M"), ("w_max",)  # bounds a file may only claim above; sizes only below
 
 
-def disturbance_gain(M: Tensor, E: Tensor) -> float:
-    """An upper bound of sqrt(lambda_max(E' M E)) = max |E w|_M over |w|_2 <= 1: the enclosure S of
-    E' M E, lambda_max(mid S) from eigvalsh with its error, plus the radius's row sums."""
-    S = iv.matmul_point(E.T, iv.matmul_point(M, iv.point(E)))
+def disturbance_gain(M: Tensor, E: iv.Interval) -> float:
+    """An upper bound of sqrt(lambda_max(E' M E)) = max |E w|_M over |w|_2 <= 1 and every E in the
+    enclosure `E` of the file's matrix (ccmcert.stated): the enclosure S of E' M E,
+    lambda_max(mid S) from eigvalsh with its error, plus the radius's row sums."""
+    S = iv.matmul(iv.Interval(E.lo.T, E.hi.T), iv.matmul_point(M, E))
     mid = 0.5 * (S.mid + S.mid.T)
     q = mid.shape[0]
     lam = float(torch.linalg.eigvalsh(mid)[-1])
     slack = 16 * q * UNIT * float(mid.norm()) + float(S.rad.sum(-1).max()) + float((S.mid - mid).abs().sum(-1).max())
     top = (max(lam, 0.0) + slack) * (1.0 + gamma(q + 2))
-    # (1 + 4u): the square root's rounding, and E's entries as the floats nearest the file's values
+    # (1 + 4u): the square root's rounding
     return math.sqrt(top) * (1.0 + 4 * UNIT) if math.isfinite(top) else math.inf
 
 
-def tube(level: float, r_p: float, rho: float, M: Tensor, E: Tensor, w_bar: float) -> dict:
+def tube(level: float, r_p: float, rho: float, M: Tensor, E: iv.Interval, w_bar: float) -> dict:
     """The tube and the largest disturbance the region tolerates (module docstring)."""
     sigma = disturbance_gain(M, E)
     radius = (r_p + sigma * w_bar / rho) * (1.0 + 8 * UNIT) if sigma * w_bar > 0 else r_p

@@ -14,7 +14,7 @@ PKG = Path(__file__).resolve().parents[1] / "ccmcert"
 # docs/architecture.md, "Layers": a module imports only modules of its own layer or below.
 LAYERS = {
     "rules": ["_version", "errors", "_rounding", "interval", "affine", "activation", "compile", "expressions", "equilibrium",
-              "definiteness"],
+              "definiteness", "stated"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
     "claims": ["obligations", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],

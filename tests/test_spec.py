@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 from ccmcert import spec as spec_mod
 from ccmcert.errors import CcmcertError, SpecError
-from ccmcert.spec import SystemSpec, load_system, loads_system, parse_expr
+from ccmcert.expressions import parse_expr
+from ccmcert.spec import SystemSpec, load_system, loads_system
 
 ROOT = Path(__file__).resolve().parents[1]
 PENDULUM = ROOT / "systems" / "pendulum.yaml"

@@ -1,0 +1,321 @@
+"""Every number a system file states is read at its exact value and rounded the way that keeps the
+claim sound, or refused (ccmcert.stated, issue 26).
+
+The schema test is generated from the files themselves: every leaf of a complete system file and
+of every shipped one is replaced, in turn, by an expression that float64 folds to another value
+((2**53 + 1) - 2**53 - 1 + v is v exactly, v - 1 folded). The file must then be refused, or read
+to the very same system; a field added to the schema later is covered by the same walk. The
+regression tests are the audit's reproducers: a false tube, a false domain and a false x*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from fractions import Fraction
+from pathlib import Path
+
+import casadi as ca
+import mpmath
+import numpy as np
+import pytest
+import torch
+import yaml
+from hypothesis import given, settings, strategies as st
+
+from ccmcert.errors import SpecError
+from ccmcert.interval import Interval
+from ccmcert.spec import loads_system
+from ccmcert.stated import Toward, load_yaml, rounded
+from ccmcert.tube import disturbance_gain
+
+ROOT = Path(__file__).resolve().parents[1]
+CANCEL = "(2**53 + 1) - 2**53"  # exactly 1; 0 in float64
+
+COMPLETE = """
+name: complete
+description: every section of the schema, with every kind of number
+states: [x1, x2]
+inputs: [u]
+parameters:
+  a: 0.3
+  b: a/3 + 0.1
+  k: [0.9, 1.1]
+  kk: {range: [0.5, 1.5], nominal: 0.75}
+f:
+  - x2
+  - -a*(x1 - 0.25) - k*x2 + 0.5 + b*x2**2
+g:
+  - [0]
+  - [kk]
+equilibrium:
+  x: [0.25, 0]
+  u: [-0.6666666666666666]
+domain:
+  x1: [-0.75, 1.25]
+  x2: [-2, 2.5]
+input_bounds:
+  u: [-3, 2.5]
+disturbance:
+  matrix: [[0.1], [1]]
+  bound: 0.3
+certificate: {method: box, rho: 0.3, metric: constant, eps: 0.01, delta: 1.0e-6, max_boxes: 1000, max_depth: 20}
+controller: {hidden: [8], alpha: 0.3, prestabilize: lqr, scale: 1.0, lqr: {Q: [1, 2], R: [0.5]}}
+train: {rounds: 2, steps: 10, lr: 0.003, batch: 64, margin: 0.05, nu: 1.0, time_limit: 10, falsify: 100,
+        checkpoint_every: 5, region_rounds: 0}
+"""
+FREE_TEXT = ("name", "description")                     # leaves that are not read as numbers
+READ = ("parameters", "domain", "equilibrium", "input_bounds", "disturbance")  # numbers that must be read, not refused
+
+
+# ----------------------------------------------------------------- the walk
+
+
+def leaves(data, path=()):
+    """(path, value) of every leaf of a YAML document."""
+    if isinstance(data, dict):
+        for k, v in data.items():
+            yield from leaves(v, path + (k,))
+    elif isinstance(data, list):
+        for i, v in enumerate(data):
+            yield from leaves(v, path + (i,))
+    else:
+        yield path, data
+
+
+def replaced(data, path, value):
+    if not path:
+        return value
+    out = dict(data) if isinstance(data, dict) else list(data)
+    out[path[0]] = replaced(data[path[0]], path[1:], value)
+    return out
+
+
+def cancelling(v) -> str:
+    """An expression whose exact value is v's and whose float64 folding is v - 1."""
+    text = repr(v) if isinstance(v, float) else str(v)
+    return f"{CANCEL} - 1 + ({text})"
+
+
+def fingerprint(spec) -> dict:
+    """Everything a SystemSpec says, as plain comparable data (every field, so that a new one counts)."""
+    def plain(v):
+        if isinstance(v, (ca.SX, ca.DM)):
+            return str(v)
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if dataclasses.is_dataclass(v):
+            return plain(dataclasses.asdict(v))
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+    return {f.name: plain(getattr(spec, f.name)) for f in dataclasses.fields(spec) if f.name not in ("source", "path")}
+
+
+def check_every_leaf(text: str, where: str) -> int:
+    """Each leaf made a cancelling expression: refused, or the same system. Returns the leaves tried."""
+    data = yaml.safe_load(text)
+    base_text = yaml.safe_dump(data, sort_keys=False)
+    base = fingerprint(loads_system(base_text, where))
+    tried = 0
+    for path, v in leaves(data):
+        if path[0] in FREE_TEXT or (isinstance(v, float) and not math.isfinite(v)):
+            continue
+        tried += 1
+        mutated = yaml.safe_dump(replaced(data, path, cancelling(v)), sort_keys=False)
+        try:
+            spec = loads_system(mutated, where)
+        except SpecError:
+            assert path[0] not in READ, \
+                f"{where}: {path} = {v!r} written as {cancelling(v)} was refused, not read exactly"
+            continue
+        assert fingerprint(spec) == base, f"{where}: {path} = {v!r} written as {cancelling(v)} changed the system"
+    return tried
+
+
+def test_every_leaf_of_a_complete_file_is_read_exactly_or_refused():
+    assert check_every_leaf(COMPLETE, "complete.yaml") >= 45
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "systems").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_leaf_of_every_shipped_file_is_read_exactly_or_refused(path):
+    assert check_every_leaf(path.read_text(), path.name) > 10
+
+
+def test_a_folded_reading_would_be_caught():
+    # the walk's premise: CasADi and float64 do fold the cancelling expression to v - 1
+    assert float(ca.evalf(ca.SX(2) ** 53 + 1 - ca.SX(2) ** 53 - 1 + 0.3)) == 0.3 - 1 or \
+        float(ca.evalf(ca.SX(2) ** 53 + 1 - ca.SX(2) ** 53)) == 0.0
+    assert (2.0**53 + 1) - 2.0**53 == 0.0
+
+
+# ----------------------------------------------------------------- the reproducers
+
+
+PENDULUM = (ROOT / "systems" / "pendulum.yaml").read_text()
+
+
+def test_the_tube_reproducer_reads_the_disturbance_matrix_exactly():
+    spec = loads_system(PENDULUM + f"disturbance: {{matrix: [[0], ['{CANCEL}']], bound: 0.3}}\n", "tube.yaml")
+    lo, hi = spec.disturbance["enclosure"]
+    assert lo.tolist() == hi.tolist() == [[0.0], [1.0]] and spec.disturbance["matrix"].tolist() == [[0.0], [1.0]]
+    M = torch.tensor([[2.0, 0.3], [0.3, 0.5]], dtype=torch.float64)
+    gain = disturbance_gain(M, Interval(torch.tensor(lo), torch.tensor(hi)))
+    assert math.sqrt(0.5) <= gain <= math.sqrt(0.5) * (1 + 1e-12)
+
+
+def test_an_inexact_disturbance_matrix_is_enclosed_and_its_gain_covers_the_exact_one():
+    spec = loads_system(PENDULUM + "disturbance: {matrix: [[0.1], ['1/3']], bound: 0.3}\n", "tube.yaml")
+    lo, hi = spec.disturbance["enclosure"]
+    for (i, j), exact in (((0, 0), Fraction(1, 10)), ((1, 0), Fraction(1, 3))):
+        assert Fraction(lo[i, j]) < exact < Fraction(hi[i, j])
+        assert math.nextafter(lo[i, j], math.inf) == hi[i, j]  # the tightest enclosure
+    M = torch.eye(2, dtype=torch.float64)
+    with mpmath.workdps(50):
+        exact_gain = mpmath.sqrt(mpmath.mpf(1) / 100 + mpmath.mpf(1) / 9)
+    assert disturbance_gain(M, Interval(torch.tensor(lo), torch.tensor(hi))) >= exact_gain
+
+
+def test_the_domain_reproducer_covers_the_files_x():
+    text = f"""
+name: unactuated
+states: [x1, x2]
+inputs: [u]
+f: [-x1 + 2*x1**2, x1]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0]}}
+domain: {{x1: [-0.1, '{CANCEL} + 0.1'], x2: [-1, 1]}}
+certificate: {{rho: 0.1}}
+"""
+    spec = loads_system(text, "domain.yaml")
+    hi = spec.domain[0, 1]
+    assert Fraction(hi) >= Fraction(11, 10) > Fraction(math.nextafter(hi, -math.inf))  # outward, by one float
+    lo = spec.domain[0, 0]
+    assert Fraction(lo) <= Fraction(-1, 10) < Fraction(math.nextafter(lo, math.inf))
+
+
+def test_the_equilibrium_reproducer_and_the_enclosure_of_an_inexact_x_star():
+    text = f"""
+name: shifted
+states: [x1, x2]
+inputs: [u]
+f: [x2, -(x1 - 1) - x2]
+g: [[0], [1]]
+equilibrium: {{x: ['{CANCEL}', 0]}}
+domain: {{x1: [0, 2], x2: [-1, 1]}}
+"""
+    spec = loads_system(text, "eq.yaml")
+    assert spec.x_star.tolist() == [1.0, 0.0] and spec.x_star_box.tolist() == [[1.0, 1.0], [0.0, 0.0]]
+    # x* = 0.1, which no float is: the nearest float, and the enclosure the residual is taken over
+    spec = loads_system(text.replace(f"'{CANCEL}'", "0.1").replace("(x1 - 1)", "(x1 - 0.1)"), "eq.yaml")
+    lo, hi = spec.x_star_box[0]
+    assert spec.x_star[0] == 0.1 and Fraction(lo) < Fraction(1, 10) < Fraction(hi)
+    assert spec.plant.x_star_box[0].tolist() == [lo, hi]
+
+
+def test_a_cancelling_equilibrium_that_is_not_one_is_refused():
+    text = f"""
+name: shifted
+states: [x1, x2]
+inputs: [u]
+f: [x1 + 1, -x2]
+g: [[0], [1]]
+equilibrium: {{x: ['{CANCEL} - 1', 0]}}
+domain: {{x1: [-1, 2], x2: [-1, 1]}}
+"""
+    with pytest.raises(SpecError, match="equilibrium"):  # exactly 0, where x1 + 1 is not zero (folded: -1, where it is)
+        loads_system(text, "eq.yaml")
+
+
+def test_input_bounds_and_the_disturbance_bound_round_the_safe_way():
+    spec = loads_system(PENDULUM + "input_bounds: {tau: ['-1/3', 1.3]}\ndisturbance: {matrix: [[0], [1]], bound: 0.3}\n",
+                        "b.yaml")
+    lo, hi = spec.input_bounds[0]
+    assert Fraction(lo) > Fraction(-1, 3) and Fraction(hi) < Fraction(13, 10) < Fraction(1.3)  # inward
+    assert Fraction(spec.disturbance["bound"]) >= Fraction(3, 10)              # upward
+    assert Fraction(spec.certificate.rho) >= Fraction(1, 2)
+
+
+def test_rho_is_rounded_up_from_its_decimal():
+    spec = loads_system(PENDULUM.replace("rho: 0.5", "rho: 0.3"), "rho.yaml")
+    assert Fraction(spec.certificate.rho) >= Fraction(3, 10) and spec.certificate.rho == math.nextafter(0.3, 1)
+
+
+def test_a_value_no_precision_resolves_is_refused_with_the_file_and_key():
+    # 5e-201, which 60 digits see as -1e-100
+    text = PENDULUM.replace("omega: [-4, 4]", "omega: [-4, 'exp(1e-100) - 1 - 1e-100']")
+    with pytest.raises(SpecError, match=r"x\.yaml: domain\.omega: .*cancels too deeply"):
+        loads_system(text, "x.yaml")
+
+
+# ----------------------------------------------------------------- the rounding itself
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.fractions(max_denominator=10**30).filter(lambda q: abs(q) < 1e300))
+def test_rounded_brackets_every_rational(q):
+    down, up, near = rounded(q, Toward.DOWN), rounded(q, Toward.UP), rounded(q, Toward.NEAREST)
+    assert Fraction(down) <= q <= Fraction(up)
+    assert down == up or math.nextafter(down, math.inf) == up
+    assert near in (down, up)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False), st.integers(1, 40))
+def test_rounded_brackets_transcendental_values(x, k):
+    with mpmath.workdps(240):
+        v = mpmath.sin(mpmath.mpf(x)) * k + mpmath.exp(mpmath.mpf(k) / 7)
+        down, up = rounded(v, Toward.DOWN), rounded(v, Toward.UP)
+        assert mpmath.mpf(down) <= v <= mpmath.mpf(up)
+
+
+def test_the_loader_keeps_decimals_as_written():
+    data = load_yaml("a: [0.1, 1_000.5, -2.5e-3, 190:20:30.15, .inf, 7]")
+    assert [getattr(v, "exact", None) for v in data["a"][:4]] == [Fraction(1, 10), Fraction(2001, 2),
+                                                                  Fraction(-25, 10000), Fraction(68523015, 100)]
+    assert data["a"][0] == 0.1 and math.isinf(data["a"][4]) and data["a"][5] == 7
+
+
+# ----------------------------------------------------------------- end to end
+
+
+def _train(tmp_path, text: str) -> tuple[int, dict]:
+    import json
+
+    from typer.testing import CliRunner
+
+    from ccmcert.cli import app
+
+    system = tmp_path / "system.yaml"
+    system.write_text(text)
+    r = CliRunner().invoke(app, ["train", str(system), "-o", str(tmp_path / "c.pt"), "--time-limit", "120", "--json"])
+    assert r.exit_code in (0, 1), r.output[-3000:]
+    return r.exit_code, json.loads(r.stdout)
+
+
+@pytest.mark.slow
+def test_the_tube_reproducer_certifies_the_true_gain(tmp_path):
+    code, data = _train(tmp_path, PENDULUM + f"disturbance: {{matrix: [[0], ['{CANCEL}']], bound: 0.3}}\n")
+    assert code == 0 and data["verdict"] == "CERTIFIED"
+    roa = data["report"]["roa"]
+    M = torch.tensor(roa["ellipsoid"]["M"], dtype=torch.float64)
+    assert roa["disturbance"]["gain"] >= math.sqrt(float(M[1, 1])) >= 0.13  # |E w|_M with E = (0, 1): 0.1305, not 1e-150
+
+
+@pytest.mark.slow
+def test_the_domain_reproducer_is_not_certified_where_x_reaches_1_1(tmp_path):
+    text = f"""
+name: unactuated
+states: [x1, x2]
+inputs: [u]
+f: [-x1 + 2*x1**2, x1]
+g: [[0], [1]]
+equilibrium: {{x: [0, 0]}}
+domain: {{x1: [-0.1, '{CANCEL} + 0.1'], x2: [-1, 1]}}
+certificate: {{rho: 0.1}}
+"""
+    code, data = _train(tmp_path, text)
+    assert code == 1 and data["verdict"] != "CERTIFIED", data["report"]["reason"]
+    assert data["domain"]["x1"][1] >= 1.1  # the X the report states is the file's
