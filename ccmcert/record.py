@@ -87,9 +87,13 @@ def encode_proof(proof: Proof) -> dict:
 def _tree(d, what: str, with_margins: bool = True) -> Tree:
     if not isinstance(d, dict):
         raise ValueError(f"{what} is not a mapping")
-    for key in ("bits", "n_bits", "dims") + (("margins",) if with_margins else ()):
+    keys = ("bits", "n_bits", "dims") + (("margins",) if with_margins else ())
+    for key in keys:
         if key not in d:
             raise ValueError(f"{what} has no {key!r} entry")
+    for key in d:
+        if key not in keys:
+            raise ValueError(f"{what} has an unknown entry {shown(key)}")
     if not isinstance(d["bits"], Tensor) or not isinstance(d["dims"], Tensor):
         raise ValueError(f"{what}.bits and {what}.dims must be tensors")
     n_bits = d["n_bits"]
@@ -106,6 +110,9 @@ def _tree(d, what: str, with_margins: bool = True) -> Tree:
 def decode_proof(d: dict) -> Proof:
     """The forest of a record's `proof` field; ValueError where it is malformed."""
     try:
+        for key in d:
+            if key not in ("top", "trees"):
+                raise ValueError(f"proof has an unknown entry {shown(key)}")
         trees = d["trees"]
         if not isinstance(trees, list):
             raise ValueError("proof.trees is not a list")

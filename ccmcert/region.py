@@ -31,6 +31,7 @@ import torch
 from . import equilibrium
 from . import interval as iv
 from ._rounding import UNIT, gamma
+from .errors import shown
 from .limits import input_cap, input_level
 from .loop import ClosedLoop
 from .tube import GROW, SHRINK, shaded, tube
@@ -262,7 +263,8 @@ def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
     metric or ellipsoid."""
     if not isinstance(rec, dict):
         return ["roa (missing)"]
-    bad = [k for k in SIZES if not _size_ok(new[k], rec.get(k))]
+    bad = _unknown_fields(new, rec, "")
+    bad += [k for k in SIZES if not _size_ok(new[k], rec.get(k))]
     bad += [k for k in BOUNDS if not _bound_ok(new[k], rec.get(k))]
     if rec.get("rate") != rho:
         bad.append("rate")
@@ -273,6 +275,7 @@ def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
     if (ell is None) != (rec_ell is None) or (rec_ell is not None and not isinstance(rec_ell, dict)):
         return bad + ["ellipsoid"]
     if ell is not None:
+        bad += _unknown_fields(ell, rec_ell, "ellipsoid.")
         for k in ("level", "level_domain"):
             if not _size_ok(ell[k], rec_ell.get(k)):
                 bad.append(f"ellipsoid.{k}")
@@ -283,13 +286,19 @@ def disagreements(new: dict, rec: dict | None, rho: float) -> list[str]:
     return bad + _tube_disagreements(new.get("disturbance"), rec.get("disturbance"))
 
 
+def _unknown_fields(new: dict, rec: dict, prefix: str) -> list[str]:
+    """The recorded fields the recomputation does not have: nothing checks them, so they are refused."""
+    return [f"{prefix}{shown(k)} (unknown field)" for k in rec if k not in new]
+
+
 def _tube_disagreements(new: dict | None, rec) -> list[str]:
     """The recorded disturbance tube against the recomputed one (ccmcert.tube)."""
     if new is None or rec is None:
         return [] if new is None and rec is None else ["disturbance"]
     if not isinstance(rec, dict):
         return ["disturbance"]
-    bad = [f"disturbance.{k}" for k in GROW if not _bound_ok(new[k], rec.get(k))]
+    bad = _unknown_fields(new, rec, "disturbance.")
+    bad += [f"disturbance.{k}" for k in GROW if not _bound_ok(new[k], rec.get(k))]
     bad += [f"disturbance.{k}" for k in SHRINK if not _size_ok(new[k], rec.get(k))]
     if rec.get("bound") != new["bound"]:
         bad.append("disturbance.bound")

@@ -407,6 +407,10 @@ def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, wo
             return unknown(f"field proof.margins disagrees with the recomputation on {int(mismatch.sum())} leaves "
                            f"(max difference {float(np.abs(new[:, k] - rec).max()):.3g}): the file was altered or "
                            "made by another build")
+    unknown_names = sorted({k for t in proof.trees for k in t.margins} - {ob.name for ob in obligations})
+    if unknown_names:
+        return unknown(f"field proof.margins names obligations this certificate does not have: "
+                       f"{', '.join(map(repr, unknown_names[:4]))} (a record field that nothing checks is refused)")
     ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
     leaves_ = "the 1 stored leaf" if new.shape[0] == 1 else f"all {new.shape[0]} stored leaves"
     return Report(CERTIFIED, "box", rho, f"{leaves_} re-checked: lambda_max(Q) <= -{delta:g} on each, and they "
