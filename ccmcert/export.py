@@ -25,6 +25,8 @@ import torch
 
 from ._version import __version__
 from .artifact import Certificate
+from .falsify import sample_domain
+from .interval import inside_point
 from .proof import leaves
 from .report import CERTIFIED
 from .search import MAX_NODES
@@ -38,6 +40,7 @@ EXPORT_VERSION = 1
 TOLERANCE = 1e-12         # |exported - certified| <= TOLERANCE (1 + |certified|), per component
 RANDOM_POINTS = 10_000
 MAX_CORNER_DIM = 12       # the 2^n corners of X are checked up to this many states
+FAR_CORNER = 1e6          # where an unbounded side's corners are taken, from x* (the falsifier's clip)
 CHUNK = 1 << 16
 # Metadata fields that must equal what a fresh export of the same certificate file would hold.
 CHECKED_FIELDS = ("format", "version", "export_format", "certified", "verdict", "certificate_sha256", "system",
@@ -105,7 +108,8 @@ class CheckResult:
 
 
 def leaf_centres(cert: Certificate) -> np.ndarray:
-    """The centres of the proof's leaf boxes, (L, n) float64; (0, n) when the file holds no proof."""
+    """The centres of the proof's leaf boxes, (L, n) float64 (a finite point of an unbounded
+    leaf, interval.inside_point); (0, n) when the file holds no proof."""
     n = cert.system.n
     try:
         proof = cert.record.proof_forest()
@@ -115,18 +119,22 @@ def leaf_centres(cert: Certificate) -> np.ndarray:
     except ValueError as exc:
         raise ArtifactError(cert.path, f"field proof is malformed: {exc}") from None
     boxes = torch.cat(levels) if levels else torch.zeros(0, n, 2, dtype=DTYPE)
-    return (0.5 * (boxes[..., 0] + boxes[..., 1])).numpy()
+    return inside_point(boxes[..., 0], boxes[..., 1]).numpy()  # finite, on half-lines too
 
 
 def check_points(cert: Certificate, n_random: int = RANDOM_POINTS, seed: int = 0) -> tuple[np.ndarray, int]:
     """The points of X the export is checked on: the leaf centres, x*, the corners of X (up to
-    MAX_CORNER_DIM states) and `n_random` seeded uniform points; and the number of leaf centres."""
-    dom = cert.domain.numpy()
+    MAX_CORNER_DIM states; an unbounded side's corner at x* +- FAR_CORNER) and `n_random` seeded
+    points of the falsifier's sampler (uniform in a bounded X, far out along unbounded sides); and
+    the number of leaf centres. Every point is finite."""
+    dom, xs = cert.domain, cert.x_star
     centres = leaf_centres(cert)
-    corners = np.array(list(itertools.product(*dom)), dtype=np.float64) if dom.shape[0] <= MAX_CORNER_DIM \
-        else np.zeros((0, dom.shape[0]))
-    rnd = np.random.default_rng(seed).uniform(dom[:, 0], dom[:, 1], size=(int(n_random), dom.shape[0]))
-    return np.concatenate([centres, cert.x_star.numpy()[None], corners, rnd]), centres.shape[0]
+    lo = torch.where(torch.isfinite(dom[:, 0]), dom[:, 0], xs - FAR_CORNER)
+    hi = torch.where(torch.isfinite(dom[:, 1]), dom[:, 1], xs + FAR_CORNER)
+    corners = np.array(list(itertools.product(*torch.stack([lo, hi], 1).tolist())), dtype=np.float64) \
+        if dom.shape[0] <= MAX_CORNER_DIM else np.zeros((0, dom.shape[0]))
+    rnd = sample_domain(dom, xs, int(n_random), torch.Generator().manual_seed(int(seed))).numpy()
+    return np.concatenate([centres, xs.numpy()[None], corners, rnd]), centres.shape[0]
 
 
 def certified_u(ctrl, X: np.ndarray) -> np.ndarray:

@@ -317,6 +317,28 @@ def test_trajectories_from_far_away_converge_at_the_certified_rate(global_pendul
     assert not res.violations
 
 
+@pytest.mark.parametrize("fmt", ["casadi", "c", "onnx"])
+def test_the_global_controller_exports_and_rechecks_in_every_format(global_pendulum, tmp_path, fmt):
+    """Issue 26: the check points of an unbounded X are finite (no infinite corner, no uniform
+    draw between infinite bounds), reach far out along the unbounded sides, and the export and
+    `verify --against` both succeed."""
+    import shutil
+
+    from ccmcert.export import check_points
+
+    if fmt == "onnx":
+        pytest.importorskip("onnxruntime", reason="the onnx format needs the export extra: pip install 'ccmcert[export]'")
+    if fmt == "c" and not (shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")):
+        pytest.skip("no C compiler on PATH")
+    X, _ = check_points(load_certificate(global_pendulum))
+    assert np.isfinite(X).all() and np.abs(X).max() > 1e6
+    out = tmp_path / f"ctrl.{fmt}"
+    r = CliRunner().invoke(app, ["export", str(global_pendulum), "--format", fmt, "-o", str(out)])
+    assert r.exit_code == 0, r.output[-3000:]
+    r = CliRunner().invoke(app, ["verify", str(global_pendulum), "--against", str(out)])
+    assert r.exit_code == 0 and "agrees" in r.output, r.output[-3000:]
+
+
 def test_a_partition_of_less_than_r2_is_not_certified(global_pendulum, tmp_path):
     # a record whose domain (and so the root of its partition) is a bounded box of R^2
     res = verify_edited(global_pendulum, tmp_path / "edited.pt", domain=torch.tensor([[-10.0, 10.0], [-10.0, 10.0]], dtype=D))
