@@ -474,12 +474,22 @@ def simulate(
     raise typer.Exit(code)
 
 
+EXIT_ABORTED = 130  # click's exit for a KeyboardInterrupt inside a command (its Abort)
+
+
 def main() -> None:
+    """The command line; Ctrl-C (or SIGTERM, ccmcert.__main__) outside `train`'s stop flag ends it
+    with "interrupted" and exit 1, wherever it lands."""
+    from .__main__ import exit_interrupted
+
     try:
         app()
     except KeyboardInterrupt:
-        err.print("interrupted")
-        sys.exit(EXIT_NOT_CERTIFIED)
+        exit_interrupted("interrupted")
+    except SystemExit as exc:
+        if exc.code == EXIT_ABORTED:
+            exit_interrupted("interrupted")
+        raise
 
 
 if __name__ == "__main__":
