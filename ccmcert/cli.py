@@ -65,8 +65,10 @@ class RichProgress:
         self._p: Progress | None = None
         self._task = None
         self._last_round = None
+        self._description = "training"
 
     def start(self, total=None, description: str = "") -> None:
+        self._description, self._last_round = description or "training", None
         if not self.enabled:
             return
         self._p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
@@ -85,7 +87,7 @@ class RichProgress:
             self._last_round = fields["round"]
             rest = "  ".join(v for k, v in shown.items() if k != "round")
             took = f" ({fields['elapsed']:.1f} s)" if isinstance(fields.get("elapsed"), float) else ""
-            self.console.print(f"training round {fields['round']}{took}: {rest}", soft_wrap=True, markup=False)
+            self.console.print(f"{self._description} round {fields['round']}{took}: {rest}", soft_wrap=True, markup=False)
 
     def stop(self) -> None:
         if self._p is not None:
@@ -223,52 +225,93 @@ def train(
     except CcmcertError as exc:
         _fail(exc)
 
+    written = []
+
     def save_ckpt(st: dict) -> None:
         artifact.save({**st, "system_yaml": spec.source}, ckpt)
+        written.append(st.get("round"))
 
     console = err if as_json else out
     with _stop_on_signals() as stop:
         try:
+            progress = RichProgress(console, round_lines=not as_json)
             if spec.certificate.region == "grow":
-                grown = grow(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console, round_lines=not as_json),
-                             should_stop=stop.is_set, max_memory=_mib(max_memory), workers=spread)
-                result, scale, trained = grown.result, grown.scale, grown.spec
+                grown = grow(spec, seed=seed, time_limit=time_limit, progress=progress, should_stop=stop.is_set,
+                             max_memory=_mib(max_memory), workers=spread, checkpoint=save_ckpt, resume=state)
+                result, scale, trained, interrupted = grown.result, grown.scale, grown.spec, grown.interrupted
                 console.print(render.grow_steps(grown.steps))
             else:
-                result = run_train(spec, seed=seed, time_limit=time_limit, progress=RichProgress(console, round_lines=not as_json),
+                grown = None
+                result = run_train(spec, seed=seed, time_limit=time_limit, progress=progress,
                                    should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
                                    max_memory=_mib(max_memory), workers=spread)
-                scale, trained = None, spec
-            if result.interrupted:
-                console.print(f"interrupted after round {result.rounds}: checkpoint written to {ckpt}; "
-                              f"{output} was not touched. Resume with: ccmcert train {system} -o {output} --resume")
+                scale, trained, interrupted = None, spec, result.interrupted
+            if interrupted:
+                console.print(_interrupted_text(system, output, ckpt, written, grown, result))
                 raise typer.Exit(EXIT_NOT_CERTIFIED)
-            rec, final = record_from_training(trained, result, seed, domain_scale=scale, workers=spread)
+            if grown is not None:
+                if grown.result is None and grown.record is None:
+                    raise CcmcertError(f"{system}: no scale of X could be trained within the time limit")
+                rec, final = grown.certificate(seed, spread)
+            else:
+                rec, final = record_from_training(trained, result, seed, domain_scale=scale, workers=spread)
             artifact.save(rec, output)
         except CcmcertError as exc:
             _fail(exc)
     if ckpt.exists():
         ckpt.unlink()
     report = final.report
+    effort = _effort(result, grown, rec)
     if as_json:
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
+                     "domain": render.domain_json(spec.states, trained.domain),
                      "checks": [dataclasses.asdict(c) for c in final.checks],
-                     "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, "seconds": result.seconds,
-                     "rounds": result.rounds, "falsifier": result.falsifier, "history": result.history,
-                     "prestabilization": result.prestabilization,
-                     "training_report": result.report.to_dict() if result.report is not None else None})
+                     "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, **effort,
+                     "grow": None if grown is None else {"scale": scale, "steps": list(grown.steps)}})
     else:
-        _print_trained(spec, result, report, scale, trained, output)
+        header = (f"{spec.name}: grown in {effort['seconds']:.1f} s, {effort['rounds']} rounds over "
+                  f"{len(grown.steps)} scales") if grown is not None else \
+            f"{spec.name}: trained in {effort['seconds']:.1f} s, {effort['rounds']} rounds"
+        _print_trained(spec, effort, header, report, scale, trained, output, (rec.training or {}).get("rounds", 0))
     raise typer.Exit(EXIT_OK if report.certified else EXIT_NOT_CERTIFIED)
 
 
-def _print_trained(spec, result, report, scale, trained, output: Path) -> None:
-    """train's human-readable result: the verdict, the linear baseline, why training stopped where
-    no constant metric can, the grown sub-box, the region, the file written."""
-    out.print(render.verdict_panel(report, f"{spec.name}: trained in {result.seconds:.1f} s, {result.rounds} rounds"))
-    out.print(render.linear_baseline(result.prestabilization, report, result.rounds))
-    if result.report is not None and "obstruction" in result.report.evidence:
-        out.print(f"training: {escape(result.report.reason)}")
+def _effort(result, grown, rec) -> dict:
+    """What the run spent and found: the whole grown run's time and rounds (not its last scale's),
+    and the training figures of the certificate's own run (from its record where that scale was
+    certified before a resume)."""
+    training = rec.training or {}
+    search = training.get("search") or None
+    out = {"seconds": training.get("seconds", 0.0), "rounds": training.get("rounds", 0), "falsifier": rec.falsifier,
+           "history": training.get("history", []), "prestabilization": training.get("prestabilization"),
+           "training_report": None if search is None else dict(search)}
+    if result is not None:
+        out.update(seconds=result.seconds, rounds=result.rounds, falsifier=result.falsifier, history=result.history,
+                   training_report=result.report.to_dict() if result.report is not None else None)
+    if grown is not None:
+        out.update(seconds=grown.seconds, rounds=grown.rounds)
+    return out
+
+
+def _interrupted_text(system: Path, output: Path, ckpt: Path, written: list, grown, result) -> str:
+    """What an interrupted run left: the checkpoint, if one was written, and how to resume."""
+    where = f"at scale {grown.at:g}" if grown is not None else f"after round {result.rounds}"
+    if not written:
+        return f"interrupted {where}, before a checkpoint was written: nothing to resume; {output} was not touched"
+    return (f"interrupted {where}: checkpoint written to {ckpt}; {output} was not touched. "
+            f"Resume with: ccmcert train {system} -o {output} --resume")
+
+
+def _print_trained(spec, effort: dict, header: str, report, scale, trained, output: Path, rounds: int) -> None:
+    """train's human-readable result: the verdict, the linear baseline (and whether the `rounds`
+    of the certificate's own training made the difference), why training stopped where no constant
+    metric can, the grown sub-box, the region, the file written."""
+    out.print(render.verdict_panel(report, header, render.domain_text(spec.states, trained.domain,
+                                                                      grown=scale is not None)))
+    out.print(render.linear_baseline(effort["prestabilization"], report, rounds))
+    tr = effort["training_report"]
+    if tr is not None and "obstruction" in (tr.get("evidence") or {}):
+        out.print(f"training: {escape(tr.get('reason', ''))}")
     if scale is not None:
         out.print(render.grown(scale, trained.domain, spec.domain))
     t = render.roa_table(report.roa)
@@ -315,10 +358,13 @@ def verify(
     rep = res.report
     agrees = checked is None or checked.agrees
     if as_json:
-        _print_json({"file": str(certificate), "system": cert.system.name, **res.to_dict(),
+        _print_json({"file": str(certificate), "system": cert.system.name,
+                     "domain": render.domain_json(cert.system.states, cert.domain), **res.to_dict(),
                      "against": checked.to_dict() if checked is not None else None})
     else:
-        out.print(render.verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s"))
+        out.print(render.verdict_panel(rep, f"{certificate} ({cert.system.name}), checked in {res.seconds:.2f} s",
+                                       render.domain_text(cert.system.states, cert.domain,
+                                                          grown=cert.record.domain_scale is not None)))
         out.print(render.checks_table(res))
         if checked is not None:
             out.print(escape(f"export {against}: ") + render.against_text(checked))

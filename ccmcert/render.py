@@ -18,9 +18,23 @@ VERDICT_STYLE = {"CERTIFIED": "bold green", "FALSIFIED": "bold red", "UNKNOWN": 
 
 
 
-def verdict_panel(report, title: str) -> Panel:
+def domain_text(states, domain, grown: bool = False) -> str:
+    """The domain a verdict is about, one interval per state (the sub-box under certificate.region
+    grow): what the user reads to see what was certified (--json gives the exact floats)."""
+    sides = ", ".join(f"{s} in [{float(lo):.6g}, {float(hi):.6g}]" for s, (lo, hi) in zip(states, domain.tolist()))
+    return f"{'the certified sub-box of X' if grown else 'X'}: {sides}"
+
+
+def domain_json(states, domain) -> dict:
+    """The domain as state -> [lo, hi], the exact floats (an unbounded side is written "inf" in --json)."""
+    return {s: [float(lo), float(hi)] for s, (lo, hi) in zip(states, domain.tolist())}
+
+
+def verdict_panel(report, title: str, domain: str | None = None) -> Panel:
     style = VERDICT_STYLE.get(report.verdict, "bold")
     body = f"[{style}]{report.verdict}[/]  ({report.method}, rho = {report.rho:g})\n{escape(report.reason)}"
+    if domain is not None:
+        body += f"\n{escape(domain)}"
     if report.counterexample is not None:
         body += f"\ncounterexample x = {report.counterexample}, lambda_max(Q(x)) = {report.counterexample_lambda:.6g}"
     return Panel(body, title=escape(title), expand=False)

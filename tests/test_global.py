@@ -304,6 +304,7 @@ def test_the_pendulum_is_certified_on_all_of_r2_and_says_global(global_pendulum)
     r = CliRunner().invoke(app, ["verify", str(global_pendulum), "--falsify", "20000"])
     assert r.exit_code == 0, r.output[-3000:]
     assert "global" in r.output and "R^n" in r.output
+    assert "X: theta in [-inf, inf], omega in [-inf, inf]" in r.output  # the report states what was certified
     roa = cert.record.roa
     assert math.isinf(roa["ball_radius"]) and math.isinf(roa["ellipsoid"]["level"])
 

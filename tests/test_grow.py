@@ -105,3 +105,75 @@ def test_every_scale_starts_from_the_linear_designs_for_its_sub_box():
     steps = grown.steps
     assert grown.scale == 0.25 and [st["scale"] for st in steps] == [0.125, 0.25, 0.375]
     assert [st["rounds"] for st in steps[:2]] == [0, 0] and steps[2]["verdict"] != "CERTIFIED"
+
+
+# ---------------------------------------------------------------- interrupted and resumed (issue 26)
+
+TRAINED = CUBIC.replace("train: {rounds: 1, steps: 1, falsify: 1000}",
+                        "train: {rounds: 1, steps: 1, falsify: 1000, linear_first: false}")  # every scale trains
+
+
+class StopAtScale:
+    """The progress of a grown run and its should_stop: true once training at `scale` has begun."""
+
+    def __init__(self, scale: float):
+        self.scale, self.now = scale, ""
+
+    def start(self, total=None, description: str = "") -> None:
+        self.now = description
+
+    def update(self, completed=None, **fields) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def __call__(self) -> bool:
+        return f"at scale {self.scale:g}" in self.now
+
+
+@pytest.mark.parametrize("at", [0.125, 0.375])  # the first scale, and a later one that fails
+def test_a_grown_run_interrupted_at_any_scale_resumes_to_the_same_verdict(at):
+    from ccmcert.grow import grow
+
+    spec = loads_system(TRAINED)
+    whole = grow(spec, time_limit=120)
+    assert whole.scale == 0.25 and [st["verdict"] for st in whole.steps] == ["CERTIFIED", "CERTIFIED", "FALSIFIED"]
+    saved, stop = [], StopAtScale(at)
+    cut = grow(spec, time_limit=120, progress=stop, should_stop=stop, checkpoint=saved.append)
+    assert cut.interrupted and cut.at == at and saved and saved[-1]["grow"]["index"] == [0.125, 0.25, 0.375].index(at)
+    assert [st["scale"] for st in saved[-1]["grow"]["steps"]] == [s for s in (0.125, 0.25) if s < at]
+    resumed = grow(spec, time_limit=120, resume=saved[-1])
+    assert resumed.scale == whole.scale and not resumed.interrupted
+    assert [(st["scale"], st["verdict"]) for st in resumed.steps] == [(st["scale"], st["verdict"]) for st in whole.steps]
+    rec, final = resumed.certificate(seed=0)
+    assert final.report.certified and rec.domain_scale == 0.25, final.report.reason
+    # interrupted at 0.375, the certified 0.25 comes from the checkpoint's record, verified afresh
+    assert (resumed.result is None) == (at == 0.375)
+
+
+def test_the_cli_resumes_a_grown_run_and_reports_the_whole_run(tmp_path):
+    from ccmcert.artifact import save as save_checkpoint
+    from ccmcert.grow import grow
+
+    system, out = tmp_path / "cubic.yaml", tmp_path / "cubic.pt"
+    system.write_text(TRAINED)
+    spec = loads_system(TRAINED, str(system))
+    saved, stop = [], StopAtScale(0.375)
+    grow(spec, progress=stop, should_stop=stop, checkpoint=saved.append)
+    save_checkpoint({**saved[-1], "system_yaml": spec.source}, tmp_path / "cubic.ckpt.pt")  # as `train` writes it
+    r = CliRunner().invoke(app, ["train", str(system), "-o", str(out), "--resume"])
+    assert r.exit_code == 0, r.output[-3000:]
+    text = " ".join(r.output.split())
+    assert "grown in" in text and "over 3 scales" in text and "0.375: FALSIFIED" in text, text[-2000:]
+    assert "the certified sub-box of X: x in [-0.5, 0.5]" in text
+    assert load_certificate(out).record.domain_scale == 0.25 and not (tmp_path / "cubic.ckpt.pt").exists()
+
+
+def test_a_grown_runs_progress_lines_name_the_scale(tmp_path):
+    system = tmp_path / "cubic.yaml"
+    system.write_text(TRAINED)
+    r = CliRunner().invoke(app, ["train", str(system), "-o", str(tmp_path / "c.pt")])
+    assert r.exit_code == 0, r.output[-3000:]
+    for s in ("0.125", "0.25", "0.375"):
+        assert f"training at scale {s} round 1" in r.output, r.output[-3000:]
