@@ -144,11 +144,15 @@ def test_every_leaf_of_every_shipped_file_is_read_exactly_or_refused(path):
     assert check_every_leaf(path.read_text(), path.name) > 10
 
 
-def test_a_folded_reading_would_be_caught():
-    # the walk's premise: CasADi and float64 do fold the cancelling expression to v - 1
-    assert float(ca.evalf(ca.SX(2) ** 53 + 1 - ca.SX(2) ** 53 - 1 + 0.3)) == 0.3 - 1 or \
-        float(ca.evalf(ca.SX(2) ** 53 + 1 - ca.SX(2) ** 53)) == 0.0
-    assert (2.0**53 + 1) - 2.0**53 == 0.0
+@pytest.mark.parametrize("v", [0.3, -2, 1e-6, 7])
+def test_a_folded_reading_would_be_caught(v):
+    # the walk's premise: the parser's CasADi expression folds the cancelling form to v - 1,
+    # and its exact value is v as written
+    from ccmcert.expressions import exact_constant, parse_expr
+
+    text = cancelling(v)
+    assert float(ca.evalf(parse_expr(text, {}, "x.yaml", "k"))) == v - 1
+    assert exact_constant(text, {}, "x.yaml", "k") == Fraction(repr(v) if isinstance(v, float) else v)
 
 
 # ----------------------------------------------------------------- the reproducers
@@ -178,8 +182,9 @@ def test_an_inexact_disturbance_matrix_is_enclosed_and_its_gain_covers_the_exact
     assert disturbance_gain(M, Interval(torch.tensor(lo), torch.tensor(hi))) >= exact_gain
 
 
-def test_the_domain_reproducer_covers_the_files_x():
-    text = f"""
+# the audit's domain: x1 reaches 1.1 exactly, 0.1 folded; x1 is unactuated and no controller
+# contracts for x1 > 0.225
+UNACTUATED = f"""
 name: unactuated
 states: [x1, x2]
 inputs: [u]
@@ -189,7 +194,10 @@ equilibrium: {{x: [0, 0]}}
 domain: {{x1: [-0.1, '{CANCEL} + 0.1'], x2: [-1, 1]}}
 certificate: {{rho: 0.1}}
 """
-    spec = loads_system(text, "domain.yaml")
+
+
+def test_the_domain_reproducer_covers_the_files_x():
+    spec = loads_system(UNACTUATED, "domain.yaml")
     hi = spec.domain[0, 1]
     assert Fraction(hi) >= Fraction(11, 10) > Fraction(math.nextafter(hi, -math.inf))  # outward, by one float
     lo = spec.domain[0, 0]
@@ -306,16 +314,6 @@ def test_the_tube_reproducer_certifies_the_true_gain(tmp_path):
 
 @pytest.mark.slow
 def test_the_domain_reproducer_is_not_certified_where_x_reaches_1_1(tmp_path):
-    text = f"""
-name: unactuated
-states: [x1, x2]
-inputs: [u]
-f: [-x1 + 2*x1**2, x1]
-g: [[0], [1]]
-equilibrium: {{x: [0, 0]}}
-domain: {{x1: [-0.1, '{CANCEL} + 0.1'], x2: [-1, 1]}}
-certificate: {{rho: 0.1}}
-"""
-    code, data = _train(tmp_path, text)
+    code, data = _train(tmp_path, UNACTUATED)
     assert code == 1 and data["verdict"] != "CERTIFIED", data["report"]["reason"]
     assert data["domain"]["x1"][1] >= 1.1  # the X the report states is the file's
