@@ -260,20 +260,24 @@ def train(
             _fail(exc)
     if ckpt.exists():
         ckpt.unlink()
-    report = final.report
-    effort = _effort(result, grown, rec)
+    _report_trained(spec, trained, scale, result, grown, rec, final, output, as_json)
+    raise typer.Exit(EXIT_OK if final.report.certified else EXIT_NOT_CERTIFIED)
+
+
+def _report_trained(spec, trained, scale, result, grown, rec, final, output: Path, as_json: bool) -> None:
+    """train's result, as JSON or for a person (the whole grown run's effort in the header)."""
+    report, effort = final.report, _effort(result, grown, rec)
     if as_json:
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
                      "domain": render.domain_json(spec.states, trained.domain),
                      "checks": [dataclasses.asdict(c) for c in final.checks],
                      "c1": rec.c1, "c2": rec.c2, "eta": rec.eta, **effort,
                      "grow": None if grown is None else {"scale": scale, "steps": list(grown.steps)}})
-    else:
-        header = (f"{spec.name}: grown in {effort['seconds']:.1f} s, {effort['rounds']} rounds over "
-                  f"{len(grown.steps)} scales") if grown is not None else \
-            f"{spec.name}: trained in {effort['seconds']:.1f} s, {effort['rounds']} rounds"
-        _print_trained(spec, effort, header, report, scale, trained, output, (rec.training or {}).get("rounds", 0))
-    raise typer.Exit(EXIT_OK if report.certified else EXIT_NOT_CERTIFIED)
+        return
+    header = (f"{spec.name}: grown in {effort['seconds']:.1f} s, {effort['rounds']} rounds over "
+              f"{len(grown.steps)} scales") if grown is not None else \
+        f"{spec.name}: trained in {effort['seconds']:.1f} s, {effort['rounds']} rounds"
+    _print_trained(spec, effort, header, report, scale, trained, output, (rec.training or {}).get("rounds", 0))
 
 
 def _effort(result, grown, rec) -> dict:
@@ -526,7 +530,7 @@ EXIT_ABORTED = 130  # click's exit for a KeyboardInterrupt inside a command (its
 def main() -> None:
     """The command line; Ctrl-C (or SIGTERM, ccmcert.__main__) outside `train`'s stop flag ends it
     with "interrupted" and exit 1, wherever it lands."""
-    from .__main__ import exit_interrupted
+    from ._interrupt import exit_interrupted
 
     try:
         app()

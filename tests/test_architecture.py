@@ -21,7 +21,7 @@ LAYERS = {
     "design": ["lqr", "synthesis", "obstruction", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["objective", "train", "grow", "simulate", "figures", "codegen", "export"],
-    "interface": ["render", "cli", "__init__", "__main__"],
+    "interface": ["_interrupt", "render", "cli", "__init__", "__main__"],
 }
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}
 
