@@ -115,7 +115,10 @@ def _print_json(data) -> None:
     sys.stdout.write(json.dumps(clean(json.loads(json.dumps(data, default=_json_default))), indent=2) + "\n")
 
 
-def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
+def _load_spec(path: Path, method: Optional[str], rho: Optional[str]):
+    """The system file, with --method and --rho written into its certificate section (the
+    certificate embeds the text it certifies); --rho as typed, so that its decimal is read
+    exactly like the file's own numbers (ccmcert.stated)."""
     from .spec import METHODS, load_system
 
     spec = load_system(path)
@@ -125,18 +128,20 @@ def _load_spec(path: Path, method: Optional[str], rho: Optional[float]):
             raise CcmcertError(f"--method {method!r}: allowed: {', '.join(METHODS)}")
         changes["method"] = method
     if rho is not None:
-        if not (math.isfinite(rho) and rho > 0):
+        try:
+            ok = math.isfinite(float(rho)) and float(rho) > 0
+        except ValueError:
+            ok = False
+        if not ok:
             raise CcmcertError(f"--rho {rho!r}: must be a positive number")
-        changes["rho"] = rho
+        changes["rho"] = rho.strip()
     if changes:
-        # The certificate embeds the system text it certifies, so the override goes into the text.
-        import yaml
-
         from .spec import loads_system
-        data = yaml.safe_load(spec.source)
+        from .stated import dump_yaml, load_yaml
+        data = load_yaml(spec.source)
         data["certificate"] = {**(data.get("certificate") or {}), **changes}
         flags = " ".join(f"--{k} {v}" for k, v in changes.items())
-        text = f"# {path}, with {flags} from the command line\n" + yaml.safe_dump(data, sort_keys=False)
+        text = f"# {path}, with {flags} from the command line\n" + dump_yaml(data)
         spec = loads_system(text, str(path))
     return spec
 
@@ -195,7 +200,8 @@ def train(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Certificate file to write [default: NAME.pt]."),
     method: Optional[str] = typer.Option(None, "--method", help="box (branch-and-bound region certificate, the default) "
                                          "or thm2 (the paper's Theorem 2, corrected). Overrides certificate.method."),
-    rho: Optional[float] = typer.Option(None, "--rho", help="Contraction rate; overrides certificate.rho."),
+    rho: Optional[str] = typer.Option(None, "--rho", help="Contraction rate; overrides certificate.rho (its decimal "
+                                      "read exactly, rounded up)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, samples)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds of training before the final "
                                                "verification [default: train.time_limit]."),

@@ -41,13 +41,15 @@ _BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: l
 
 class Stated(float):
     """A number as the file wrote it: the float64 nearest its decimal, which f and g use, with the
-    decimal's exact value in `exact` (ccmcert.stated reads every other field from it)."""
+    decimal's exact value in `exact` (ccmcert.stated reads every other field from it) and, for a
+    YAML number, its text."""
 
     exact: Fraction
+    text: str | None
 
-    def __new__(cls, value: float, exact: Fraction):
+    def __new__(cls, value: float, exact: Fraction, text: str | None = None):
         obj = super().__new__(cls, value)
-        obj.exact = exact
+        obj.exact, obj.text = exact, text
         return obj
 
 
@@ -79,7 +81,7 @@ def parse_tree(text: Any, path: str, key: str) -> ast.AST:
             raise SpecError(path, key, f"number {shown(text)} is too large") from None
         if not math.isfinite(value):
             raise SpecError(path, key, f"value {shown(text)} is not finite")
-        return ast.Expression(ast.Constant(text if isinstance(text, Stated) else value))
+        return ast.Expression(ast.Constant(text if isinstance(text, (Stated, int)) else value))  # as written
     if not isinstance(text, str):
         raise SpecError(path, key, f"expected a number or an expression, got {type(text).__name__} {shown(text)}")
     src = text.strip()
@@ -183,90 +185,6 @@ def build(tree: ast.AST, names: dict[str, Any], path: str, key: str, text: Any =
         raise SpecError(path, key, f"expression {shown(_source(text))} is nested too deeply") from None
 
 
-def exact_constant(text: Any, params: dict, path: str, key: str) -> Fraction | mpmath.mpf:
-    """A constant expression's exact value: its numbers as the decimals the file wrote (`Stated`),
-    pi and e as the real constants, its parameters at the values in `params` (a Fraction, an mpf
-    or a float each). A Fraction
-    where the expression uses + - * / and integer powers only (exact), else an mpf from mpmath at
-    60 and at 240 digits, which must agree to 1e-40 relative (a cancellation deeper than that is
-    refused). The expression must already have parsed (parse_expr names its errors)."""
-    tree = parse_tree(text, path, key)
-    params = {"pi": mpmath.pi, "e": mpmath.e, **params}  # the true constants, not their floats
-    rational = _rational(tree, params)
-    if rational is not None:
-        return rational
-    values = []
-    for digits in (FAITHFUL_DIGITS, 4 * FAITHFUL_DIGITS):
-        with mpmath.workdps(digits):
-            try:
-                v, _ = _exact(tree, {p: _mp(x) for p, x in params.items()}, frozenset(), [mpmath.mpf(0)], _mp_literal)
-            except _Undefined:
-                raise SpecError(path, key, f"{shown(_source(text))} has no real value") from None
-            values.append(+v)
-    with mpmath.workdps(4 * FAITHFUL_DIGITS):
-        if abs(values[0] - values[1]) > mpmath.mpf(10) ** -40 * abs(values[1]):
-            raise SpecError(path, key, f"{shown(_source(text))} cancels too deeply to be resolved "
-                            f"({mpmath.nstr(values[0], 6)} at {FAITHFUL_DIGITS} digits, {mpmath.nstr(values[1], 6)} "
-                            f"at {4 * FAITHFUL_DIGITS}): simplify it")
-    return values[1]
-
-
-def _mp(v) -> mpmath.mpf:
-    """A value at the current mpmath precision."""
-    return mpmath.mpf(v.numerator) / v.denominator if isinstance(v, Fraction) else mpmath.mpf(v)
-
-
-def _mp_literal(value: int | float) -> mpmath.mpf:
-    return _mp(literal_value(value))
-
-
-def _mp_float(value: int | float) -> mpmath.mpf:
-    return mpmath.mpf(float(value))
-
-
-_RATIONAL_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
-                 ast.Div: lambda a, b: a / b}
-
-
-def _rational(node: ast.AST, values: dict) -> Fraction | None:
-    """The exact value of a tree of numbers (as written), names whose values are Fractions, + - * /
-    and integer powers (None for anything else, or a division by zero)."""
-    if isinstance(node, ast.Expression):
-        return _rational(node.body, values)
-    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
-        return literal_value(node.value)
-    if isinstance(node, ast.Name):
-        v = values.get(node.id, Fraction(CONSTANTS[node.id]) if node.id in CONSTANTS else None)
-        return v if isinstance(v, Fraction) else None
-    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
-        v = _rational(node.operand, values)
-        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
-    if isinstance(node, ast.BinOp):
-        a, b = _rational(node.left, values), _rational(node.right, values)
-        if a is None or b is None:
-            return None
-        if isinstance(node.op, ast.Pow):
-            if b.denominator != 1 or abs(b) > 64 or (a == 0 and b < 0):
-                return None
-            return a ** int(b)
-        if isinstance(node.op, ast.Div) and b == 0:
-            return None
-        op = _RATIONAL_OPS.get(type(node.op))
-        return None if op is None else op(a, b)
-    return None
-
-
-def inner_float(value: mpmath.mpf, upward: bool) -> float:
-    """The float64 nearest `value` on its inner side: the smallest float >= value (upward) or the
-    largest <= value."""
-    v = float(value)
-    if upward and mpmath.mpf(v) < value:
-        v = math.nextafter(v, math.inf)
-    elif not upward and mpmath.mpf(v) > value:
-        v = math.nextafter(v, -math.inf)
-    return v
-
-
 def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
     """Parse one expression (a YAML number or string) into CasADi SX (module docstring)."""
     return build(parse_tree(text, path, key), names, path, key, text)
@@ -284,30 +202,30 @@ class _Undefined(Exception):
     pass
 
 
-def _exact(node: ast.AST, values: dict, states: frozenset, peak: list, literal=_mp_float) -> tuple[mpmath.mpf, bool]:
-    """The tree's value at the current mpmath precision, every constant `literal` of it (the
-    float64 the parser makes of it, as f and g use it, by default), and whether it depends on the states; the largest magnitude of a sub-expression
+def _exact(node: ast.AST, values: dict, states: frozenset, peak: list) -> tuple[mpmath.mpf, bool]:
+    """The tree's value at the current mpmath precision, every constant the float64 the parser
+    makes of it (as f and g use it), and whether it depends on the states; the largest magnitude of a sub-expression
     that does goes to peak[0] (the scale at which the folding must be exact). _Undefined where a
     real result does not exist."""
     if isinstance(node, ast.Expression):
-        return _exact(node.body, values, states, peak, literal)
+        return _exact(node.body, values, states, peak)
     dep = False
     if isinstance(node, ast.Constant):
-        v = literal(node.value)
+        v = mpmath.mpf(float(node.value))
     elif isinstance(node, ast.Name):
         v, dep = (values[node.id] if node.id in values else mpmath.mpf(CONSTANTS[node.id])), node.id in states
     elif isinstance(node, ast.UnaryOp):
-        v, dep = _exact(node.operand, values, states, peak, literal)
+        v, dep = _exact(node.operand, values, states, peak)
         v = -v if isinstance(node.op, ast.USub) else v
     elif isinstance(node, ast.BinOp):
-        (a, da), (b, db) = _exact(node.left, values, states, peak, literal), _exact(node.right, values, states, peak, literal)
+        (a, da), (b, db) = _exact(node.left, values, states, peak), _exact(node.right, values, states, peak)
         if isinstance(node.op, ast.Div) and b == 0:
             raise _Undefined
         if isinstance(node.op, ast.Pow) and ((a < 0 and not mpmath.isint(b)) or (a == 0 and b < 0)):
             raise _Undefined
         v, dep = _BINOPS[type(node.op)](a, b), da or db
     else:  # a call: the builder admitted only FUNCTIONS
-        a, dep = _exact(node.args[0], values, states, peak, literal)
+        a, dep = _exact(node.args[0], values, states, peak)
         if (node.func.id == "log" and a <= 0) or (node.func.id == "sqrt" and a < 0):
             raise _Undefined
         v = _MP_FUNCTIONS[node.func.id](a)

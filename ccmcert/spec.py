@@ -28,7 +28,7 @@ from .compile import CompiledExpr
 from .errors import SpecError, shown
 from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_tree
 from .interval import Interval
-from .stated import Toward, enclosure, load_yaml, number, rounded, setting, value
+from .stated import Toward, enclosure, load_yaml, negative, number, rounded, setting, value
 
 MAX_LAYERS, MAX_WIDTH = 16, 4096
 _RESERVED = set(FUNCTIONS) | set(CONSTANTS)
@@ -102,6 +102,7 @@ def build_config(cls, data: Any, path: str, section: str):
             if not isinstance(v, bool):
                 raise SpecError(path, where, f"expected true or false, got {shown(v)}")
         elif isinstance(default, (int, float)):
+            raw = v
             if isinstance(v, str):  # YAML 1.1 reads 1e-6 (no dot) as a string
                 try:
                     v = float(v)
@@ -113,7 +114,7 @@ def build_config(cls, data: Any, path: str, section: str):
                 raise SpecError(path, where, f"expected a finite number, got {shown(v)}")
             if isinstance(default, int) and not float(v).is_integer():
                 raise SpecError(path, where, f"expected an integer, got {shown(v)}")
-            v = setting(v, _ROUNDED[section, k]) if (section, k) in _ROUNDED else type(default)(v)
+            v = setting(raw, _ROUNDED[section, k]) if (section, k) in _ROUNDED else type(default)(v)
             if v < 0 or (v == 0 and k not in _ZERO_ALLOWED):
                 raise SpecError(path, where, f"must be {'non-negative' if k in _ZERO_ALLOWED else 'positive'}, got {shown(v)}")
         elif isinstance(default, str):
@@ -530,9 +531,8 @@ def _enclosed(raw: Any, size: int, exact: dict, path: str, key: str) -> tuple[np
     """A vector of the file: its nearest floats and its enclosure (size, 2) (ccmcert.stated)."""
     if not isinstance(raw, list) or len(raw) != size:
         raise SpecError(path, key, f"expected {size} values, got {shown(raw)}")
-    box = np.array([enclosure(e, exact, path, f"{key}[{i}]") for i, e in enumerate(raw)]).reshape(size, 2)
-    near = np.array([number(e, exact, path, f"{key}[{i}]", Toward.NEAREST) for i, e in enumerate(raw)])
-    return near, box
+    read = np.array([enclosure(e, exact, path, f"{key}[{i}]") for i, e in enumerate(raw)]).reshape(size, 3)
+    return read[:, 1].copy(), read[:, [0, 2]].copy()
 
 
 def _equilibrium(raw: Any, f: ca.SX, g: ca.SX, x: ca.SX, domain: np.ndarray, exact: dict,
@@ -632,13 +632,14 @@ def _disturbance(raw: Any, n: int, exact: dict, path: str, uncertain: dict) -> d
     for row, row_keys in zip(E, keys):
         for e, key in zip(row, row_keys):
             _refuse_uncertain_names(e, uncertain, path, key)
-    box = np.array([[enclosure(e, exact, path, key) for e, key in zip(row, row_keys)] for row, row_keys in zip(E, keys)])
-    matrix = np.array([[number(e, exact, path, key, Toward.NEAREST) for e, key in zip(row, row_keys)]
-                       for row, row_keys in zip(E, keys)])
-    bound = _stated(raw["bound"], exact, uncertain, path, "disturbance.bound", Toward.UP)
-    if bound < 0:
-        raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(raw['bound'])}")
-    return {"matrix": matrix, "enclosure": (box[..., 0], box[..., 1]), "bound": bound}
+    read = np.array([[enclosure(e, exact, path, key) for e, key in zip(row, row_keys)] for row, row_keys in zip(E, keys)])
+    w = raw["bound"]
+    _refuse_uncertain_names(w, uncertain, path, "disturbance.bound")
+    bound = value(w, exact, path, "disturbance.bound")
+    if negative(bound):
+        raise SpecError(path, "disturbance.bound", f"must be non-negative, got {shown(w)}")
+    return {"matrix": read[..., 1].copy(), "enclosure": (read[..., 0].copy(), read[..., 2].copy()),
+            "bound": rounded(bound, Toward.UP)}
 
 
 def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray, path: str):

@@ -1,11 +1,14 @@
 """Every number a system file states, read at its exact value and rounded the way that keeps the
 claim sound, in one place (docs/systems.md, "Numbers").
 
-The YAML is read with `LOADER`, which keeps each float's decimal as written (`Stated`); an
-expression's literals keep theirs too (ccmcert.expressions). `number` evaluates a field exactly
-(rational arithmetic, or mpmath at two precisions that must agree) and rounds it to a float64 in
-the field's direction; a value that cannot be resolved, is not finite or is not a constant is a
-SpecError naming the file, the key and the value. Nothing is ever folded in float64 first.
+The YAML is read with `load_yaml`, which keeps each float's decimal as written (`Stated`), and
+written back (a --rho override) with `dump_yaml`, which writes those decimals again; an
+expression's literals and integers keep their values too (ccmcert.expressions). `number`
+evaluates a field exactly (ccmcert.exact: a Fraction, or a rigorous enclosure within three
+floats) and rounds it to a float64 in the field's direction; a value that cannot be resolved,
+is not finite or is not a constant is a SpecError naming the file, the key and the value.
+Nothing is ever folded in float64 first. YAML 1.1 reads 017 as octal (15) and 1e-6 (no dot) as
+a string, which the fields that take expressions read as the number it spells.
 
 The directions, by what each field means to a claim:
 
@@ -29,12 +32,11 @@ from fractions import Fraction
 from typing import Any
 
 import casadi as ca
-import mpmath
 import yaml
 
 from .errors import SpecError, shown
-from .expressions import Stated, exact_constant, parse_expr
-
+from .exact import Interval, endpoints, exact_value
+from .expressions import Stated, parse_expr
 
 _MAX = Fraction(sys.float_info.max)
 
@@ -53,59 +55,85 @@ class _Loader(yaml.SafeLoader):
 
 
 def _stated_float(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> float:
-    value = loader.construct_yaml_float(node)
-    if not math.isfinite(value):
-        return value
-    text = str(loader.construct_scalar(node)).replace("_", "").lower()
-    sign = -1 if text.startswith("-") else 1
-    text = text.lstrip("+-")
-    if ":" in text:  # YAML 1.1 base 60: 190:20:30.15
+    """PyYAML's float, and the exact value of the same text, read the way PyYAML reads it (one
+    sign, underscores dropped, base 60 with ':'); a text the two read differently is refused."""
+    raw = str(loader.construct_scalar(node))
+    try:
+        value = loader.construct_yaml_float(node)
+        if not math.isfinite(value):
+            return value
+        text = raw.replace("_", "").lower()
+        sign = -1 if text[:1] == "-" else 1
+        text = text[1:] if text[:1] in "+-" else text
         exact = Fraction(0)
-        for part in text.split(":"):
+        for part in text.split(":"):  # YAML 1.1 base 60: 190:20:30.15
             exact = 60 * exact + Fraction(part)
-    else:
-        exact = Fraction(text)
-    return Stated(value, sign * exact)
+        exact = sign * exact
+    except (ValueError, ZeroDivisionError):
+        exact, value = None, None
+    if exact is None or float(exact) != value:
+        raise yaml.constructor.ConstructorError(None, None, f"{raw!r} is not a number this reader can take exactly",
+                                                node.start_mark)
+    return Stated(value, exact, raw)
 
 
 _Loader.add_constructor("tag:yaml.org,2002:float", _stated_float)
-LOADER = _Loader
+
+
+class _Dumper(yaml.SafeDumper):
+    """yaml.SafeDumper that writes a `Stated` float as the text it was read from."""
+
+
+def _stated_text(dumper: yaml.SafeDumper, v: Stated) -> yaml.ScalarNode:
+    if v.text is None:  # made from an expression's literal: its exact decimal is not kept as text
+        return dumper.represent_float(float(v))
+    return dumper.represent_scalar("tag:yaml.org,2002:float", v.text)
+
+
+_Dumper.add_representer(Stated, _stated_text)
 
 
 def load_yaml(text: str) -> Any:
     """yaml.safe_load with the floats' decimals kept (`Stated`)."""
-    return yaml.load(text, Loader=LOADER)  # noqa: S506 (a SafeLoader subclass: no tag builds objects)
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader subclass: no tag builds objects)
+
+
+def dump_yaml(data: Any) -> str:
+    """yaml.safe_dump that writes each `Stated` number as the file wrote it (nothing folded)."""
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False)
 
 
 # ------------------------------------------------------------------- rounding
 
 
-def rounded(value: Fraction | mpmath.mpf, toward: Toward) -> float:
-    """`value` as a float64 in the direction `toward`. A Fraction is exact; an mpf (a value with a
-    transcendental function, accurate far beyond 1e-40) is first moved 1e-100 of itself outward
-    in that direction, so that the float lands on the right side of the true value."""
+def rounded(value: Fraction | Interval, toward: Toward) -> float:
+    """`value` as a float64 in the direction `toward`: a Fraction exactly; an enclosure
+    (ccmcert.exact) from its lower end down, its upper end up, or its midpoint to the nearest."""
     if isinstance(value, Fraction):
-        v = float(value)  # correctly rounded
-        exact, cmp = value, Fraction
-    else:
-        with mpmath.workdps(240):
-            nudge = abs(value) * mpmath.mpf(10) ** -100
-            exact = value + nudge if toward is Toward.UP else value - nudge if toward is Toward.DOWN else value
-            v = float(exact)
-        cmp = mpmath.mpf
-    if toward is Toward.UP and cmp(v) < exact:
+        return _round(value, toward)
+    lo, hi = endpoints(value)
+    if toward is Toward.DOWN:
+        return _round(lo, toward)
+    if toward is Toward.UP:
+        return _round(hi, toward)
+    return _round((lo + hi) / 2, toward)
+
+
+def _round(q: Fraction, toward: Toward) -> float:
+    v = float(q)  # correctly rounded
+    if toward is Toward.UP and Fraction(v) < q:
         v = math.nextafter(v, math.inf)
-    elif toward is Toward.DOWN and cmp(v) > exact:
+    elif toward is Toward.DOWN and Fraction(v) > q:
         v = math.nextafter(v, -math.inf)
     return v
 
 
 def _model_values(exact: dict) -> dict:
     """The parameters as the CasADi constants f and g are built from (their nearest floats)."""
-    return {p: ca.SX(rounded(v, Toward.NEAREST) if not isinstance(v, float) else v) for p, v in exact.items()}
+    return {p: ca.SX(rounded(v, Toward.NEAREST)) for p, v in exact.items()}
 
 
-def value(raw: Any, exact: dict, path: str, key: str) -> Fraction | mpmath.mpf:
+def value(raw: Any, exact: dict, path: str, key: str) -> Fraction | Interval:
     """The exact value of a constant field (a number or an expression of the parameters, whose
     exact values `exact` holds). Named errors first (an unknown symbol, a state, an undefined
     value), then the value, which must be finite in float64's range."""
@@ -114,16 +142,15 @@ def value(raw: Any, exact: dict, path: str, key: str) -> Fraction | mpmath.mpf:
     expr = parse_expr(raw, _model_values(exact), path, key)
     if not expr.is_constant():
         raise SpecError(path, key, f"must be a constant, got {expr}")
-    v = exact_constant(raw, exact, path, key)
-    if not _in_range(v):
+    v = exact_value(raw, exact, path, key)
+    if not all(abs(e) <= _MAX for e in ((v,) if isinstance(v, Fraction) else endpoints(v))):
         raise SpecError(path, key, f"{shown(raw)} is out of the range of float64")
     return v
 
 
-def _in_range(v: Fraction | mpmath.mpf) -> bool:
-    if isinstance(v, Fraction):
-        return abs(v) <= _MAX
-    return bool(mpmath.isfinite(v)) and abs(v) <= mpmath.mpf(sys.float_info.max)
+def negative(v: Fraction | Interval) -> bool:
+    """Whether a value may be below 0 (an enclosure: its lower end)."""
+    return (v if isinstance(v, Fraction) else endpoints(v)[0]) < 0
 
 
 def number(raw: Any, exact: dict, path: str, key: str, toward: Toward, infinite: bool = False) -> float:
@@ -135,15 +162,16 @@ def number(raw: Any, exact: dict, path: str, key: str, toward: Toward, infinite:
     return rounded(value(raw, exact, path, key), toward)
 
 
-def enclosure(raw: Any, exact: dict, path: str, key: str) -> tuple[float, float]:
-    """The floats just below and just above a field's exact value (equal where it is a float)."""
+def enclosure(raw: Any, exact: dict, path: str, key: str) -> tuple[float, float, float]:
+    """The floats just below, nearest and just above a field's exact value (one float, thrice,
+    where the value is a float)."""
     v = value(raw, exact, path, key)
-    return rounded(v, Toward.DOWN), rounded(v, Toward.UP)
+    return rounded(v, Toward.DOWN), rounded(v, Toward.NEAREST), rounded(v, Toward.UP)
 
 
 def setting(raw: int | float | str, toward: Toward) -> float:
     """A number of a settings section that build_config has taken as a finite number (a YAML
-    number, or a string such as 1e-6 that YAML 1.1 leaves unread), from its decimal, rounded."""
+    number, or a string such as 3e-1 that YAML 1.1 leaves unread), from its decimal, rounded."""
     if isinstance(raw, str):
         return rounded(Fraction(raw.strip().replace("_", "")), toward)
     return rounded(raw.exact if isinstance(raw, Stated) else Fraction(raw), toward)

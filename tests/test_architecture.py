@@ -13,7 +13,7 @@ PKG = Path(__file__).resolve().parents[1] / "ccmcert"
 
 # docs/architecture.md, "Layers": a module imports only modules of its own layer or below.
 LAYERS = {
-    "rules": ["_version", "errors", "_rounding", "interval", "affine", "activation", "compile", "expressions", "equilibrium",
+    "rules": ["_version", "errors", "_rounding", "interval", "affine", "activation", "compile", "expressions", "exact", "equilibrium",
               "definiteness", "stated"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from fractions import Fraction
 from pathlib import Path
 
@@ -148,11 +149,12 @@ def test_every_leaf_of_every_shipped_file_is_read_exactly_or_refused(path):
 def test_a_folded_reading_would_be_caught(v):
     # the walk's premise: the parser's CasADi expression folds the cancelling form to v - 1,
     # and its exact value is v as written
-    from ccmcert.expressions import exact_constant, parse_expr
+    from ccmcert.exact import exact_value
+    from ccmcert.expressions import parse_expr
 
     text = cancelling(v)
     assert float(ca.evalf(parse_expr(text, {}, "x.yaml", "k"))) == v - 1
-    assert exact_constant(text, {}, "x.yaml", "k") == Fraction(repr(v) if isinstance(v, float) else v)
+    assert exact_value(text, {}, "x.yaml", "k") == Fraction(repr(v) if isinstance(v, float) else v)
 
 
 # ----------------------------------------------------------------- the reproducers
@@ -251,11 +253,69 @@ def test_rho_is_rounded_up_from_its_decimal():
     assert Fraction(spec.certificate.rho) >= Fraction(3, 10) and spec.certificate.rho == math.nextafter(0.3, 1)
 
 
+def _domain_hi(expr: str) -> float:
+    return loads_system(PENDULUM.replace("omega: [-4, 4]", f"omega: [-4, '{expr}']"), "x.yaml").domain[1, 1]
+
+
+def test_a_small_term_is_not_lost_and_a_huge_argument_is_reduced_exactly():
+    # a point evaluation at 60 and at 240 digits agrees on 0 and on -0.159 here: both wrong
+    with mpmath.workdps(1500):
+        want_sin = mpmath.sin(mpmath.mpf(2) ** 1000 + 1)
+        want_exp = (mpmath.exp(mpmath.mpf(10) ** -300) - 1) * mpmath.mpf(10) ** 300 + 1
+    for expr, want in (("sin(2**1000 + 1)", want_sin), ("(exp(10**-300) - 1)*10**300 + 1", want_exp)):
+        hi = _domain_hi(expr)
+        with mpmath.workdps(1500):
+            assert mpmath.mpf(hi) >= want and mpmath.mpf(math.nextafter(hi, -math.inf)) < want, (expr, hi)
+
+
+def test_integers_are_read_exactly_and_nested_powers_are_enclosed():
+    N = 2**53 + 1
+    spec = loads_system(PENDULUM.replace("omega: [-4, 4]", f"omega: [-{N}, {N}]")
+                        + f"disturbance: {{matrix: [[0], [{N}]], bound: {N}}}\n", "n.yaml")
+    assert Fraction(spec.domain[1, 1]) >= N and Fraction(spec.domain[1, 0]) <= -N
+    lo, hi = spec.disturbance["enclosure"]
+    assert Fraction(lo[1, 0]) <= N <= Fraction(hi[1, 0]) and Fraction(spec.disturbance["bound"]) >= N
+    hi = _domain_hi("((((1.0000001)**64)**64)**64)**64")  # 1.0000001^(2^24): an exact power of 10^8 digits
+    with mpmath.workdps(60):
+        want = mpmath.mpf("1.0000001") ** (2**24)
+        assert mpmath.mpf(hi) >= want and mpmath.mpf(math.nextafter(hi, -math.inf)) < want
+
+
+def test_rho_spelled_the_yaml_1_1_way_and_a_command_line_override_are_read_from_their_decimals(tmp_path):
+    from ccmcert.cli import _load_spec
+
+    for spelled in ("3e-1", "30e-2", "0.3"):
+        spec = loads_system(PENDULUM.replace("rho: 0.5", f"rho: {spelled}"), "rho.yaml")
+        assert spec.certificate.rho == math.nextafter(0.3, 1), spelled
+    system = tmp_path / "s.yaml"
+    system.write_text(PENDULUM.replace("omega: [-4, 4]", "omega: [-4, 0.1000000000000000056]"))
+    spec = _load_spec(system, None, "3e-1")
+    assert spec.certificate.rho == math.nextafter(0.3, 1)
+    assert Fraction(spec.domain[1, 1]) >= Fraction("0.1000000000000000056")  # the override folded nothing
+
+
+@pytest.mark.parametrize("text, where", [
+    ("omega: [!!float '+-4', 4]", None),               # PyYAML's -4, and the exact value's
+    ("omega: [!!float 'abc', 4]", "(yaml)"),
+    ("omega: [-4, 4]\ndisturbance: {matrix: [[0], [1]], bound: '-1e-400'}", "disturbance.bound"),
+])
+def test_odd_numbers_are_read_as_pyyaml_reads_them_or_refused(text, where):
+    full = PENDULUM.replace("omega: [-4, 4]", text)
+    if where is None:
+        assert loads_system(full, "o.yaml").domain[1, 0] == -4.0
+    else:
+        with pytest.raises(SpecError, match=re.escape(where)):
+            loads_system(full, "o.yaml")
+
+
 def test_a_value_no_precision_resolves_is_refused_with_the_file_and_key():
-    # 5e-201, which 60 digits see as -1e-100
-    text = PENDULUM.replace("omega: [-4, 4]", "omega: [-4, 'exp(1e-100) - 1 - 1e-100']")
-    with pytest.raises(SpecError, match=r"x\.yaml: domain\.omega: .*cancels too deeply"):
+    # tan at the real pi/2 has no value (float64 folds it to 1.6e16)
+    text = PENDULUM.replace("omega: [-4, 4]", "omega: [-4, 'tan(pi/2)']")
+    with pytest.raises(SpecError, match=r"x\.yaml: domain\.omega: 'tan\(pi/2\)' has no real value"):
         loads_system(text, "x.yaml")
+    # a cancellation to exactly 0 is pinned, to within the two smallest subnormals about 0
+    text = PENDULUM.replace("omega: [-4, 4]", "omega: [-4, 'sqrt(2)**2 - 2']")
+    assert 0 < loads_system(text, "x.yaml").domain[1, 1] <= 5e-324
 
 
 # ----------------------------------------------------------------- the rounding itself
@@ -270,13 +330,20 @@ def test_rounded_brackets_every_rational(q):
     assert near in (down, up)
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False), st.integers(1, 40))
-def test_rounded_brackets_transcendental_values(x, k):
-    with mpmath.workdps(240):
-        v = mpmath.sin(mpmath.mpf(x)) * k + mpmath.exp(mpmath.mpf(k) / 7)
-        down, up = rounded(v, Toward.DOWN), rounded(v, Toward.UP)
-        assert mpmath.mpf(down) <= v <= mpmath.mpf(up)
+@settings(max_examples=60, deadline=None)
+@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False), st.integers(1, 40),
+       st.sampled_from(["sin", "cos", "atan", "tanh", "sinh", "exp"]))
+def test_rounded_brackets_transcendental_values(x, k, fn):
+    from ccmcert.exact import exact_value
+
+    arg = f"{x!r}/{10**6}"  # within exp's and sinh's range
+    v = exact_value(f"{fn}({arg})*{k} + exp({k}/7)", {}, "t.yaml", "k")
+    down, up = rounded(v, Toward.DOWN), rounded(v, Toward.UP)
+    with mpmath.workdps(300):
+        want = getattr(mpmath, fn)(mpmath.mpf(Fraction(repr(x)).numerator) / Fraction(repr(x)).denominator / 10**6) * k \
+            + mpmath.exp(mpmath.mpf(k) / 7)
+        assert mpmath.mpf(down) <= want <= mpmath.mpf(up)
+        assert up <= math.nextafter(math.nextafter(down, math.inf), math.inf)  # pinned to three floats
 
 
 def test_the_loader_keeps_decimals_as_written():

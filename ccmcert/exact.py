@@ -1,0 +1,241 @@
+"""The exact value of a constant expression of a system file, for ccmcert.stated to round.
+
+Its numbers are the decimals the file wrote (expressions.Stated) and its integers themselves,
+pi and e the real constants. Where the expression uses + - * / and integer powers only, the
+value is a Fraction: exact. Otherwise it is an enclosure by rigorous interval arithmetic
+(mpmath.iv, outward rounding on every operation) at PRECISIONS digits in turn, the first that
+pins the value between at most three consecutive float64 numbers; one that no precision pins (a
+cancellation to 0, a pole, a logarithm of a negative number) is refused with the file, the key
+and the value. A point evaluation at high precision is not enough: it can lose a small term
+entirely and agree with itself at two precisions ((exp(1e-300) - 1) * 1e300 is 1, not 0).
+
+mpmath's interval context has no atan, sinh, cosh or tanh: the last three are written with exp
+(rigorous), atan is monotone and takes its end points from mpmath.atan at 30 more digits,
+widened by 10^-(digits - 5) relative (mpmath's functions are accurate to a few units of the
+working precision).
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from fractions import Fraction
+from typing import Any
+
+import mpmath
+from mpmath import iv
+
+from .errors import SpecError, shown
+from .expressions import literal_value, parse_tree
+
+PRECISIONS = (60, 300, 1500)  # decimal digits of the interval evaluations, tried in turn
+MAX_POWER_BITS = 1 << 15      # an exact power whose numerator or denominator would be longer is enclosed instead
+Interval = mpmath.ctx_iv.ivmpf
+_RATIONAL_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
+                 ast.Div: lambda a, b: a / b}
+_IV_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
+           ast.Div: lambda a, b: a / b}
+
+
+class _Unresolved(Exception):
+    """The enclosure at this precision is not a finite real interval."""
+
+
+def exact_value(text: Any, params: dict, path: str, key: str) -> Fraction | Interval:
+    """The value of a constant expression (module docstring): a Fraction, or an interval that
+    holds the real value and lies within three consecutive floats. `params` maps the exact
+    parameters to their values (Fractions or intervals). The expression must already have
+    parsed (parse_expr names its errors)."""
+    tree = parse_tree(text, path, key)
+    rational = _rational(tree, params)
+    if rational is not None:
+        return rational
+    old, found = iv.dps, None
+    try:
+        for digits in PRECISIONS:
+            iv.dps = digits
+            try:
+                found = _interval(tree, params, digits)
+            except (_Unresolved, ZeroDivisionError, ValueError, ArithmeticError):
+                found = None
+                continue
+            if pinned(found):
+                return found
+    finally:
+        iv.dps = old
+    what = "has no real value, or cancels too deeply to be resolved" if found is None else \
+        f"cancels too deeply to be resolved (enclosed in {_shown(found)} at {PRECISIONS[-1]} digits)"
+    raise SpecError(path, key, f"{shown(_text(text))} {what}: simplify it")
+
+
+def endpoints(v: Interval) -> tuple[Fraction, Fraction]:
+    """An interval's end points, exactly (from their raw tuples: an mpf made of one would be
+    rounded to mpmath's working precision)."""
+    return tuple(_fraction(e) for e in v._mpi_)
+
+
+def pinned(v: Interval) -> bool:
+    """Finite, and at most three consecutive float64 numbers from its lower end's float below to
+    its upper end's float above."""
+    lo, hi = endpoints(v) if _finite(v) else (None, None)
+    if lo is None or abs(lo) > _MAX or abs(hi) > _MAX:
+        return False
+    below, above = _float_below(lo), _float_above(hi)
+    return above <= math.nextafter(math.nextafter(below, math.inf), math.inf)
+
+
+_MAX = Fraction(1.7976931348623157e308)
+
+
+def _finite(v: Interval) -> bool:
+    return all(_is_finite(e) for e in v._mpi_)
+
+
+def _is_finite(raw: tuple) -> bool:
+    """A raw mpf tuple (sign, mantissa, exponent, bits) of a finite number: mpmath codes 0 as
+    mantissa 0 with exponent 0 and the infinities and NaN as mantissa 0 with another exponent."""
+    return raw[1] != 0 or raw[2] == 0
+
+
+def _fraction(raw: tuple) -> Fraction:
+    """A raw mpf tuple's value, exactly."""
+    if not _is_finite(raw):
+        raise _Unresolved
+    sign, man, exp, _ = raw
+    return (-1) ** sign * Fraction(man) * Fraction(2) ** exp
+
+
+def _float_below(q: Fraction) -> float:
+    v = float(q)
+    return math.nextafter(v, -math.inf) if Fraction(v) > q else v
+
+
+def _float_above(q: Fraction) -> float:
+    v = float(q)
+    return math.nextafter(v, math.inf) if Fraction(v) < q else v
+
+
+def _shown(v: Interval) -> str:
+    lo, hi = endpoints(v)
+    return f"[{float(lo):.6g}, {float(hi):.6g}]"
+
+
+def _text(text: Any) -> str:
+    return text.strip() if isinstance(text, str) else repr(text)
+
+
+# ----------------------------------------------------------------- exact: + - * / and integer powers
+
+
+def _rational(node: ast.AST, values: dict) -> Fraction | None:
+    """The exact value of a tree of numbers (as written), names whose values are Fractions, + - * /
+    and integer powers (None for anything else, a division by zero or a power too long)."""
+    if isinstance(node, ast.Expression):
+        return _rational(node.body, values)
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
+        return literal_value(node.value)
+    if isinstance(node, ast.Name):
+        v = values.get(node.id)
+        return v if isinstance(v, Fraction) else None
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        v = _rational(node.operand, values)
+        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
+    if isinstance(node, ast.BinOp):
+        a, b = _rational(node.left, values), _rational(node.right, values)
+        if a is None or b is None:
+            return None
+        if isinstance(node.op, ast.Pow):
+            return _power(a, b)
+        if isinstance(node.op, ast.Div) and b == 0:
+            return None
+        op = _RATIONAL_OPS.get(type(node.op))
+        return None if op is None else op(a, b)
+    return None
+
+
+def _power(a: Fraction, b: Fraction) -> Fraction | None:
+    if b.denominator != 1 or abs(b) > 64 or (a == 0 and b < 0):
+        return None
+    if max(a.numerator.bit_length(), a.denominator.bit_length()) * abs(int(b)) > MAX_POWER_BITS:
+        return None  # nested powers grow without bound: enclosed instead
+    return a ** int(b)
+
+
+# ----------------------------------------------------------------- enclosed: the rest
+
+
+def _interval(node: ast.AST, values: dict, digits: int) -> Interval:
+    """An enclosure of the tree's value at the current iv precision (`digits`)."""
+    if isinstance(node, ast.Expression):
+        return _interval(node.body, values, digits)
+    if isinstance(node, ast.Constant):
+        return _of(literal_value(node.value))
+    if isinstance(node, ast.Name):
+        if node.id in values:
+            v = values[node.id]
+            return _of(v) if isinstance(v, Fraction) else iv.mpf(v)
+        return {"pi": iv.pi, "e": iv.e}[node.id]
+    if isinstance(node, ast.UnaryOp):
+        v = _interval(node.operand, values, digits)
+        return -v if isinstance(node.op, ast.USub) else v
+    if isinstance(node, ast.BinOp):
+        a = _interval(node.left, values, digits)
+        if isinstance(node.op, ast.Pow):
+            return _interval_power(a, node.right, values, digits)
+        b = _interval(node.right, values, digits)
+        return _checked(_IV_OPS[type(node.op)](a, b))
+    return _call(node.func.id, _interval(node.args[0], values, digits), digits)
+
+
+def _of(q: Fraction) -> Interval:
+    return iv.mpf(q.numerator) / iv.mpf(q.denominator)
+
+
+def _checked(v: Interval) -> Interval:
+    if not _finite(v):
+        raise _Unresolved
+    return v
+
+
+def _interval_power(a: Interval, exponent: ast.AST, values: dict, digits: int) -> Interval:
+    k = _rational(exponent, values)
+    if k is not None and k.denominator == 1 and abs(k) <= 64:
+        if k < 0 and _contains_zero(a):
+            raise _Unresolved
+        return _checked(a ** int(k))
+    if not _positive(a):
+        raise _Unresolved  # a real power of a base that may be <= 0
+    return _checked(iv.exp(_interval(exponent, values, digits) * iv.log(a)))
+
+
+def _contains_zero(v: Interval) -> bool:
+    lo, hi = endpoints(v)
+    return lo <= 0 <= hi
+
+
+def _positive(v: Interval) -> bool:
+    return endpoints(v)[0] > 0
+
+
+def _call(name: str, a: Interval, digits: int) -> Interval:
+    if name in ("log", "sqrt") and not (_positive(a) if name == "log" else endpoints(a)[0] >= 0):
+        raise _Unresolved
+    if name in ("exp", "log", "sqrt", "sin", "cos", "tan"):
+        return _checked(getattr(iv, name)(a))
+    if name == "sinh":
+        return _checked((iv.exp(a) - iv.exp(-a)) / 2)
+    if name == "cosh":
+        return _checked((iv.exp(a) + iv.exp(-a)) / 2)
+    if name == "tanh":
+        return _checked(1 - 2 / (iv.exp(2 * a) + 1))
+    return _atan(a, digits)
+
+
+def _atan(a: Interval, digits: int) -> Interval:
+    """atan is increasing: its value at each end point, at 30 more digits, widened outward."""
+    with mpmath.workdps(digits + 30):
+        lo, hi = (mpmath.mpf(e) for e in a._mpi_)  # exact at this precision (the interval's is lower)
+        slack = mpmath.mpf(10) ** -(digits - 5)
+        f_lo, f_hi = mpmath.atan(lo), mpmath.atan(hi)
+        return iv.mpf([f_lo - abs(f_lo) * slack - mpmath.mpf(10) ** -(10 * digits),
+                       f_hi + abs(f_hi) * slack + mpmath.mpf(10) ** -(10 * digits)])
