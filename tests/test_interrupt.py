@@ -29,13 +29,20 @@ def _slow_system(tmp: Path) -> Path:
 WAIT = 600.0  # the most seconds a line may take to come, on the most loaded machine
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class _Run:
     """A `python -m ccmcert` process whose output a thread reads line by line."""
 
     def __init__(self, args, cwd):
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"}
+        # SIGINT as a terminal would deliver it: a test run started in the background of a script
+        # has it ignored, which the child would inherit (and Python then keeps ignoring it)
         self.proc = subprocess.Popen([sys.executable, "-m", "ccmcert", *map(str, args)], cwd=cwd, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     preexec_fn=_default_sigint)
         self.lines: queue.Queue = queue.Queue()
         self.seen: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
