@@ -2,17 +2,23 @@
 
 Its numbers are the decimals the file wrote (expressions.Stated) and its integers themselves,
 pi and e the real constants. Where the expression uses + - * / and integer powers only, the
-value is a Fraction: exact. Otherwise it is an enclosure by rigorous interval arithmetic
-(mpmath.iv, outward rounding on every operation) at PRECISIONS digits in turn, the first that
-pins the value between at most three consecutive float64 numbers; one that no precision pins (a
-cancellation to 0, a pole, a logarithm of a negative number) is refused with the file, the key
-and the value. A point evaluation at high precision is not enough: it can lose a small term
-entirely and agree with itself at two precisions ((exp(1e-300) - 1) * 1e300 is 1, not 0).
+value is a Fraction: exact. Otherwise it is an enclosure by interval arithmetic at PRECISIONS
+digits in turn, the first that pins the value between at most three consecutive float64
+numbers; one that no precision pins (a pole, a logarithm of a non-positive number, a value out
+of float64's range) is refused with the file, the key and the value. A cancellation to exactly
+0 is pinned to [-5e-324, 5e-324]. A point evaluation at high precision is not enough: it can
+lose a small term entirely and agree with itself at two precisions ((exp(1e-300) - 1) * 1e300 is
+1, not 0).
 
-mpmath's interval context has no atan, sinh, cosh or tanh: the last three are written with exp
-(rigorous), atan is monotone and takes its end points from mpmath.atan at 30 more digits,
-widened by 10^-(digits - 5) relative (mpmath's functions are accurate to a few units of the
-working precision).
+The arithmetic (+ - * /, integer powers) is mpmath.iv's, outward-rounded. Its elementary
+functions are not trusted: mpmath.iv.exp and iv.log round a point value computed with a few
+guard bits, which an independent review found to miss the true value by about 1e-70 at 60
+digits (cosh(2**-120) enclosed as [1, 1]). So every function is evaluated here: the monotone
+ones (exp, log, sqrt, sinh, tanh, atan; cosh on each side of 0) at their end points with
+mpmath at 30 more digits, and sin, cos and tan by mpmath.iv; every result is then widened by
+10^-(digits - 5) of its magnitude (mpmath's functions are accurate to a few units of the
+working precision: the slack is 10^35 of them), and, for the functions with a zero (log, sqrt,
+sinh, tanh, atan, sin, cos, tan), by 10^-(digits - 5) times (1 + |argument|) in absolute terms.
 """
 
 from __future__ import annotations
@@ -56,11 +62,12 @@ def exact_value(text: Any, params: dict, path: str, key: str) -> Fraction | Inte
             iv.dps = digits
             try:
                 found = _interval(tree, params, digits)
+                if pinned(found):
+                    return found
             except (_Unresolved, ZeroDivisionError, ValueError, ArithmeticError):
                 found = None
-                continue
-            if pinned(found):
-                return found
+    except (MemoryError, RecursionError, OverflowError):
+        raise SpecError(path, key, f"{shown(_text(text))} is too large to evaluate exactly: simplify it") from None
     finally:
         iv.dps = old
     what = "has no real value, or cancels too deeply to be resolved" if found is None else \
@@ -69,22 +76,29 @@ def exact_value(text: Any, params: dict, path: str, key: str) -> Fraction | Inte
 
 
 def endpoints(v: Interval) -> tuple[Fraction, Fraction]:
-    """An interval's end points, exactly (from their raw tuples: an mpf made of one would be
-    rounded to mpmath's working precision)."""
-    return tuple(_fraction(e) for e in v._mpi_)
+    """An interval's end points, exactly, from their raw tuples (an mpf made of one would be
+    rounded to mpmath's working precision); an end point below 2^-1100 in magnitude is moved
+    outward to 0 or +-2^-1100, where every float64 rounding of it is the same, so that a value
+    such as exp(-1e10) never becomes a Fraction of ten billion bits."""
+    lo, hi = v._mpi_
+    return _fraction(lo, outward=-1), _fraction(hi, outward=1)
 
 
 def pinned(v: Interval) -> bool:
     """Finite, and at most three consecutive float64 numbers from its lower end's float below to
     its upper end's float above."""
-    lo, hi = endpoints(v) if _finite(v) else (None, None)
-    if lo is None or abs(lo) > _MAX or abs(hi) > _MAX:
+    try:
+        lo, hi = endpoints(v)
+    except _Unresolved:
+        return False
+    if abs(lo) > _MAX or abs(hi) > _MAX:
         return False
     below, above = _float_below(lo), _float_above(hi)
     return above <= math.nextafter(math.nextafter(below, math.inf), math.inf)
 
 
 _MAX = Fraction(1.7976931348623157e308)
+_TINY_BITS, _HUGE_BITS = -1100, 1100  # 2^-1100 is below every float64 but 0; 2^1100 above them all
 
 
 def _finite(v: Interval) -> bool:
@@ -97,11 +111,21 @@ def _is_finite(raw: tuple) -> bool:
     return raw[1] != 0 or raw[2] == 0
 
 
-def _fraction(raw: tuple) -> Fraction:
-    """A raw mpf tuple's value, exactly."""
+def _fraction(raw: tuple, outward: int) -> Fraction:
+    """A raw mpf tuple's value, exactly; below 2^-1100 in magnitude, moved `outward` (-1: down,
+    1: up) to 0 or +-2^-1100; beyond 2^1100, _Unresolved (out of float64's range anyway)."""
     if not _is_finite(raw):
         raise _Unresolved
-    sign, man, exp, _ = raw
+    sign, man, exp, bits = raw
+    if man == 0:
+        return Fraction(0)
+    if exp + bits > _HUGE_BITS:
+        raise _Unresolved
+    if exp + bits < _TINY_BITS:
+        negative = sign == 1
+        if outward > 0:
+            return Fraction(0) if negative else Fraction(2) ** _TINY_BITS
+        return -Fraction(2) ** _TINY_BITS if negative else Fraction(0)
     return (-1) ** sign * Fraction(man) * Fraction(2) ** exp
 
 
@@ -116,8 +140,15 @@ def _float_above(q: Fraction) -> float:
 
 
 def _shown(v: Interval) -> str:
-    lo, hi = endpoints(v)
-    return f"[{float(lo):.6g}, {float(hi):.6g}]"
+    try:
+        lo, hi = endpoints(v)
+    except _Unresolved:
+        return "an interval beyond float64's range"
+    return f"[{_fmt(lo)}, {_fmt(hi)}]"
+
+
+def _fmt(q: Fraction) -> str:
+    return f"{float(q):.6g}" if abs(q) <= _MAX else ("-" if q < 0 else "") + "beyond 1.8e308"
 
 
 def _text(text: Any) -> str:
@@ -199,43 +230,57 @@ def _checked(v: Interval) -> Interval:
 
 def _interval_power(a: Interval, exponent: ast.AST, values: dict, digits: int) -> Interval:
     k = _rational(exponent, values)
-    if k is not None and k.denominator == 1 and abs(k) <= 64:
+    if k is not None and k.denominator == 1:
         if k < 0 and _contains_zero(a):
             raise _Unresolved
-        return _checked(a ** int(k))
+        return _checked(a ** int(k))  # outward-rounded repeated multiplication
     if not _positive(a):
         raise _Unresolved  # a real power of a base that may be <= 0
-    return _checked(iv.exp(_interval(exponent, values, digits) * iv.log(a)))
+    return _checked(_call("exp", _checked(_interval(exponent, values, digits) * _call("log", a, digits)), digits))
+
+
+def _sign(raw: tuple) -> int:
+    """-1, 0 or 1: the sign of a raw mpf tuple (finite or infinite)."""
+    if raw[1] == 0 and raw[2] == 0:
+        return 0
+    return -1 if raw[0] == 1 else 1
 
 
 def _contains_zero(v: Interval) -> bool:
-    lo, hi = endpoints(v)
-    return lo <= 0 <= hi
+    lo, hi = v._mpi_
+    return _sign(lo) <= 0 <= _sign(hi)
 
 
 def _positive(v: Interval) -> bool:
-    return endpoints(v)[0] > 0
+    return _sign(v._mpi_[0]) > 0
+
+
+_INCREASING = {"exp": mpmath.exp, "log": mpmath.log, "sqrt": mpmath.sqrt, "sinh": mpmath.sinh,
+               "tanh": mpmath.tanh, "atan": mpmath.atan}
+_WITH_A_ZERO = {"log", "sqrt", "sinh", "tanh", "atan", "sin", "cos", "tan"}
 
 
 def _call(name: str, a: Interval, digits: int) -> Interval:
-    if name in ("log", "sqrt") and not (_positive(a) if name == "log" else endpoints(a)[0] >= 0):
+    """An enclosure of name(a) (module docstring: the functions are evaluated here, then widened)."""
+    if name == "log" and not _positive(a) or name == "sqrt" and _sign(a._mpi_[0]) < 0:
         raise _Unresolved
-    if name in ("exp", "log", "sqrt", "sin", "cos", "tan"):
-        return _checked(getattr(iv, name)(a))
-    if name == "sinh":
-        return _checked((iv.exp(a) - iv.exp(-a)) / 2)
-    if name == "cosh":
-        return _checked((iv.exp(a) + iv.exp(-a)) / 2)
-    if name == "tanh":
-        return _checked(1 - 2 / (iv.exp(2 * a) + 1))
-    return _atan(a, digits)
-
-
-def _atan(a: Interval, digits: int) -> Interval:
-    """atan is increasing: its value at each end point, at 30 more digits, widened outward."""
     with mpmath.workdps(digits + 30):
         lo, hi = (mpmath.mpf(e) for e in a._mpi_)  # exact at this precision (the interval's is lower)
-        slack = mpmath.mpf(10) ** -(digits - 5)
-        f_lo, f_hi = mpmath.atan(lo), mpmath.atan(hi)
-        return iv.mpf([f_lo - abs(f_lo) * slack - mpmath.mpf(10) ** -(10 * digits),
-                       f_hi + abs(f_hi) * slack + mpmath.mpf(10) ** -(10 * digits)])
+        if name in _INCREASING:
+            f_lo, f_hi = _INCREASING[name](lo), _INCREASING[name](hi)
+        elif name == "cosh":  # decreasing to 0, increasing after
+            ends = (mpmath.cosh(lo), mpmath.cosh(hi))
+            f_lo, f_hi = (mpmath.mpf(1) if lo <= 0 <= hi else min(ends)), max(ends)
+        else:  # sin, cos, tan: mpmath.iv finds the extrema and the poles
+            r = getattr(iv, name)(a)
+            if not _finite(r):
+                raise _Unresolved
+            f_lo, f_hi = (mpmath.mpf(e) for e in r._mpi_)
+        rel = mpmath.mpf(10) ** -(digits - 5)
+        slack = rel * (1 + max(abs(lo), abs(hi))) if name in _WITH_A_ZERO else 0
+        out_lo, out_hi = f_lo - abs(f_lo) * rel - slack, f_hi + abs(f_hi) * rel + slack
+        if name in ("exp", "cosh"):
+            out_lo = max(out_lo, mpmath.mpf(0))
+        if not (mpmath.isfinite(out_lo) and mpmath.isfinite(out_hi)):
+            raise _Unresolved
+        return iv.mpf([out_lo, out_hi])

@@ -388,7 +388,8 @@ def _name_and_description(data: dict, path: str) -> tuple[str, str]:
 
 def _parameters(raw: Any, states: tuple, inputs: tuple, path: str) -> tuple[dict[str, float], dict, dict]:
     """The parameters' nominal values, the intervals of those known to a tolerance, and the exact
-    values of the others (Fraction or mpf: the other fields are evaluated with them).
+    values of the others (a Fraction, or an enclosure from ccmcert.exact: the other fields are
+    evaluated with them).
 
     A parameter is a number or an expression of earlier exact parameters, pi and e (its exact
     value; f and g use the nearest float, as they do their own numbers); or uncertain: [lo, hi]

@@ -330,20 +330,74 @@ def test_rounded_brackets_every_rational(q):
     assert near in (down, up)
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False), st.integers(1, 40),
-       st.sampled_from(["sin", "cos", "atan", "tanh", "sinh", "exp"]))
-def test_rounded_brackets_transcendental_values(x, k, fn):
-    from ccmcert.exact import exact_value
+FUNCTIONS = ["sin", "cos", "tan", "atan", "tanh", "sinh", "cosh", "exp", "log", "sqrt"]
 
-    arg = f"{x!r}/{10**6}"  # within exp's and sinh's range
-    v = exact_value(f"{fn}({arg})*{k} + exp({k}/7)", {}, "t.yaml", "k")
-    down, up = rounded(v, Toward.DOWN), rounded(v, Toward.UP)
-    with mpmath.workdps(300):
-        want = getattr(mpmath, fn)(mpmath.mpf(Fraction(repr(x)).numerator) / Fraction(repr(x)).denominator / 10**6) * k \
-            + mpmath.exp(mpmath.mpf(k) / 7)
-        assert mpmath.mpf(down) <= want <= mpmath.mpf(up)
-        assert up <= math.nextafter(math.nextafter(down, math.inf), math.inf)  # pinned to three floats
+
+@settings(max_examples=120, deadline=None)
+@given(st.one_of(st.floats(min_value=1e-6, max_value=1e6).map(repr),
+                 st.tuples(st.integers(1, 2**20), st.integers(0, 140)).map(lambda t: f"{t[0]}/2**{t[1]}")),
+       st.sampled_from(FUNCTIONS), st.booleans())
+def test_every_function_is_enclosed_at_exact_and_at_dyadic_arguments(arg, fn, cancel):
+    """mpmath.iv's exp and log miss the true value at dyadic arguments (cosh(2**-120) as [1, 1]);
+    ccmcert.exact evaluates the functions itself. With `cancel`, f(x) - f(x_float) exposes a miss
+    of the size of the function's own error."""
+    from ccmcert.exact import endpoints, exact_value
+
+    with mpmath.workdps(3000):
+        x = _mp_eval(arg)
+        if fn == "tan" and abs(mpmath.cos(x)) < mpmath.mpf(10) ** -30:
+            return
+        want = getattr(mpmath, fn)(x)
+        text = f"{fn}({arg})"
+        if cancel and abs(want) < 1e300:  # the literal is the decimal repr(float(want)), exactly
+            near = repr(float(want))
+            text, want = f"({text} - {near}) * 2**60", (want - _mp_eval(near)) * 2**60
+        try:
+            v = exact_value(text, {}, "t.yaml", "k")
+        except SpecError:
+            return  # refused: never a wrong value
+        lo, hi = (v, v) if isinstance(v, Fraction) else endpoints(v)
+        assert mpmath.mpf(lo.numerator) / lo.denominator <= want <= mpmath.mpf(hi.numerator) / hi.denominator, text
+        assert mpmath.mpf(rounded(v, Toward.DOWN)) <= want <= mpmath.mpf(rounded(v, Toward.UP))
+
+
+@pytest.mark.parametrize("expr, want", [
+    ("(exp(2**-64/2**12) - 1 - 2**-64/2**12 - 2**-64/2**64/2**25) * 2**64*2**64*2**64*2**38", None),
+    ("cosh(2**-120)", None), ("sinh(2**-64/2**64)*2**64*2**64", None), ("exp(3/2**33)", None),
+    ("log(1 + 3/2**62)", None), ("exp(-1e10)", None), ("-(-2)**65", 2**65), ("tanh(2**-300)*2**300", None),
+])
+def test_the_reviews_enclosures_hold_the_true_value(expr, want):
+    """An independent review's misses of mpmath.iv (exp, log) and its slow path (exp(-1e10))."""
+    with mpmath.workdps(3000):
+        truth = mpmath.mpf(want) if want is not None else _mp_eval(expr)
+        hi = _domain_hi_of(expr)
+        assert mpmath.mpf(hi) >= truth, (expr, hi)
+        assert mpmath.mpf(math.nextafter(hi, -math.inf)) < truth or hi == 5e-324, (expr, hi)
+
+
+def _mp_eval(expr: str):
+    """The expression at mpmath's working precision, its integers exact (the test's reference)."""
+    import ast as _ast
+
+    def ev(node):
+        if isinstance(node, _ast.Expression):
+            return ev(node.body)
+        if isinstance(node, _ast.Constant):
+            q = Fraction(str(node.value)) if isinstance(node.value, float) else Fraction(node.value)
+            return mpmath.mpf(q.numerator) / q.denominator
+        if isinstance(node, _ast.UnaryOp):
+            return -ev(node.operand)
+        if isinstance(node, _ast.Call):
+            return getattr(mpmath, node.func.id)(ev(node.args[0]))
+        a, b = ev(node.left), ev(node.right)
+        ops = {_ast.Add: lambda: a + b, _ast.Sub: lambda: a - b, _ast.Mult: lambda: a * b, _ast.Div: lambda: a / b,
+               _ast.Pow: lambda: a ** b}
+        return ops[type(node.op)]()
+    return ev(_ast.parse(expr, mode="eval"))
+
+
+def _domain_hi_of(expr: str) -> float:
+    return loads_system(PENDULUM.replace("omega: [-4, 4]", f"omega: [-4, '{expr}']"), "x.yaml").domain[1, 1]
 
 
 def test_the_loader_keeps_decimals_as_written():
