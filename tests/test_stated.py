@@ -370,7 +370,7 @@ def test_the_reviews_enclosures_hold_the_true_value(expr, want):
     """An independent review's misses of mpmath.iv (exp, log) and its slow path (exp(-1e10))."""
     with mpmath.workdps(3000):
         truth = mpmath.mpf(want) if want is not None else _mp_eval(expr)
-        hi = _domain_hi_of(expr)
+        hi = _domain_hi(expr)
         assert mpmath.mpf(hi) >= truth, (expr, hi)
         assert mpmath.mpf(math.nextafter(hi, -math.inf)) < truth or hi == 5e-324, (expr, hi)
 
@@ -395,9 +395,6 @@ def _mp_eval(expr: str):
         return ops[type(node.op)]()
     return ev(_ast.parse(expr, mode="eval"))
 
-
-def _domain_hi_of(expr: str) -> float:
-    return loads_system(PENDULUM.replace("omega: [-4, 4]", f"omega: [-4, '{expr}']"), "x.yaml").domain[1, 1]
 
 
 def test_the_loader_keeps_decimals_as_written():
