@@ -264,8 +264,11 @@ def _call(name: str, a: Interval, digits: int) -> Interval:
     """An enclosure of name(a) (module docstring: the functions are evaluated here, then widened)."""
     if name == "log" and not _positive(a) or name == "sqrt" and _sign(a._mpi_[0]) < 0:
         raise _Unresolved
-    with mpmath.workdps(digits + 30):
-        lo, hi = (mpmath.mpf(e) for e in a._mpi_)  # exact at this precision (the interval's is lower)
+    # a precision that holds the end points' bits exactly (a parameter's may have more than this
+    # evaluation's) and 30 digits more than the evaluation's
+    bits = max([e[3] for e in a._mpi_ if _is_finite(e)] + [0]) + 16
+    with mpmath.workprec(max(bits, int((digits + 30) * 3.33))):
+        lo, hi = (mpmath.mpf(e) for e in a._mpi_)  # exact: no end point is rounded
         if name in _INCREASING:
             f_lo, f_hi = _INCREASING[name](lo), _INCREASING[name](hi)
         elif name == "cosh":  # decreasing to 0, increasing after

@@ -375,6 +375,17 @@ def test_the_reviews_enclosures_hold_the_true_value(expr, want):
         assert mpmath.mpf(math.nextafter(hi, -math.inf)) < truth or hi == 5e-324, (expr, hi)
 
 
+def test_a_parameter_enclosed_at_high_precision_enters_a_function_unrounded():
+    """A parameter resolved at 300 or 1500 digits keeps end points of more bits than a later
+    60-digit evaluation: they enter exp exactly (a third review: rounded to nearest, exp of them
+    enclosed a positive value in [-1, 0])."""
+    text = PENDULUM.replace("parameters: {grav: 9.81, m: 0.15, l: 0.5, c: 0.1}",
+                            "parameters: {grav: 9.81, m: 0.15, l: 0.5, c: 0.1, p: '-1e40 - 1/3 + 1e100*sin(pi)', "
+                            "q: '-1e40 - 1/3 - log(2) - 1e-100 + 1e100*sin(pi)'}")
+    text = text.replace("omega: [-4, 4]", "omega: [-4, 'exp(p)*exp(-1/3) - 2*exp(q)*exp(-1/3)']")
+    assert loads_system(text, "p.yaml").domain[1, 1] > 0  # e^(p - 1/3) (1 - e^(-1e-100)) > 0
+
+
 def _mp_eval(expr: str):
     """The expression at mpmath's working precision, its integers exact (the test's reference)."""
     import ast as _ast
