@@ -70,8 +70,12 @@ def exact_value(text: Any, params: dict, path: str, key: str) -> Fraction | Inte
         raise SpecError(path, key, f"{shown(_text(text))} is too large to evaluate exactly: simplify it") from None
     finally:
         iv.dps = old
-    what = "has no real value, or cancels too deeply to be resolved" if found is None else \
-        f"cancels too deeply to be resolved (enclosed in {_shown(found)} at {PRECISIONS[-1]} digits)"
+    if found is None:
+        what = "has no real value, or cancels too deeply to be resolved"
+    elif _beyond_float64(found):
+        what = "is out of the range of float64"
+    else:
+        what = f"cancels too deeply to be resolved (enclosed in {_shown(found)} at {PRECISIONS[-1]} digits)"
     raise SpecError(path, key, f"{shown(_text(text))} {what}: simplify it")
 
 
@@ -137,6 +141,17 @@ def _float_below(q: Fraction) -> float:
 def _float_above(q: Fraction) -> float:
     v = float(q)
     return math.nextafter(v, math.inf) if Fraction(v) < q else v
+
+
+def _beyond_float64(v: Interval) -> bool:
+    """Whether the enclosure lies wholly beyond the largest float64 in magnitude."""
+    lo, hi = v._mpi_
+    try:
+        lo_q = _fraction(lo, outward=-1) if _is_finite(lo) else None
+        hi_q = _fraction(hi, outward=1) if _is_finite(hi) else None
+    except _Unresolved:  # an end point beyond 2^1100
+        return _sign(lo) == _sign(hi) != 0
+    return (lo_q is not None and lo_q > _MAX) or (hi_q is not None and hi_q < -_MAX)
 
 
 def _shown(v: Interval) -> str:
