@@ -19,6 +19,7 @@ import copy
 import dataclasses
 import time
 
+from .errors import ConfigError
 from .train import TrainResult, record_from_training, train
 
 SCALES = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
@@ -73,14 +74,23 @@ class _Run:
                 "record": self.record}
 
 
-def _resumed(resume: dict | None, scales: tuple) -> tuple[_Run, dict | None]:
-    """The run's state and the scale in progress's training state from a checkpoint (or fresh)."""
+def _resumed(spec, resume: dict | None, scales: tuple) -> tuple[_Run, dict | None]:
+    """The run's state and the scale in progress's training state from a checkpoint (or fresh).
+    A checkpoint of another version of the system file, or one whose grow state is malformed, is
+    refused (the record it holds is verified afresh anyway before it is written)."""
     if resume is None or "grow" not in resume:
         return _Run(), None
-    g = resume["grow"]
-    run = _Run(int(g["index"]), list(g["steps"]), float(g["before"]), int(g["rounds"]), None, g.get("record"))
-    if not 0 <= run.index < len(scales):
-        raise ValueError(f"the checkpoint's scale index {run.index} is not one of {len(scales)} scales")
+    if resume.get("system_yaml", spec.source) != spec.source:
+        raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
+                          "delete it or train without --resume")
+    try:
+        g = resume["grow"]
+        run = _Run(int(g["index"]), list(g["steps"]), float(g["before"]), int(g["rounds"]), None, g.get("record"))
+        if not 0 <= run.index < len(scales) or not (run.record is None or isinstance(run.record, dict)):
+            raise ValueError(f"scale index {run.index} of {len(scales)} scales")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{spec.path}: the checkpoint's grow state is malformed ({exc}); delete it or train "
+                          "without --resume") from None
     state = {k: v for k, v in resume.items() if k != "grow"}
     return run, (state if all(k in state for k in TRAIN_KEYS) else None)
 
@@ -91,7 +101,7 @@ def grow(spec, seed: int = 0, time_limit: float | None = None, progress=None, sh
     """Train on growing sub-boxes of X (module docstring) within `time_limit` seconds in all.
     `checkpoint(state)` and `resume` as for `train`, the state also holding the run's own."""
     limit = spec.train.time_limit if time_limit is None else time_limit
-    run, state = _resumed(resume, scales)
+    run, state = _resumed(spec, resume, scales)
     t0 = time.time() - run.before - (float(state["elapsed"]) if state else 0.0)
     train_cfg = dataclasses.replace(spec.train, region_rounds=0)  # the box is the objective here
 

@@ -177,3 +177,19 @@ def test_a_grown_runs_progress_lines_name_the_scale(tmp_path):
     assert r.exit_code == 0, r.output[-3000:]
     for s in ("0.125", "0.25", "0.375"):
         assert f"training at scale {s} round 1" in r.output, r.output[-3000:]
+
+
+def test_a_checkpoint_of_another_file_or_a_malformed_one_is_refused():
+    from ccmcert.errors import ConfigError
+    from ccmcert.grow import grow
+
+    spec = loads_system(TRAINED)
+    saved, stop = [], StopAtScale(0.375)
+    grow(spec, progress=stop, should_stop=stop, checkpoint=saved.append)
+    state = {k: v for k, v in saved[-1].items() if k not in ("controller", "metric", "optimizer", "round", "elapsed")}
+    with pytest.raises(ConfigError, match="another version"):
+        grow(spec, resume={**state, "system_yaml": spec.source + "# edited\n"})
+    with pytest.raises(ConfigError, match="malformed"):
+        grow(spec, resume={**state, "grow": {**state["grow"], "index": 99}})
+    with pytest.raises(ConfigError, match="malformed"):
+        grow(spec, resume={**state, "grow": {"index": 0}})
