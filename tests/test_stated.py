@@ -140,6 +140,7 @@ def test_every_leaf_of_a_complete_file_is_read_exactly_or_refused():
     assert check_every_leaf(COMPLETE, "complete.yaml") >= 45
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", sorted((ROOT / "systems").glob("*.yaml")), ids=lambda p: p.stem)
 def test_every_leaf_of_every_shipped_file_is_read_exactly_or_refused(path):
     assert check_every_leaf(path.read_text(), path.name) > 10
