@@ -37,10 +37,8 @@ from .expressions import literal_value, parse_tree
 PRECISIONS = (60, 300, 1500)  # decimal digits of the interval evaluations, tried in turn
 MAX_POWER_BITS = 1 << 15      # an exact power whose numerator or denominator would be longer is enclosed instead
 Interval = mpmath.ctx_iv.ivmpf
-_RATIONAL_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
-                 ast.Div: lambda a, b: a / b}
-_IV_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
-           ast.Div: lambda a, b: a / b}
+_OPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
+        ast.Div: lambda a, b: a / b}  # on Fractions (exact) and on mpmath.iv intervals (outward-rounded)
 
 
 class _Unresolved(Exception):
@@ -194,7 +192,7 @@ def _rational(node: ast.AST, values: dict) -> Fraction | None:
             return _power(a, b)
         if isinstance(node.op, ast.Div) and b == 0:
             return None
-        op = _RATIONAL_OPS.get(type(node.op))
+        op = _OPS.get(type(node.op))
         return None if op is None else op(a, b)
     return None
 
@@ -229,7 +227,7 @@ def _interval(node: ast.AST, values: dict, digits: int) -> Interval:
         if isinstance(node.op, ast.Pow):
             return _interval_power(a, node.right, values, digits)
         b = _interval(node.right, values, digits)
-        return _checked(_IV_OPS[type(node.op)](a, b))
+        return _checked(_OPS[type(node.op)](a, b))
     return _call(node.func.id, _interval(node.args[0], values, digits), digits)
 
 
