@@ -190,6 +190,7 @@ def test_debug_shows_the_traceback():
     assert_clean_error(runner.invoke(app, ["train", str(path)]), path, ["certificate.method"])
 
 
+@pytest.mark.slow
 def test_payload_refused_in_a_real_process(tmp_path):
     """The console entry point, real stdout/stderr and exit code: the __import__ payload
     is refused (exit 2, one line) and never runs."""

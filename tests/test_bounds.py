@@ -251,7 +251,8 @@ CASES += [("inverted_pendulum", "neural"), ("pendulum", "identity"), ("kink", "c
           ("quadrotor10", "constant")]
 
 
-@pytest.mark.parametrize("name,kind", CASES)
+@pytest.mark.parametrize("name,kind", [pytest.param(*c, marks=pytest.mark.slow if c[0] == "quadrotor10" else ())
+                                       for c in CASES])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_q_upper_bound_is_sound(name, kind, seed):
     spec = SPECS[name]

@@ -114,6 +114,7 @@ def hand_written_quadrotor(x):
     return fx, g
 
 
+@pytest.mark.slow
 def test_quadrotor10_certified_with_the_defaults_and_checked_independently(tmp_path):
     out = tmp_path / "q.pt"
     r = run("train", ROOT / "systems/quadrotor10.yaml", "-o", out, "--json")
@@ -146,6 +147,7 @@ def test_thm2_fully_actuated_certifies_globally(tmp_path):
     assert data["report"]["roa"]["ball_radius"] in (math.inf, "inf")
 
 
+@pytest.mark.slow
 def test_thm2_on_pendulum_explains_structural_limit(tmp_path):
     out = tmp_path / "pt2.pt"
     r = run("train", ROOT / "systems/pendulum.yaml", "--method", "thm2", "--time-limit", 2, "-o", out)

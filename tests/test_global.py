@@ -309,6 +309,7 @@ def test_the_pendulum_is_certified_on_all_of_r2_and_says_global(global_pendulum)
     assert math.isinf(roa["ball_radius"]) and math.isinf(roa["ellipsoid"]["level"])
 
 
+@pytest.mark.slow
 def test_trajectories_from_far_away_converge_at_the_certified_rate(global_pendulum):
     from ccmcert.simulate import simulate
 

@@ -271,6 +271,7 @@ def test_the_payloads_are_live(tmp_path):
     assert marker.exists()
 
 
+@pytest.mark.slow
 def test_pickle_refusal_is_one_line_in_a_real_process(good, tmp_path):
     path = tmp_path / "evil.pt"
     marker = tmp_path / "PWNED_MARKER"

@@ -177,6 +177,7 @@ def test_points_in_the_region_contract_and_respect_the_limits(tight):
     assert bool(((u >= U[:, 0]) & (u <= U[:, 1])).all())
 
 
+@pytest.mark.slow
 def test_saturated_trajectories_stay_in_the_region(tight):
     """From the region's boundary, with the actuator saturating at U, V(x(t)) never rises above
     its start (integrated with a stiff solver to a tight tolerance) and falls."""

@@ -83,6 +83,7 @@ def _start(args, cwd) -> _Run:
     return _Run(args, cwd)
 
 
+@pytest.mark.slow
 def test_interrupt_keeps_old_file_and_resumes(tmp_path):
     system = _slow_system(tmp_path)
     out = tmp_path / "m3.pt"

@@ -220,6 +220,7 @@ def test_a_bad_domain_is_refused():
         ob.constant_metric_obstruction(spec, domain=np.array([[np.nan, 1.0], [-1.0, 1.0]]))
 
 
+@pytest.mark.slow
 def test_the_scale_up_to_which_a_constant_metric_may_do():
     """xdot1 = -x1 + x2^2 + x1 x2^2: (CF) = 2 (rho - 1 + x2^2) W11 + 4 x2 (1 + x1) W12, whose values
     at x2 = +-s, x1 = 0 add up to 4 (rho - 1 + s^2) W11: at rho = 0.75 no constant metric once

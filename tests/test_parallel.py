@@ -125,7 +125,7 @@ def same_report(a, b):
                 assert np.array_equal(bits(ta.margins[k]), bits(tb.margins[k]))  # not to a tolerance
 
 
-@pytest.mark.parametrize("name", SYSTEMS)
+@pytest.mark.parametrize("name", [pytest.param(s, marks=pytest.mark.slow if s == "quadrotor10" else ()) for s in SYSTEMS])
 def test_pool_search_is_the_single_process_search(name, pool):
     """Small batches (8 boxes) so that the levels span many batches, on the untrained loops of
     shipped systems: CERTIFIED, UNKNOWN and FALSIFIED searches alike."""
@@ -152,6 +152,7 @@ def test_pool_recheck_is_the_single_process_recheck(pool):
     assert ev.stats["remote_batches"] > 0
 
 
+@pytest.mark.slow
 def test_the_batches_decide_the_bounds_not_the_process(pool):
     """The bounds of a box depend on the boxes that share its batch (the significance mask of
     definiteness.sym_abs_terms, here by an ulp); the same batches give the same numbers wherever
@@ -214,6 +215,7 @@ def test_grid_bound_on_workers(pool):
 # ------------------------------------------------------------------ memory, descriptions, errors
 
 
+@pytest.mark.slow
 def test_memory_limit_holds_for_the_run_not_per_worker():
     spec = load_system(ROOT / "systems/quadrotor10.yaml")
     loop, _ = build_loop(spec)
@@ -281,6 +283,7 @@ def test_scheduler_without_distributed_is_a_clear_error(pendulum_cert, monkeypat
     assert "--scheduler" in r.output and "pip install 'ccmcert[cluster]'" in r.output
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_a_clear_error(pendulum_cert, monkeypatch):
     pytest.importorskip("distributed", reason="the cluster extra (distributed) is not installed")
     monkeypatch.setattr(parallel, "CONNECT_TIMEOUT", 2.0)
@@ -291,6 +294,7 @@ def test_unreachable_scheduler_is_a_clear_error(pendulum_cert, monkeypatch):
 # ------------------------------------------------------------------ Dask
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_is_the_single_process_run(pendulum_cert):
     distributed = pytest.importorskip("distributed", reason="the cluster extra (distributed) is not installed")
     cert = artifact.load_certificate(pendulum_cert)

@@ -248,6 +248,7 @@ def test_uncertain_certificate_states_the_box_and_the_equilibrium_ball(uncertain
             assert math.sqrt(float(d @ R.matrix @ d)) <= r_p
 
 
+@pytest.mark.slow
 def test_uncertain_trajectories_from_the_region_converge_near_x_star(uncertain_cert):
     from scipy.integrate import solve_ivp
 
@@ -353,6 +354,7 @@ def test_the_tube_follows_from_the_metric_and_the_region(disturbed_cert):
     assert tube["fits"] and tube["w_max"] > 0.2
 
 
+@pytest.mark.slow
 def test_disturbed_rollouts_stay_in_the_region_and_end_in_the_tube(disturbed_cert):
     from ccmcert.simulate import simulate
 
@@ -394,6 +396,7 @@ def test_the_once_refused_g_of_x_file_is_a_valid_system():
     assert torch.allclose(g[:, 1, 0], x[:, 0] / (0.15 * 0.5**2))
 
 
+@pytest.mark.slow
 def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert, tmp_path):
     import inspect
 
@@ -407,6 +410,7 @@ def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert
     assert r.exit_code == 2 and "declares no disturbance" in " ".join(r.stderr.split())
 
 
+@pytest.mark.slow
 def test_simulate_at_sampled_parameters_holds_the_claim(uncertain_cert):
     from ccmcert.simulate import simulate
 

@@ -84,6 +84,7 @@ def test_start_outside_the_domain_is_reported(run):
     assert run.to_dict()["trajectories"][0]["started_in_domain"] is False
 
 
+@pytest.mark.slow
 def test_figure_and_csv(cert, run, tmp_path):
     png = tmp_path / "sim.png"
     plot(cert, run, png)
@@ -103,6 +104,7 @@ def test_figure_and_csv(cert, run, tmp_path):
     assert float(first[-1][2]) == pytest.approx(run.t_final)
 
 
+@pytest.mark.slow
 def test_divergence_is_stopped_and_shown(cert, tmp_path):
     # A destabilizing controller in place of the certified one: positive velocity feedback.
     u_star = cert.system.plant.u_star
@@ -125,6 +127,7 @@ def test_divergence_is_stopped_and_shown(cert, tmp_path):
     assert rows < 2 * len(tr.t)  # the diverged run's rows after the divergence are left out
 
 
+@pytest.mark.slow
 def test_cli_certified_run_json_and_files(cert_path, tmp_path):
     fig, table = tmp_path / "p.png", tmp_path / "p.csv"
     r = runner.invoke(app, ["simulate", str(cert_path), "--n", "3", "--t-final", "1", "--compare", "lqr",
