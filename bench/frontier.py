@@ -57,6 +57,7 @@ from ccmcert.obstruction import constant_metric_obstruction
 from ccmcert.search import region_search
 from ccmcert.spec import load_system, loads_system
 from ccmcert.train import build_loop, record_from_training, train
+from ccmcert.run import Run
 from lmi import MAX_BOXES, POINTS, RATES, TIME_LIMIT, certified_design, skipped
 
 SCALES = (0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 2.0, 4.0, 8.0)
@@ -135,10 +136,10 @@ def network_ok(spec, time_limit: float) -> tuple[bool, float, str]:
     """Whether training certifies `spec`, its seconds, and what certified: "net" (the network's
     output is not zero) or "lin" (training kept a linear part alone: LQR where the LMI failed)."""
     t = time.perf_counter()
-    result = train(spec, time_limit=time_limit)
+    result = train(spec, Run(time_limit=time_limit))
     if result.report is None:
         return False, time.perf_counter() - t, ""
-    _, final = record_from_training(spec, result, 0)
+    _, final = record_from_training(spec, result)
     kind = "lin" if bool((result.loop.controller.W_o == 0).all()) else "net"
     return bool(final.report.certified), time.perf_counter() - t, kind
 

@@ -38,6 +38,7 @@ from _common import ROOT, machine, table, write_json
 from ccmcert.errors import CcmcertError
 from ccmcert.spec import loads_system
 from ccmcert.train import record_from_training, train
+from ccmcert.run import Run
 
 SEED = 0
 MODES = ("lqr", "auto")
@@ -54,8 +55,8 @@ def once(path: Path, mode: str) -> dict:
     t0 = time.perf_counter()
     text = with_mode(path.read_text(), mode)
     spec = loads_system(text, str(path))
-    result = train(spec, seed=SEED)
-    _, final = record_from_training(spec, result, SEED)
+    result = train(spec, Run(seed=SEED))
+    _, final = record_from_training(spec, result, Run(seed=SEED))
     wall = time.perf_counter() - t0
     pre = result.prestabilization or {}
     base = pre.get("baseline") or {}

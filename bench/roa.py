@@ -32,6 +32,7 @@ from ccmcert.prestabilize import candidates, with_baseline
 from ccmcert.region import Region
 from ccmcert.spec import loads_system
 from ccmcert.train import build_loop, record_from_training, train
+from ccmcert.run import Run
 
 D = torch.float64
 MGL = "m*grav*l"
@@ -76,8 +77,8 @@ def certified(text: str, name: str, time_limit: float = 240.0) -> tuple[dict | N
     """The certificate's region (None unless CERTIFIED), the closed loop, the seconds."""
     spec = loads_system(text, f"{name}.yaml")
     t0 = time.perf_counter()
-    result = train(spec, time_limit=time_limit)
-    _, final = record_from_training(spec, result, 0)
+    result = train(spec, Run(time_limit=time_limit))
+    _, final = record_from_training(spec, result)
     return (final.report.roa if final.report.certified else None), result.loop, time.perf_counter() - t0
 
 

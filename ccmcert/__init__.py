@@ -1,6 +1,7 @@
 """ccmcert: certified neural control with contraction metrics.
 
-Public API: `load_system(path)` and `load_certificate(path)`; see docs/artifact.md. The names are
+Public API: `load_system(path)`, `certify(spec, run, output)` with its `Run`, and
+`load_certificate(path)`; see docs/artifact.md. The names are
 imported on first use (PEP 562), so that `import ccmcert` alone is light: the command line
 installs its signal handlers before torch and CasADi load (ccmcert.__main__).
 """
@@ -13,9 +14,11 @@ from ._version import __version__
 
 _EXPORTS = {"Certificate": "artifact", "load_certificate": "artifact", "ArtifactError": "errors",
             "CcmcertError": "errors", "ConfigError": "errors", "SpecError": "errors", "UnsupportedOpError": "errors",
-            "SystemSpec": "spec", "load_system": "spec", "loads_system": "spec"}
+            "SystemSpec": "spec", "load_system": "spec", "loads_system": "spec", "certify": "pipeline",
+            "Certified": "pipeline", "Run": "run"}
 
-__all__ = ["Certificate", "load_certificate", "load_system", "loads_system", "SystemSpec", "CcmcertError", "ConfigError",
+__all__ = ["Certificate", "load_certificate", "load_system", "loads_system", "SystemSpec", "certify", "Certified", "Run",
+           "CcmcertError", "ConfigError",
            "SpecError", "ArtifactError", "UnsupportedOpError", "__version__"]
 
 

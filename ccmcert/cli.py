@@ -22,6 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from . import artifact, render
+from .run import Run
 from .errors import CcmcertError
 
 app = typer.Typer(
@@ -119,9 +120,9 @@ def _load_spec(path: Path, method: Optional[str], rho: Optional[str]):
     """The system file, with --method and --rho written into its certificate section (the
     certificate embeds the text it certifies); --rho as typed, so that its decimal is read
     exactly like the file's own numbers (ccmcert.stated)."""
-    from .spec import METHODS, load_system
+    from .spec import METHODS, loads_system, read_system_text
 
-    spec = load_system(path)
+    text = read_system_text(path)
     changes = {}
     if method is not None:
         if method not in METHODS:
@@ -135,15 +136,28 @@ def _load_spec(path: Path, method: Optional[str], rho: Optional[str]):
         if not ok:
             raise CcmcertError(f"--rho {rho!r}: must be a positive number")
         changes["rho"] = rho.strip()
-    if changes:
-        from .spec import loads_system
+    if changes:  # written into the text before the one parse
         from .stated import dump_yaml, load_yaml
-        data = load_yaml(spec.source)
+        data = _yaml_mapping(text, path, load_yaml)
         data["certificate"] = {**(data.get("certificate") or {}), **changes}
         flags = " ".join(f"--{k} {v}" for k, v in changes.items())
         text = f"# {path}, with {flags} from the command line\n" + dump_yaml(data)
-        spec = loads_system(text, str(path))
-    return spec
+    return loads_system(text, str(path))
+
+
+def _yaml_mapping(text: str, path: Path, load_yaml) -> dict:
+    """The file's top-level mapping, for --method / --rho to be written into; a file that is not
+    one is left to the parser, whose error names it."""
+    from .spec import loads_system
+
+    try:
+        data = load_yaml(text)
+    except Exception:  # noqa: BLE001  (the parser below names the error)
+        data = None
+    if not isinstance(data, dict) or not isinstance(data.get("certificate") or {}, dict):
+        loads_system(text, str(path))  # raises the named SpecError
+        raise CcmcertError(f"{path}: --method and --rho need a certificate section that is a mapping")
+    return data
 
 
 def _mib(value: int) -> int:
@@ -167,16 +181,6 @@ def _workers(count: Optional[int], scheduler: Optional[str]):
                    lambda text: err.print(f"note: {text}", markup=False, highlight=False, soft_wrap=True))
 
 
-def _resume_state(ckpt: Path) -> dict:
-    if not ckpt.exists():
-        raise CcmcertError(f"{ckpt}: no checkpoint to resume from")
-    try:
-        import torch
-        return torch.load(ckpt, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise CcmcertError(f"{ckpt}: unreadable checkpoint: {exc}") from None
-
-
 @contextlib.contextmanager
 def _stop_on_signals():
     """Ctrl-C and SIGTERM set a flag (the library stops after its current step) instead of
@@ -188,10 +192,6 @@ def _stop_on_signals():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-
-
-def _checkpoint_path(output: Path) -> Path:
-    return output.with_name(output.stem + ".ckpt.pt")
 
 
 @app.command()
@@ -217,62 +217,40 @@ def train(
     Progress shows round, loss and the certified fraction of X. Ctrl-C (or SIGTERM)
     stops after the current step, keeps any existing certificate file untouched, and
     leaves a resumable checkpoint (use --resume). Exits 0 only if CERTIFIED."""
-    from .grow import grow
-    from .train import record_from_training, train as run_train
+    from .pipeline import certify, checkpoint_path
 
     try:
         if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
             raise CcmcertError(f"--time-limit {time_limit}: must be a positive number of seconds")
         spec = _load_spec(system, method, rho)
         output = output or Path(re.sub(r"[^A-Za-z0-9_.-]", "_", spec.name).lstrip(".") + ".pt")
-        ckpt = _checkpoint_path(output)
-        state = _resume_state(ckpt) if resume else None
         spread = _workers(workers, scheduler)
+        memory = _mib(max_memory)
     except CcmcertError as exc:
         _fail(exc)
-
-    written = []
-
-    def save_ckpt(st: dict) -> None:
-        artifact.save({**st, "system_yaml": spec.source}, ckpt)
-        written.append(st.get("round"))
-
     console = err if as_json else out
     with _stop_on_signals() as stop:
         try:
-            progress = RichProgress(console, round_lines=not as_json)
-            if spec.certificate.region == "grow":
-                grown = grow(spec, seed=seed, time_limit=time_limit, progress=progress, should_stop=stop.is_set,
-                             max_memory=_mib(max_memory), workers=spread, checkpoint=save_ckpt, resume=state)
-                result, scale, trained, interrupted = grown.result, grown.scale, grown.spec, grown.interrupted
-                console.print(render.grow_steps(grown.steps))
-            else:
-                grown = None
-                result = run_train(spec, seed=seed, time_limit=time_limit, progress=progress,
-                                   should_stop=stop.is_set, checkpoint=save_ckpt, resume=state,
-                                   max_memory=_mib(max_memory), workers=spread)
-                scale, trained, interrupted = None, spec, result.interrupted
-            if interrupted:
-                console.print(_interrupted_text(system, output, ckpt, written, grown, result))
-                raise typer.Exit(EXIT_NOT_CERTIFIED)
-            if grown is not None:
-                if grown.result is None and grown.record is None:
-                    raise CcmcertError(f"{system}: no scale of X could be trained within the time limit")
-                rec, final = grown.certificate(seed, spread)
-            else:
-                rec, final = record_from_training(trained, result, seed, domain_scale=scale, workers=spread)
-            artifact.save(rec, output)
+            run = Run(time_limit, memory, spread, RichProgress(console, round_lines=not as_json), stop.is_set, seed)
+            done = certify(spec, run, output, resume=resume)
         except CcmcertError as exc:
             _fail(exc)
-    if ckpt.exists():
-        ckpt.unlink()
-    _report_trained(spec, trained, scale, result, grown, rec, final, output, as_json)
-    raise typer.Exit(EXIT_OK if final.report.certified else EXIT_NOT_CERTIFIED)
+    if done.grown is not None:
+        console.print(render.grow_steps(done.grown.steps))
+    if done.interrupted:
+        console.print(_interrupted_text(system, output, checkpoint_path(output), done.checkpoints_written, done.grown,
+                                        done.result))
+        raise typer.Exit(EXIT_NOT_CERTIFIED)
+    _report_trained(done, as_json)
+    raise typer.Exit(EXIT_OK if done.certified else EXIT_NOT_CERTIFIED)
 
 
-def _report_trained(spec, trained, scale, result, grown, rec, final, output: Path, as_json: bool) -> None:
-    """train's result, as JSON or for a person (the whole grown run's effort in the header)."""
-    report, effort = final.report, _effort(result, grown, rec)
+def _report_trained(done, as_json: bool) -> None:
+    """train's result (a ccmcert.pipeline.Certified), as JSON or for a person (the whole grown
+    run's effort in the header)."""
+    spec, trained, scale, grown, rec, final, output = (done.spec, done.claim, done.scale, done.grown, done.record,
+                                                       done.verified, done.output)
+    report, effort = final.report, _effort(done.result, grown, rec)
     if as_json:
         _print_json({"output": str(output), "verdict": report.verdict, "report": report.to_dict(),
                      "domain": render.domain_json(spec.states, trained.domain),
@@ -303,7 +281,7 @@ def _effort(result, grown, rec) -> dict:
     return out
 
 
-def _interrupted_text(system: Path, output: Path, ckpt: Path, written: list, grown, result) -> str:
+def _interrupted_text(system: Path, output: Path, ckpt: Path, written: int, grown, result) -> str:
     """What an interrupted run left: the checkpoint, if one was written, and how to resume."""
     where = f"at scale {grown.at:g}" if grown is not None else f"after round {result.rounds}"
     if not written:
@@ -357,9 +335,9 @@ def verify(
     checked = None
     try:
         cert = artifact.load_certificate(certificate)
-        res = verify_certificate(cert, Options(search=search, falsify_n=falsify, seed=seed,
-                                               progress=RichProgress(err if as_json else out),
-                                               max_memory=_mib(max_memory), workers=_workers(workers, scheduler)))
+        run = Run(max_memory=_mib(max_memory), workers=_workers(workers, scheduler),
+                  progress=RichProgress(err if as_json else out), seed=seed)
+        res = verify_certificate(cert, Options(search=search, falsify_n=falsify), run)
         if against is not None:
             from .export import check_against
             checked = check_against(cert, against)

@@ -23,6 +23,7 @@ never a verdict; its numerical tests use margins (RAY, TOL) and claim nothing wh
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -68,8 +69,21 @@ def _cause(loop: ClosedLoop, box: Interval) -> str:
     return "the enclosure of the metric that depends on x, or of its Mdot, is not finite there"
 
 
-def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor, sides: Tensor | None = None) -> str | None:
-    """The reason no split can finish (module docstring), if some unbounded box among `boxes`
+@dataclass(frozen=True)
+class Unfinishable:
+    """Why no partition of an unbounded X can finish, and the constant-metric obstruction on X
+    where one is proved (`constant_metric_obstruction`), or None."""
+
+    why: str
+    obstruction: str | None = None
+
+    @property
+    def reason(self) -> str:
+        return self.why + (f". Moreover {self.obstruction}" if self.obstruction else "")
+
+
+def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor, sides: Tensor | None = None) -> Unfinishable | None:
+    """Why no split can finish (module docstring), if some unbounded box among `boxes`
     (N, n, 2) has a non-finite bound, or is a half-line beyond FAR_END along one of the `sides`
     the bound depends on (default `loop.varies_along()`) that still fails; else None."""
     unbounded = torch.isinf(boxes).flatten(1).any(1)
@@ -89,8 +103,7 @@ def unbounded_failure(loop: ClosedLoop, boxes: Tensor, bounds: Tensor, sides: Te
                "network part or a bounded domain may certify")
     else:
         return None
-    obstruction = constant_metric_obstruction(loop)
-    return why + (f". Moreover {obstruction}" if obstruction else "")
+    return Unfinishable(why, constant_metric_obstruction(loop))
 
 
 def _shown(box: Tensor) -> list:

@@ -1,5 +1,7 @@
 """Verdicts and reports: what every check returns (frozen, built once; `dataclasses.replace`
-where a later step adds to them), and the progress protocol the library reports through."""
+where a later step adds to them). What later steps act on is a typed field (`unbounded_failure`,
+`obstruction`), never the text of `reason` or a key of `evidence`, which are for people and for
+the JSON output."""
 
 from __future__ import annotations
 
@@ -24,12 +26,22 @@ class Verdict(str, Enum):
 CERTIFIED, FALSIFIED, UNKNOWN = Verdict.CERTIFIED, Verdict.FALSIFIED, Verdict.UNKNOWN
 
 
-class NullProgress:
-    """Progress is passed in; the default does nothing."""
+@dataclass(frozen=True)
+class Obstruction:
+    """No constant metric contracts at the rate with any controller of the class: on a box X
+    (ccmcert.obstruction, with the conditioning bound `kappa` it proved and the dual's size) or
+    along a line of an unbounded X (ccmcert.globality, `message` only). No training can make such
+    a certificate true, so a run stops instead of spending its budget."""
 
-    def start(self, total: float | None = None, description: str = "") -> None: ...
-    def update(self, completed: float | None = None, **fields) -> None: ...
-    def stop(self) -> None: ...
+    message: str
+    kappa: float | None = None
+    margin: float | None = None
+    states: int | None = None
+    heaviest: tuple | None = None
+    seconds: float | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -45,6 +57,8 @@ class Report:
     roa: dict | None = None
     seconds: float = 0.0
     open_boxes: torch.Tensor | None = None  # the boxes a search left open, worst first (for the learner)
+    unbounded_failure: bool = False  # an unbounded box no split can finish, for any weights (ccmcert.globality)
+    obstruction: Obstruction | None = None  # no constant metric can, whatever the controller
 
     def __post_init__(self):
         object.__setattr__(self, "verdict", Verdict(self.verdict))
@@ -56,6 +70,7 @@ class Report:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("proof", "open_boxes")}
         d["verdict"] = self.verdict.value
+        d["obstruction"] = None if self.obstruction is None else self.obstruction.to_dict()
         if self.proof is not None:
             d["proof"] = self.proof.summary()
         return d

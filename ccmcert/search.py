@@ -24,7 +24,8 @@ from .globality import unbounded_failure
 from .loop import ClosedLoop
 from .obligations import Contraction, InProcess, Obligation
 from .proof import Proof, Tree, centres, leaves, shares, single_root, split, unbounded
-from .report import CERTIFIED, FALSIFIED, UNKNOWN, NullProgress, Report
+from .report import CERTIFIED, FALSIFIED, UNKNOWN, Obstruction, Report
+from .run import NullProgress
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
@@ -220,10 +221,11 @@ class _Search:
         why = None if k is None else unbounded_failure(self.obligations[k].loop, failing, b[:, k], self.sides)
         if why is None:
             return None
-        return self.report(UNKNOWN, why, evidence={"boxes": self.examined, "depth": self.depth,
-                                                   "certified_fraction": self.certified, "unbounded_failure": True,
-                                                   "delta": _delta(self.obligations)},
-                           open_boxes=failing[:self.budget.keep_failed])
+        return self.report(UNKNOWN, why.reason, evidence={"boxes": self.examined, "depth": self.depth,
+                                                          "certified_fraction": self.certified,
+                                                          "unbounded_failure": True, "delta": _delta(self.obligations)},
+                           open_boxes=failing[:self.budget.keep_failed], unbounded_failure=True,
+                           obstruction=None if why.obstruction is None else Obstruction(why.obstruction))
 
     def proof(self) -> Proof:
         margins = np.concatenate(self.margins) if self.margins else np.zeros((0, len(self.obligations)))

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .report import NullProgress
+from .run import NullProgress
 from .region import region_of_attraction
 from . import lqr
 from .errors import ConfigError

@@ -202,6 +202,13 @@ class SystemSpec:
     g_p: ca.SX | None = None   # g of (x, p), (n, m) (None: the constant g)
     disturbance: dict | None = None  # {"matrix": (n, q) array E, "enclosure": (lo, hi) of E, "bound": w}: xdot = f + g u + E w, |w|_2 <= w
     x_star_box: np.ndarray | None = None  # (n, 2): the file's x* enclosed ([x*, x*] where its value is a float)
+    origin: "SystemSpec | None" = field(default=None, compare=False, repr=False)  # the parse of `source` this was derived from
+
+    @property
+    def parsed(self) -> "SystemSpec":
+        """The system exactly as its `source` parses (before `grown` or `with_overrides`): what a
+        reader of a certificate embedding this text builds, so it is not parsed again here."""
+        return self.origin if self.origin is not None else self
 
     @property
     def n(self) -> int:
@@ -246,11 +253,11 @@ class SystemSpec:
 
     def grown(self, scale: float) -> "SystemSpec":
         """The system on the sub-box x* + scale (X - x*) of its domain (certificate.region: grow)."""
-        return dataclasses.replace(self, domain=scaled_domain(self.domain, self.x_star, scale))
+        return dataclasses.replace(self, domain=scaled_domain(self.domain, self.x_star, scale), origin=self.parsed)
 
     def with_overrides(self, **changes) -> "SystemSpec":
         """A copy with some fields replaced (e.g. a widened domain or another rho)."""
-        return dataclasses.replace(self, **changes)
+        return dataclasses.replace(self, **changes, origin=self.parsed)
 
 
 def scaled_domain(domain: np.ndarray, x_star: np.ndarray, scale: float) -> np.ndarray:
@@ -674,13 +681,17 @@ def _left_kernel(g: np.ndarray) -> np.ndarray:
     return u[:, m:].copy()
 
 
-def load_system(path: str | Path) -> SystemSpec:
-    """Read and validate a system file."""
+def read_system_text(path: str | Path) -> str:
+    """A system file's text, or the SpecError that names it."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise SpecError(str(p), "(file)", "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError(str(p), "(file)", f"cannot read: {exc}") from None
-    return loads_system(text, str(p))
+
+
+def load_system(path: str | Path) -> SystemSpec:
+    """Read and validate a system file."""
+    return loads_system(read_system_text(path), str(path))

@@ -8,8 +8,8 @@ verifier run, until CERTIFIED or the budget is spent.
 Method `thm2` (paper, eq. (training_problem)): l1 + nu * l2 with l2 the SUM of the per-row
 hinges of the corrected Theorem 2 rows (docs/theory.md, section 4), never their mean.
 
-The library never prints: progress goes through an injected object, and interruption
-through a `should_stop` callable checked between steps.
+The library never prints: progress goes through the run's `Progress`, and interruption through
+its `should_stop`, checked between steps (ccmcert.run).
 """
 
 from __future__ import annotations
@@ -18,8 +18,6 @@ import copy
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
-
 import torch
 
 from . import interval as iv
@@ -30,10 +28,11 @@ from .falsify import falsify, parameters_named, sample_boxes, sample_domain
 from .obligations import Contraction
 from .objective import region_loss
 from .parallel import Backend, Workers
+from .run import NullProgress, Run
 from .prestabilize import (Prestabilization, baseline_time, candidates, high_gain, linear_part, lqr_first,
                            prestabilize, region_volume, with_baseline)
 from .obstruction import constant_metric_obstruction, unobstructed_scale
-from .report import FALSIFIED, UNKNOWN, NullProgress, Report
+from .report import FALSIFIED, UNKNOWN, Obstruction, Report
 from .search import plan_batch, region_search
 from .theorem2 import theorem2
 from .gridbound import grid_bound
@@ -131,10 +130,8 @@ class _Session:
     pre: dict
     opt: torch.optim.Optimizer
     gen: torch.Generator
-    seed: int
-    time_limit: float
-    max_memory: int | None
-    should_stop: Callable[[], bool]
+    run: Run
+    time_limit: float  # the run's, or the file's train.time_limit
     backend: Backend
     t0: float = 0.0
     start_round: int = 0
@@ -151,24 +148,24 @@ class _Session:
     def state(self, rnd: int) -> dict:
         return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
                 "optimizer": self.opt.state_dict(), "round": rnd, "elapsed": self.elapsed(),
-                "hard_boxes": self.hard, "history": self.history, "seed": self.seed}
+                "hard_boxes": self.hard, "history": self.history, "seed": self.run.seed}
 
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
         cert, domain = self.spec.certificate, self.loop.plant.domain
-        ev = self.backend.evaluator([Contraction(self.loop, cert.delta)], self.spec.n, budget, self.max_memory)
-        return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.max_memory,
-                             should_stop=self.should_stop, time_limit=time_limit, evaluator=ev)
+        ev = self.backend.evaluator([Contraction(self.loop, cert.delta)], self.spec.n, budget, self.run.max_memory)
+        return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.run.max_memory,
+                             should_stop=self.run.should_stop, time_limit=time_limit, evaluator=ev)
 
     def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
         return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
 
 
-def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backend | None = None,
-           time_limit: float | None = None):
+def _start(spec, run: Run, fresh: bool, backend: Backend | None = None):
     """The untrained loop with the linear part training starts from, and the verifier's report on
     that linear part alone (box method, fresh runs): of the candidates (ccmcert.prestabilize), the
     first whose linear controller certifies X, else the one that certifies the most of it."""
+    seed, max_memory = run.seed, run.max_memory
     if spec.certificate.method != "box" or not fresh or not spec.train.linear_first:
         loop, pre = build_loop(spec, seed)
         return loop, pre, None
@@ -178,7 +175,7 @@ def _start(spec, seed: int, max_memory: int | None, fresh: bool, backend: Backen
         pre, rep = with_baseline(pre, loop, max_memory, backend, probe=True)
         if rep is not None and rep.certified:
             return loop, pre, rep
-    best, seconds = None, baseline_time(time_limit)
+    best, seconds = None, baseline_time(run.limit(spec.train.time_limit))
     for pre in _linear_parts(spec):
         loop, pre = build_loop(spec, seed, pre)
         pre, rep = with_baseline(pre, loop, max_memory, backend, seconds=seconds)
@@ -222,17 +219,14 @@ def _sampled_contraction(loop, N: int = 4096) -> float:
     return float((lam < 0).to(DTYPE).mean())
 
 
-def _session(spec, seed: int, time_limit: float | None, max_memory: int | None, should_stop, resume,
-             backend: Backend) -> _Session:
+def _session(spec, run: Run, resume, backend: Backend) -> _Session:
     """A fresh run, or one resumed from a checkpoint of the same system file."""
     cfg = spec.train
-    torch.manual_seed(seed)
-    loop, pre, baseline = _start(spec, seed, max_memory, resume is None, backend,
-                                 cfg.time_limit if time_limit is None else time_limit)
+    torch.manual_seed(run.seed)
+    loop, pre, baseline = _start(spec, run, resume is None, backend)
     params = list(loop.controller.parameters()) + list(loop.metric.parameters())
-    s = _Session(spec, loop, pre.summary(), torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(seed), seed,
-                 cfg.time_limit if time_limit is None else time_limit, max_memory, should_stop, backend,
-                 hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
+    s = _Session(spec, loop, pre.summary(), torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(run.seed),
+                 run, run.limit(cfg.time_limit), backend, hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
     elapsed0 = 0.0
     if resume is not None:
         if resume.get("system_yaml", spec.source) != spec.source:
@@ -255,7 +249,7 @@ class _BoxMethod:
 
     def __init__(self, s: _Session):
         cert = s.spec.certificate
-        plan_batch([Contraction(s.loop, cert.delta)], s.spec.n, cert.max_boxes, s.max_memory)  # refuse up front
+        plan_batch([Contraction(s.loop, cert.delta)], s.spec.n, cert.max_boxes, s.run.max_memory)  # refuse up front
         self.final_done = False  # whether a full-budget search already ran
 
     def rounds(self, s: _Session) -> int:
@@ -295,14 +289,14 @@ class _BoxMethod:
         return report
 
     def done(self, report: Report | None) -> bool:
-        return report is not None and (report.certified or bool(report.evidence.get("unbounded_failure")))
+        return report is not None and (report.certified or report.unbounded_failure)
 
     def final(self, s: _Session, report: Report | None) -> Report | None:
         """The full-budget search if none ran yet (None if interrupted during it)."""
-        if report is not None and (report.certified or self.final_done or report.evidence.get("unbounded_failure")):
+        if report is not None and (report.certified or self.final_done or report.unbounded_failure):
             return report
         report = s.search(s.spec.certificate.max_boxes, max(10.0, s.time_limit - s.elapsed()))
-        return None if s.should_stop() else report
+        return None if s.run.should_stop() else report
 
 
 class _Theorem2Method:
@@ -393,7 +387,7 @@ def _steps(s: _Session, method) -> tuple[torch.Tensor | None, dict, bool]:
     """One round of gradient steps; returns the last loss, its statistics, and whether stopped."""
     loss, stats = None, {}
     for step in range(s.spec.train.steps):
-        if s.should_stop():
+        if s.run.should_stop():
             return loss, stats, True
         if step and s.out_of_time():
             break  # out of time: this round's verifier run decides
@@ -406,21 +400,21 @@ def _steps(s: _Session, method) -> tuple[torch.Tensor | None, dict, bool]:
     return loss, stats, False
 
 
-def train(spec, seed: int = 0, time_limit: float | None = None, progress=None, should_stop=lambda: False,
-          checkpoint=None, resume: dict | None = None, max_memory: int | None = None,
-          workers: Workers | None = None) -> TrainResult:
-    """Train until the verifier certifies, the rounds or the time run out, or `should_stop()`.
+def train(spec, run: Run | None = None, checkpoint=None, resume: dict | None = None) -> TrainResult:
+    """Train until the verifier certifies, the rounds or the run's time run out, or the run is
+    asked to stop (ccmcert.run.Run: its seed, time limit, memory cap, workers, progress).
 
     `checkpoint(state: dict)` is called periodically and on interruption with a
     resumable state (tensors and plain data); `resume` is such a state. The verifier's runs
-    spread their batches over `workers` (ccmcert.parallel; the same results on any number)."""
-    with Backend(workers or Workers()) as backend:
-        return _train(spec, seed, time_limit, progress or NullProgress(), should_stop, checkpoint, resume, max_memory,
-                      backend)
+    spread their batches over the run's workers (ccmcert.parallel; the same results on any number)."""
+    run = run or Run()
+    with Backend(run.workers or Workers()) as backend:
+        return _train(spec, run, checkpoint, resume, backend)
 
 
-def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, max_memory, backend) -> TrainResult:
-    s = _session(spec, seed, time_limit, max_memory, should_stop, resume, backend)
+def _train(spec, run: Run, checkpoint, resume, backend) -> TrainResult:
+    s = _session(spec, run, resume, backend)
+    progress, should_stop = run.progress, run.should_stop
     method = _method(s)
     if s.baseline is not None and s.baseline.certified and not isinstance(method, _RegionMethod):
         # the linear controller alone is certified on X: the network has nothing to add
@@ -428,7 +422,7 @@ def _train(spec, seed, time_limit, progress, should_stop, checkpoint, resume, ma
             s.loop.controller.W_o.zero_()
             s.loop.controller.b_o.zero_()
         return _falsified_or(s, s.baseline, 0)
-    if s.baseline is not None and s.baseline.evidence.get("unbounded_failure"):
+    if s.baseline is not None and s.baseline.unbounded_failure:
         # an unbounded box no split can finish, for any weights (ccmcert.globality): nothing to train
         return _falsified_or(s, s.baseline, 0)
     hopeless = _obstructed(s)
@@ -475,9 +469,11 @@ def _obstructed(s: _Session) -> Report | None:
            f"with a constant metric of that conditioning true here (the dual weighs most at {heaviest or 'x*'}). "
            "A metric that varies with the state (certificate.metric: neural), a lower rate or a smaller domain "
            f"may certify{_smaller_domain_hint(spec, s.loop.rho)}")
+    found = Obstruction(ob.message, ob.kappa, ob.margin, ob.states, tuple(map(tuple, ob.heaviest.tolist())),
+                        round(ob.seconds, 3))
     evidence = {**base.evidence, "obstruction": {"kappa": ob.kappa, "margin": ob.margin, "states": ob.states,
                                                  "heaviest": ob.heaviest.tolist(), "seconds": round(ob.seconds, 3)}}
-    return Report(UNKNOWN, "box", s.loop.rho, why, evidence=evidence)
+    return Report(UNKNOWN, "box", s.loop.rho, why, evidence=evidence, obstruction=found)
 
 
 def _smaller_domain_hint(spec, rho: float) -> str:
@@ -511,24 +507,24 @@ def _interrupted(s: _Session, checkpoint, rnd: int) -> TrainResult:
 
 def _falsified_or(s: _Session, report: Report, rounds: int) -> TrainResult:
     """The falsifier's last word on the report (only a confirmed counterexample changes it)."""
-    fals = falsify(s.loop, s.loop.plant.domain, s.loop.plant.x_star, s.spec.train.falsify, seed=s.seed + 17)
+    fals = falsify(s.loop, s.loop.plant.domain, s.loop.plant.x_star, s.spec.train.falsify, seed=s.run.seed + 17)
     if fals["counterexample"]:
         at, named = parameters_named(s.loop.plant, fals.get("worst_p"))
         evidence = {**report.evidence, **named}
-        why = f"; {report.reason}" if report.evidence.get("unbounded_failure") or "obstruction" in report.evidence else ""
+        why = f"; {report.reason}" if report.unbounded_failure or report.obstruction is not None else ""
         report = Report(FALSIFIED, s.spec.certificate.method, s.loop.rho,
                         f"the falsifier found lambda_max(Q(x)) >= {fals['lambda_lower']:.4g} > 0 (a sound lower bound) "
                         f"at x = {fals['worst_x']}{at}{why}", evidence=evidence, counterexample=fals["worst_x"],
-                        counterexample_lambda=fals["worst_lambda"])
+                        counterexample_lambda=fals["worst_lambda"], unbounded_failure=report.unbounded_failure,
+                        obstruction=report.obstruction)
     return s.result(report, fals, rounds, False)
 
 
-def record_from_training(spec, result: TrainResult, seed: int, domain_scale: float | None = None,
-                         workers: Workers | None = None):
+def record_from_training(spec, result: TrainResult, run: Run | None = None, domain_scale: float | None = None):
     """The certificate file's content for a finished training run, and its verdict: the record is
-    built from the training's last report, then verified by `ccmcert.verify`'s own checks, whose
-    verdict is what the file holds (and what `ccmcert verify FILE` will say). Returns
-    (record, VerifyResult)."""
+    built from the training's last report, then verified by `ccmcert.verify`'s own checks (on the
+    run's workers), whose verdict is what the file holds (and what `ccmcert verify FILE` will say).
+    Returns (record, VerifyResult)."""
     import copy
 
     from .artifact import build_record, certificate_from_record, verdict_record
@@ -537,6 +533,7 @@ def record_from_training(spec, result: TrainResult, seed: int, domain_scale: flo
     from .region import conservative, region_of_attraction
     from .verify import verify_certificate
 
+    run = run or Run()
     loop, report = result.loop, result.report
     dyn = loop.plant
     nums = theorem2_numbers(loop, dyn.domain, max_points=record_grid_points(spec.certificate.method, spec.n))
@@ -545,9 +542,10 @@ def record_from_training(spec, result: TrainResult, seed: int, domain_scale: flo
                 "prestabilization": result.prestabilization,
                 "search": {"verdict": report.verdict, "reason": report.reason, "evidence": report.evidence}}
     rec = build_record(spec, loop, report, L=nums["L"], U=nums["U"], du_L=nums["du_L"], du_U=nums["du_U"],
-                       c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=seed,
+                       c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=run.seed,
                        training=training, domain_scale=domain_scale)
     checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
-    final = verify_certificate(certificate_from_record(checked, spec.path), workers=workers)
+    final = verify_certificate(certificate_from_record(checked, spec.path, known=spec), run=run.replace(
+        progress=NullProgress(), seed=0))
     written = rec.roa if final.report.certified else None  # the shaded region verify accepted
     return rec.replace(verdict=verdict_record(final.report), roa=written), final

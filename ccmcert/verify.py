@@ -37,7 +37,8 @@ from .globality import constant_metric_obstruction
 from .obligations import Contraction
 from .parallel import Backend, Workers
 from .region import disagreements, region_of_attraction
-from .report import FALSIFIED, UNKNOWN, Report
+from .report import FALSIFIED, UNKNOWN, Obstruction, Report
+from .run import Run
 from .search import recheck, region_search
 from .theorem2 import record_grid_points, theorem2, theorem2_numbers
 
@@ -47,16 +48,14 @@ PASSED, FAILED, SKIPPED = "passed", "failed", "skipped"
 
 @dataclass(frozen=True)
 class Options:
-    """How to verify: re-check the stored proof (default) or search afresh, falsifier samples."""
+    """How to verify: re-check the stored proof (default) or search afresh, falsifier samples.
+    Where and how long it computes is the `Run`'s (ccmcert.run: memory cap, workers, progress,
+    the falsifier's seed)."""
 
     search: bool = False
     falsify_n: int = 0
-    seed: int = 0
     tolerance: float = 1e-9
-    progress: object = None
     max_boxes: int | None = None
-    max_memory: int | None = None
-    workers: Workers | None = None  # processes or a Dask cluster for the proof (ccmcert.parallel)
 
 
 @dataclass(frozen=True)
@@ -90,6 +89,7 @@ class _State:
 
     cert: Certificate
     options: Options
+    run: Run
     loop: object
     residual: float = math.nan
     numbers: dict = field(default_factory=dict)
@@ -190,7 +190,7 @@ def _check_falsifier(st: _State) -> tuple:
     o = st.options
     if o.falsify_n <= 0:
         return SKIPPED, "no falsifier samples asked for (--falsify N)", None
-    fals = falsify(st.loop, st.cert.domain, st.loop.plant.x_star, o.falsify_n, seed=o.seed)
+    fals = falsify(st.loop, st.cert.domain, st.loop.plant.x_star, o.falsify_n, seed=st.run.seed)
     st.falsifier = fals
     if fals["counterexample"]:
         return (FAILED, f"{fals['samples']} samples: counterexample confirmed",
@@ -251,8 +251,8 @@ def _stored_proof(st: _State) -> Report:
         return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
     o = st.options
     obs = [Contraction(st.loop, cert.delta)]
-    report = recheck(obs, cert.domain, proof, cert.rho, tolerance=o.tolerance, progress=o.progress,
-                     evaluator=st.backend.evaluator(obs, cert.domain.shape[0], proof.n_nodes, o.max_memory))
+    report = recheck(obs, cert.domain, proof, cert.rho, tolerance=o.tolerance, progress=st.run.progress,
+                     evaluator=st.backend.evaluator(obs, cert.domain.shape[0], proof.n_nodes, st.run.max_memory))
     ev = report.evidence or {}
     made_by = str(rec.versions.get("ccmcert", "?"))
     if not report.certified and ev.get("failed_leaves") == 0 and ev.get("max_margin_disagreement", 0) > 0 \
@@ -270,9 +270,9 @@ def _check_proof(st: _State) -> tuple:
     elif o.search:
         spec = cert.system
         max_boxes = o.max_boxes or spec.certificate.max_boxes
-        ev = st.backend.evaluator([Contraction(st.loop, cert.delta)], spec.n, max_boxes, o.max_memory)
+        ev = st.backend.evaluator([Contraction(st.loop, cert.delta)], spec.n, max_boxes, st.run.max_memory)
         report = region_search(st.loop, cert.domain, cert.delta, max_boxes, spec.certificate.max_depth,
-                               progress=o.progress, max_memory=o.max_memory, evaluator=ev)
+                               progress=st.run.progress, max_memory=st.run.max_memory, evaluator=ev)
     else:
         report = _stored_proof(st)
     st.proof_report = report
@@ -319,22 +319,22 @@ def _claim_scope(cert: Certificate) -> str:
 def _with_obstruction(st: _State, report: Report) -> Report:
     """On an unbounded domain, a verdict other than CERTIFIED says so where no constant metric and
     no controller of the class can contract on X (ccmcert.globality)."""
-    if bool(torch.isfinite(st.cert.domain).all()) or "no constant metric" in report.reason:
+    if bool(torch.isfinite(st.cert.domain).all()) or report.obstruction is not None:
         return report
     why = constant_metric_obstruction(st.loop)
     if why is None:
         return report
-    return dataclasses.replace(report, reason=f"{report.reason}. Moreover {why}",
+    return dataclasses.replace(report, reason=f"{report.reason}. Moreover {why}", obstruction=Obstruction(why),
                                evidence={**(report.evidence or {}), "obstruction": why})
 
 
-def verify_certificate(cert: Certificate, options: Options | None = None, **kw) -> VerifyResult:
+def verify_certificate(cert: Certificate, options: Options | None = None, run: Run | None = None) -> VerifyResult:
     """Run the checks in order; the first that does not pass decides (module docstring)."""
-    options = options or Options(**kw)
+    options, run = options or Options(), run or Run()
     t0 = time.time()
-    st = _State(cert, options, cert.loop())
+    st = _State(cert, options, run, cert.loop())
     checks, decided = [], None
-    with Backend(options.workers or Workers()) as st.backend:
+    with Backend(run.workers or Workers()) as st.backend:
         for name, fn in CHECKS:
             if decided is not None:
                 checks.append(Check(name, SKIPPED, "not reached: an earlier check decided"))

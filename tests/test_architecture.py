@@ -14,13 +14,13 @@ PKG = Path(__file__).resolve().parents[1] / "ccmcert"
 # docs/architecture.md, "Layers": a module imports only modules of its own layer or below.
 LAYERS = {
     "rules": ["_version", "errors", "_rounding", "interval", "affine", "activation", "compile", "expressions", "exact", "equilibrium",
-              "definiteness", "stated"],
+              "definiteness", "stated", "run"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
     "claims": ["obligations", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
     "design": ["lqr", "synthesis", "obstruction", "prestabilize"],
     "file": ["record", "artifact", "verify"],
-    "use": ["objective", "train", "grow", "simulate", "figures", "codegen", "export"],
+    "use": ["objective", "train", "grow", "pipeline", "simulate", "figures", "codegen", "export"],
     "interface": ["_interrupt", "render", "cli", "__init__", "__main__"],
 }
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}

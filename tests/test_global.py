@@ -265,7 +265,7 @@ certificate: {method: box, rho: 0.5, metric: constant}
 """)
     loop = linear_closed_loop(spec, np.array([[1.0]]), np.array([[1.0]]), 0.5)
     rep = region_search(loop, loop.plant.domain, 1e-9, 10_000, 30)
-    assert rep.verdict == UNKNOWN and rep.evidence["unbounded_failure"]
+    assert rep.verdict == UNKNOWN and rep.unbounded_failure
     assert "df_1/dx1" in rep.reason and "not finite" in rep.reason and rep.evidence["boxes"] <= 3
 
 
@@ -279,8 +279,9 @@ def test_manchester3d_on_r3_says_why_no_constant_metric_can():
 
     loop, _ = build_loop(spec)
     rep = region_search(loop, loop.plant.domain, 1e-6, 10_000, 30)
-    assert rep.verdict == UNKNOWN and rep.evidence["unbounded_failure"]
+    assert rep.verdict == UNKNOWN and rep.unbounded_failure and rep.obstruction is not None
     assert "no constant metric and no controller of this class" in rep.reason and "nilpotent" in rep.reason
+    assert "nilpotent" in rep.obstruction.message and rep.to_dict()["obstruction"]["message"] == rep.obstruction.message
     # the claim: along x1 the closed loop does stop contracting (a proven counterexample far out)
     x = torch.tensor([[1e4, 0.0, 0.0], [-1e4, 0.0, 0.0]], dtype=D)
     with torch.no_grad():
@@ -421,7 +422,7 @@ def test_a_failing_half_line_far_out_ends_the_search_with_the_reason():
     loop, _ = build_loop(_sin_system(0.1))
     boxes = torch.tensor([[[-INF, -2e9], [3e9, INF]], [[0.0, 1.0], [0.0, 1.0]]], dtype=D)
     why = unbounded_failure(loop, boxes, torch.tensor([3.0, 5.0], dtype=D))
-    assert why is not None and "beyond 1e+09" in why and "3" in why
+    assert why is not None and "beyond 1e+09" in why.reason and "3" in why.reason
     assert unbounded_failure(loop, boxes[:1] * torch.tensor([1e-3], dtype=D), torch.tensor([3.0], dtype=D)) is None
 
 

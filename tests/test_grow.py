@@ -12,6 +12,7 @@ from ccmcert.cli import app
 from ccmcert.errors import ArtifactError
 from ccmcert.spec import loads_system, scaled_domain
 from ccmcert.verify import verify_certificate
+from ccmcert.run import Run
 
 # xdot = x^3 + u with the LQR gain K = 2 and (almost) no training: contraction at rate 0.5 holds
 # exactly where 3 x^2 - 2 + 0.5 < 0, |x| < 0.707, so the growth must stop at x in [-0.5, 0.5].
@@ -101,7 +102,7 @@ def test_every_scale_starts_from_the_linear_designs_for_its_sub_box():
     fresh with the designs for its own sub-box, not from the last scale's trained weights."""
     from ccmcert.grow import grow
 
-    grown = grow(loads_system(CUBIC), time_limit=60)
+    grown = grow(loads_system(CUBIC), Run(time_limit=60))
     steps = grown.steps
     assert grown.scale == 0.25 and [st["scale"] for st in steps] == [0.125, 0.25, 0.375]
     assert [st["rounds"] for st in steps[:2]] == [0, 0] and steps[2]["verdict"] != "CERTIFIED"
@@ -137,16 +138,16 @@ def test_a_grown_run_interrupted_at_any_scale_resumes_to_the_same_verdict(at):
     from ccmcert.grow import grow
 
     spec = loads_system(TRAINED)
-    whole = grow(spec, time_limit=120)
+    whole = grow(spec, Run(time_limit=120))
     assert whole.scale == 0.25 and [st["verdict"] for st in whole.steps] == ["CERTIFIED", "CERTIFIED", "FALSIFIED"]
     saved, stop = [], StopAtScale(at)
-    cut = grow(spec, time_limit=120, progress=stop, should_stop=stop, checkpoint=saved.append)
+    cut = grow(spec, Run(time_limit=120, progress=stop, should_stop=stop), checkpoint=saved.append)
     assert cut.interrupted and cut.at == at and saved and saved[-1]["grow"]["index"] == [0.125, 0.25, 0.375].index(at)
     assert [st["scale"] for st in saved[-1]["grow"]["steps"]] == [s for s in (0.125, 0.25) if s < at]
-    resumed = grow(spec, time_limit=120, resume=saved[-1])
+    resumed = grow(spec, Run(time_limit=120), resume=saved[-1])
     assert resumed.scale == whole.scale and not resumed.interrupted
     assert [(st["scale"], st["verdict"]) for st in resumed.steps] == [(st["scale"], st["verdict"]) for st in whole.steps]
-    rec, final = resumed.certificate(seed=0)
+    rec, final = resumed.certificate()
     assert final.report.certified and rec.domain_scale == 0.25, final.report.reason
     # interrupted at 0.375, the certified 0.25 comes from the checkpoint's record, verified afresh
     assert (resumed.result is None) == (at == 0.375)
@@ -160,7 +161,7 @@ def test_the_cli_resumes_a_grown_run_and_reports_the_whole_run(tmp_path):
     system.write_text(TRAINED)
     spec = loads_system(TRAINED, str(system))
     saved, stop = [], StopAtScale(0.375)
-    grow(spec, progress=stop, should_stop=stop, checkpoint=saved.append)
+    grow(spec, Run(progress=stop, should_stop=stop), checkpoint=saved.append)
     save_checkpoint({**saved[-1], "system_yaml": spec.source}, tmp_path / "cubic.ckpt.pt")  # as `train` writes it
     r = CliRunner().invoke(app, ["train", str(system), "-o", str(out), "--resume"])
     assert r.exit_code == 0, r.output[-3000:]
@@ -185,7 +186,7 @@ def test_a_checkpoint_of_another_file_or_a_malformed_one_is_refused():
 
     spec = loads_system(TRAINED)
     saved, stop = [], StopAtScale(0.375)
-    grow(spec, progress=stop, should_stop=stop, checkpoint=saved.append)
+    grow(spec, Run(progress=stop, should_stop=stop), checkpoint=saved.append)
     state = {k: v for k, v in saved[-1].items() if k not in ("controller", "metric", "optimizer", "round", "elapsed")}
     with pytest.raises(ConfigError, match="another version"):
         grow(spec, resume={**state, "system_yaml": spec.source + "# edited\n"})

@@ -23,6 +23,7 @@ from ccmcert.cli import app
 from ccmcert.errors import ConfigError
 from ccmcert.gridbound import grid_bound
 from ccmcert.obligations import Contraction, InProcess
+from ccmcert.run import Run
 from ccmcert.search import plan_batch, recheck, region_search
 from ccmcert.spec import load_system, loads_system
 from ccmcert.train import TrainResult, build_loop, record_from_training
@@ -96,7 +97,7 @@ def pendulum_cert(tmp_path_factory):
     spec = loads_system(yaml.safe_dump(data, sort_keys=False), "pendulum-delta.yaml")
     loop, _ = build_loop(spec)
     report = region_search(loop, loop.plant.domain, DELTA, 20_000, 30)
-    rec, final = record_from_training(spec, TrainResult(loop, report, None), 0)
+    rec, final = record_from_training(spec, TrainResult(loop, report, None))
     assert final.report.certified and report.proof.n_leaves > 8
     out = tmp_path_factory.mktemp("par") / "p.pt"
     artifact.save(rec, out)
@@ -190,7 +191,7 @@ def test_verify_workers_2_is_workers_1(pendulum_cert, lent_pool):
 def test_library_verify_with_workers(pendulum_cert, lent_pool):
     cert = artifact.load_certificate(pendulum_cert)
     one = verify_certificate(cert, Options(search=True)).report
-    two = verify_certificate(cert, Options(search=True, workers=parallel.Workers(2))).report
+    two = verify_certificate(cert, Options(search=True), Run(workers=parallel.Workers(2))).report
     same_report(dataclass_without_time(one), dataclass_without_time(two))
     assert lent_pool.calls > 0
 
@@ -302,7 +303,7 @@ def test_dask_local_cluster_is_the_single_process_run(pendulum_cert):
     loop, _ = build_loop(spec)
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster:
         workers = parallel.Workers(scheduler=cluster.scheduler_address)
-        two = verify_certificate(cert, Options(search=True, workers=workers)).report
+        two = verify_certificate(cert, Options(search=True), Run(workers=workers)).report
         with parallel.Backend(workers) as be:
             ev = be.evaluator([Contraction(loop, 1e-6)], 3, 600)
             ev = ev.with_batch(8)

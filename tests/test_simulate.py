@@ -28,10 +28,10 @@ runner = CliRunner()
 def cert_path(tmp_path_factory) -> Path:
     spec = load_system(ROOT / "systems" / "pendulum.yaml")
     spec = spec.with_overrides(train=dataclasses.replace(spec.train, steps=20, batch=256, falsify=2000))
-    result = train(spec, seed=0)
+    result = train(spec)
     assert result.report.certified, result.report.reason
     path = tmp_path_factory.mktemp("cert") / "pendulum.pt"
-    artifact.save(record_from_training(spec, result, 0)[0], path)
+    artifact.save(record_from_training(spec, result)[0], path)
     return path
 
 

@@ -15,6 +15,7 @@ from ccmcert.report import CERTIFIED
 from ccmcert.search import region_search
 from ccmcert.errors import ConfigError
 from ccmcert.spec import load_system, loads_system
+from ccmcert.run import Run
 
 from problems import SQUARE, linear_closed_loop, linear_yaml
 
@@ -178,8 +179,8 @@ def _trained(tmp_path, rho: float, prestabilize: str):
         "certificate:", f"controller: {{prestabilize: {prestabilize}, hidden: [8]}}\n"
         "train: {rounds: 1, steps: 5, batch: 128, falsify: 500}\ncertificate:")
     spec = loads_system(text)
-    result = train(spec, seed=0, time_limit=30)
-    rec, final = record_from_training(spec, result, 0)
+    result = train(spec, Run(time_limit=30))
+    rec, final = record_from_training(spec, result)
     return spec, result, rec, final
 
 
