@@ -54,7 +54,7 @@ from _common import ROOT, machine, table, write_json
 from ccmcert import prestabilize as ps
 from ccmcert import synthesis as sy
 from ccmcert.obstruction import constant_metric_obstruction
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.spec import load_system, loads_system
 from ccmcert.train import build_loop, record_from_training, train
 from ccmcert.run import Run

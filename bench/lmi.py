@@ -22,7 +22,7 @@ import torch
 
 from _common import ROOT, machine, table, write_json
 from ccmcert import synthesis as sy
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.spec import load_system
 
 sys.path.insert(0, str(ROOT / "tests"))

@@ -167,8 +167,8 @@ def ceiling_rows(name: str, cert: Path) -> list[dict]:
 def library_search(cert: Path, workers, evaluator_stats: dict | None = None):
     """`verify --search`'s branch and bound of a certificate, called as a library, on `workers`."""
     from ccmcert import artifact, parallel
-    from ccmcert.obligations import Contraction
-    from ccmcert.search import region_search
+    from ccmcert.contraction import Contraction
+    from ccmcert.claims import region_search
 
     c = artifact.load_certificate(cert)
     loop = c.loop()
@@ -224,7 +224,8 @@ def overhead_rows(cert: Path, batches: int = 60) -> list[dict]:
     import distributed
 
     from ccmcert import artifact, parallel
-    from ccmcert.obligations import Contraction, InProcess
+    from ccmcert.contraction import Contraction
+from ccmcert.obligations import InProcess
 
     c = artifact.load_certificate(cert)
     obs = [Contraction(c.loop(), c.delta)]
@@ -303,7 +304,7 @@ def available_rows(certs: dict) -> list[dict]:
     ceil(b / W) batch times on W workers, so sum(b) / sum(ceil(b / W)) bounds the speed-up of the
     bounds (the rest of the search, splitting and bookkeeping, is the caller's)."""
     from ccmcert import artifact, parallel
-    from ccmcert.search import region_search
+    from ccmcert.claims import region_search
 
     rows = []
     for name, cert in certs.items():

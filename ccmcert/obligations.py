@@ -2,10 +2,16 @@
 
 An `Obligation` gives, for each box, an upper bound of one quantity (`bounds`), a threshold the
 bound must reach for the box to discharge it (a leaf), a sound lower bound of the quantity at
-points with the level above which a point refutes the claim (`refute`, `refuted_above`), and a
-score the split choice minimises. The branch and bound (ccmcert.search) asks a list of them
-and takes the worst; today there is one, contraction, and input bounds on a region or
-invariance are further entries of the list.
+points with the level above which a point refutes the claim (`refute`, `refuted_above`), and how
+it is named in reports (`claim`, `summary`). The branch and bound (ccmcert.search) asks a list of
+them, takes the worst, and knows none of them by type; the proof records each obligation's bound
+on every leaf under its name. Which obligations a certificate needs is decided in one place,
+ccmcert.claims.obligations_for.
+
+A kind of obligation is one module that defines the class and registers it (`@register("kind")`):
+`describe` turns an instance into plain data (its loop as an index into the description's
+loops), `from_description` rebuilds it, so that worker processes and cluster workers
+(ccmcert.parallel) compute any registered obligation. ccmcert.contraction is the first kind.
 
 An evaluator computes the bounds of a list of obligations over many boxes. `InProcess` runs
 them here in batches; a process pool or a cluster backend is another evaluator with the same
@@ -14,75 +20,72 @@ them here in batches; a process pool or a cluster backend is another evaluator w
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import torch
 
-from .bounds import bytes_per_box, lambda_max_lower, q_enclosure_at, q_upper_bound
+from .errors import ConfigError
 from .interval import Interval
-from .loop import ClosedLoop
 
 Tensor = torch.Tensor
 DTYPE = torch.float64
 
 
 class Obligation(Protocol):
-    name: str
+    kind: str               # the registered kind (set by `register`)
+    name: str               # the proof's key of its margins: unique within a certificate
     threshold: float        # a box whose bound is <= threshold discharges the obligation
     refuted_above: float    # a point whose sound lower bound is > this refutes the claim
+    quantity: str           # what the bound bounds, for reports ("lambda_max(Q)")
 
+    def claim(self) -> str: ...                 # the discharged condition, for reports
+    def summary(self) -> dict: ...              # the plain fields a report's evidence states
     def bounds(self, box: Interval) -> Tensor: ...
     def refute(self, x: Tensor) -> Tensor: ...
     def violation(self, x: Tensor, low: float) -> tuple[str, float]: ...
     def bytes_per_box(self) -> int: ...
     def varies_along(self) -> Tensor: ...
+    def describe(self, loop_index: Callable) -> dict: ...   # plain data (loop_index(loop) -> int)
 
 
-@dataclass(frozen=True, eq=False)
-class Contraction:
-    """Q(x) <= -delta I on the box: the bound is q_upper_bound (Rohn's test where the cheaper
-    ones leave the box above -delta); a point refutes it where lambda_max(Q(x)) > 0 provably."""
+KINDS: dict[str, type] = {}
 
-    loop: ClosedLoop
-    delta: float
-    name: str = "contraction"
 
-    @property
-    def threshold(self) -> float:
-        return -self.delta
+def register(kind: str):
+    """Class decorator: make an obligation class describable and rebuildable under `kind`."""
+    def add(cls):
+        if kind in KINDS and KINDS[kind] is not cls:
+            raise ValueError(f"obligation kind {kind!r} is registered twice")
+        cls.kind = kind
+        KINDS[kind] = cls
+        return cls
+    return add
 
-    refuted_above = 0.0
 
-    def bounds(self, box: Interval) -> Tensor:
-        with torch.no_grad():
-            return q_upper_bound(self.loop, box, rohn_above=-self.delta)
+def describe_obligation(ob: Obligation, loop_index: Callable) -> dict:
+    """An obligation as plain data, with its kind and the module that registers it."""
+    if getattr(ob, "kind", None) not in KINDS or KINDS[ob.kind] is not type(ob):
+        raise NotRegistered(f"the obligation {ob.name!r} ({type(ob).__name__}) is not a registered kind "
+                            "(ccmcert.obligations.register), so it cannot be sent to worker processes: run with "
+                            "--workers 1")
+    return {"kind": ob.kind, "module": type(ob).__module__, **ob.describe(loop_index)}
 
-    def refute(self, x: Tensor) -> Tensor:
-        """Sound lower bounds of lambda_max(Q(x)), computed only where the float value is positive
-        (elsewhere -inf: the float value ranks, the interval bound decides)."""
-        with torch.no_grad():
-            lam = self.loop.lambda_max(x)
-            low = torch.full_like(lam, -float("inf"))
-            suspect = torch.nonzero(lam > 0).flatten()
-            if suspect.numel():
-                low[suspect] = lambda_max_lower(q_enclosure_at(self.loop, x[suspect]))
-        return low
 
-    def violation(self, x: Tensor, low: float) -> tuple[str, float]:
-        """What a refuting point x (n,) shows, and the float value of the quantity there."""
-        with torch.no_grad():
-            lam = float(self.loop.lambda_max(x[None])[0])
-        return (f"lambda_max(Q(x)) >= {low:.6g} > 0 at x = {x.tolist()} (a sound lower bound): the closed loop "
-                f"does not contract at rate {self.loop.rho} there"), lam
+def rebuild_obligation(d: dict, loops: Sequence) -> Obligation:
+    """The obligation `describe_obligation` described; its module is imported where its kind is not yet
+    registered here (a worker process starts with none)."""
+    if d["kind"] not in KINDS:
+        importlib.import_module(d["module"])
+    cls = KINDS.get(d["kind"])
+    if cls is None:
+        raise ConfigError(f"the module {d['module']!r} does not register the obligation kind {d['kind']!r}")
+    return cls.from_description(d, loops)
 
-    def bytes_per_box(self) -> int:
-        return bytes_per_box(self.loop)
 
-    def varies_along(self) -> Tensor:
-        """(n,) bool: the states the bound may depend on (ClosedLoop.varies_along)."""
-        with torch.no_grad():
-            return self.loop.varies_along()
+class NotRegistered(ConfigError):
+    """An obligation that is not a registered kind (the pool then computes it in the caller)."""
 
 
 def boxes_interval(boxes: Tensor) -> Interval:

@@ -37,7 +37,7 @@ from .errors import CcmcertError, ConfigError
 from .loop import ClosedLoop
 from .metrics import make_metric
 from .nets import Controller
-from .obligations import Contraction, InProcess, Obligation
+from .obligations import InProcess, NotRegistered, Obligation, describe_obligation, rebuild_obligation
 from .search import DEFAULT_MAX_MEMORY, INTERPRETER_BYTES, plan_batch, store_bytes
 from .spec import loads_system
 
@@ -93,23 +93,24 @@ def loop_description(loop: ClosedLoop) -> dict:
             "metric": module_record(loop.metric), "rho": float(loop.rho)}
 
 
-class NotDescribable(ConfigError):
-    """An obligation this module cannot describe to workers (the pool computes it in the caller)."""
+NotDescribable = NotRegistered  # an obligation that is not a registered kind: the pool computes it in the caller
 
 
 def obligations_description(obligations: Sequence[Obligation]) -> dict:
-    """Plain data from which a worker rebuilds the obligations (loops shared by identity stay
-    shared). Raises NotDescribable on an obligation this module does not know: the local pool
-    then computes everything in the caller, the Dask evaluator refuses."""
-    loops, index, obs = [], {}, []
-    for ob in obligations:
-        if type(ob) is not Contraction:
-            raise NotDescribable(f"the obligation {ob.name!r} ({type(ob).__name__}) cannot be sent to worker "
-                                 "processes yet: run with --workers 1")
-        if id(ob.loop) not in index:
-            index[id(ob.loop)] = len(loops)
-            loops.append(loop_description(ob.loop))
-        obs.append({"kind": "contraction", "loop": index[id(ob.loop)], "delta": float(ob.delta), "name": ob.name})
+    """Plain data from which a worker rebuilds the obligations: each registered obligation's own
+    description (ccmcert.obligations), its loop an index into the loops described once each
+    (loops shared by identity stay shared). Raises NotDescribable on an obligation that is not a
+    registered kind: the local pool then computes everything in the caller, the Dask evaluator
+    refuses."""
+    loops, index = [], {}
+
+    def loop_index(loop: ClosedLoop) -> int:
+        if id(loop) not in index:
+            index[id(loop)] = len(loops)
+            loops.append(loop_description(loop))
+        return index[id(loop)]
+
+    obs = [describe_obligation(ob, loop_index) for ob in obligations]
     return {"job": "bounds", "loops": loops, "obligations": obs}
 
 
@@ -179,7 +180,7 @@ def rebuild(description: dict):
     for d in description["loops"]:
         plant = _plant(d["system"])
         loops.append(ClosedLoop(plant, _controller(plant, d["controller"]), _metric(plant, d["metric"]), d["rho"]))
-    return [Contraction(loops[o["loop"]], o["delta"], o["name"]) for o in description["obligations"]]
+    return [rebuild_obligation(o, loops) for o in description["obligations"]]
 
 
 def _context(key: str, payload: bytes):

@@ -229,16 +229,15 @@ def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, ba
     (ccmcert.parallel.Backend) if given; returns the prestabilization with the baseline's
     summary, and the verifier's report (None without a linear part). `probe` gives it the small
     budget of auto's LQR-first check (PROBE_MAX_BOXES, PROBE_TIME)."""
-    from .obligations import Contraction
-    from .search import region_search
+    from .claims import obligations_for, region_search
 
     if pre.K is None:
         return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
     cert = loop.plant.spec.certificate
     boxes = PROBE_MAX_BOXES if probe else int(BASELINE_MAX_BOXES * seconds / BASELINE_TIME)
     lin, budget = linear_part(loop), min(cert.max_boxes, boxes)
-    evaluator = None if backend is None else backend.evaluator([Contraction(lin, cert.delta)], loop.plant.n, budget,
-                                                               max_memory)
+    evaluator = None if backend is None else backend.evaluator(obligations_for(lin.plant.spec, lin), loop.plant.n,
+                                                               budget, max_memory)
     rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth,
                         time_limit=PROBE_TIME if probe else seconds,
                         max_memory=max_memory, evaluator=evaluator)

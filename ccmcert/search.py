@@ -20,9 +20,7 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
-from .globality import unbounded_failure
-from .loop import ClosedLoop
-from .obligations import Contraction, InProcess, Obligation
+from .obligations import InProcess, Obligation
 from .proof import Proof, Tree, centres, leaves, shares, single_root, split, unbounded
 from .report import CERTIFIED, FALSIFIED, UNKNOWN, Obstruction, Report
 from .run import NullProgress
@@ -207,23 +205,29 @@ class _Search:
         order = torch.argsort(scores, descending=True)[:self.budget.keep_failed]
         open_boxes = failing[order]
         return self.report(UNKNOWN, f"{why} was reached with boxes still open: {_percent_down(self.certified)} of X "
-                           f"certified, the worst open box has lambda_max(Q) <= {self.worst_bound:.4g}. Try more "
+                           f"certified, the worst open box has {_worst(self.obligations)} <= {self.worst_bound:.4g}. "
+                           "Try more "
                            "training (train.rounds or --time-limit), a smaller rho, a smaller domain, or a larger "
                            "certificate.max_boxes.",
                            evidence={"boxes": self.examined, "depth": self.depth, "certified_fraction": self.certified,
                                      "worst_box": self.worst_box, "worst_bound": self.worst_bound,
-                                     "open_boxes": int(open_boxes.shape[0]), "delta": _delta(self.obligations)},
+                                     "open_boxes": int(open_boxes.shape[0]), **_summary(self.obligations)},
                            open_boxes=open_boxes)
 
     def stuck(self, failing: Tensor, b: Tensor) -> Report | None:
-        """UNKNOWN at once where an unbounded box has a non-finite bound (ccmcert.globality)."""
-        k = next((i for i, ob in enumerate(self.obligations) if isinstance(ob, Contraction)), None)
-        why = None if k is None else unbounded_failure(self.obligations[k].loop, failing, b[:, k], self.sides)
+        """UNKNOWN at once where an obligation says no split of the open boxes can finish (an
+        unbounded box with a bound no cut improves: its `unfinishable`, where it has one)."""
+        why = None
+        for k, ob in enumerate(self.obligations):
+            hook = getattr(ob, "unfinishable", None)
+            why = None if hook is None else hook(failing, b[:, k], self.sides)
+            if why is not None:
+                break
         if why is None:
             return None
         return self.report(UNKNOWN, why.reason, evidence={"boxes": self.examined, "depth": self.depth,
                                                           "certified_fraction": self.certified,
-                                                          "unbounded_failure": True, "delta": _delta(self.obligations)},
+                                                          "unbounded_failure": True, **_summary(self.obligations)},
                            open_boxes=failing[:self.budget.keep_failed], unbounded_failure=True,
                            obstruction=None if why.obstruction is None else Obstruction(why.obstruction))
 
@@ -239,8 +243,21 @@ def _percent_down(fraction: float) -> str:
     return f"{math.floor(fraction * 1e4) / 100:.2f}%"
 
 
-def _delta(obligations) -> float | None:
-    return next((ob.delta for ob in obligations if isinstance(ob, Contraction)), None)
+def _summary(obligations) -> dict:
+    """The plain fields the obligations state in a report's evidence (contraction: its delta)."""
+    out = {}
+    for ob in obligations:
+        out.update(ob.summary())
+    return out
+
+
+def _worst(obligations) -> str:
+    """What a box's score is, for reports: the one obligation's quantity, or the largest excess."""
+    return obligations[0].quantity if len(obligations) == 1 else "the largest excess of a bound over its threshold"
+
+
+def _claims(obligations) -> str:
+    return " and ".join(ob.claim() for ob in obligations)
 
 
 def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str | None:
@@ -261,10 +278,11 @@ def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str
     return None
 
 
-def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rho: float, evaluator=None,
+def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rho: float = math.nan, evaluator=None,
            progress=None, should_stop: Callable[[], bool] = lambda: False) -> Report:
     """Branch and bound over sub-boxes of `domain` (n, 2) (module docstring), within
-    `budget.max_memory` bytes (see `plan_batch`)."""
+    `budget.max_memory` bytes (see `plan_batch`). `rho` is only stated in the report (the rate
+    of the certificate it belongs to); the obligations carry everything the bounds use."""
     progress = progress or NullProgress()
     if evaluator is None:
         evaluator = InProcess(plan_batch(obligations, domain.shape[0], budget.max_boxes, budget.max_memory))
@@ -308,20 +326,11 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
     proof = st.proof()
     worst = float(proof.margins(obligations[0].name).max())
     return _unbounded_note(
-        st.report(CERTIFIED, f"every one of {proof.n_leaves} leaf boxes covering X has lambda_max(Q) <= "
-                  f"-{_delta(obligations):g}; the leaves partition X", proof=proof,
+        st.report(CERTIFIED, f"every one of {proof.n_leaves} leaf boxes covering X has {_claims(obligations)}; "
+                  "the leaves partition X", proof=proof,
                   evidence={"boxes": st.examined, "leaves": proof.n_leaves, "depth": st.depth,
-                            "delta": _delta(obligations), "worst_leaf_bound": worst, "certified_fraction": 1.0}),
+                            **_summary(obligations), "worst_leaf_bound": worst, "certified_fraction": 1.0}),
         domain, st.unbounded_leaves)
-
-
-def region_search(loop: ClosedLoop, domain: Tensor, delta: float, max_boxes: int, max_depth: int,
-                  progress=None, time_limit: float | None = None, keep_failed: int = 4096,
-                  should_stop: Callable[[], bool] = lambda: False, max_memory: int | None = None,
-                  split_rule: str = "best", evaluator=None) -> Report:
-    """The contraction claim alone: `search` with the one obligation Q <= -delta I."""
-    budget = Budget(max_boxes, max_depth, time_limit, max_memory, keep_failed, split_rule)
-    return search([Contraction(loop, delta)], domain, budget, loop.rho, evaluator, progress, should_stop)
 
 
 # ------------------------------------------------------------------ re-check
@@ -382,8 +391,7 @@ def _unbounded_note(report: Report, domain: Tensor, n_unbounded: int) -> Report:
 
 def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, worst: float, worst_box, rho: float,
                      tolerance: float, t0: float) -> Report:
-    delta = _delta(obligations)
-    ev = {"leaves": int(new.shape[0]), "nodes": proof.n_nodes, "roots": len(proof.trees), "delta": delta,
+    ev = {"leaves": int(new.shape[0]), "nodes": proof.n_nodes, "roots": len(proof.trees), **_summary(obligations),
           "worst_leaf_bound": worst, "failed_leaves": failed}
 
     def unknown(reason: str) -> Report:
@@ -392,7 +400,7 @@ def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, wo
     if new.shape[0] != proof.n_leaves:
         return unknown(f"the proof records {proof.n_leaves} leaves but its trees have {new.shape[0]}")
     if failed:
-        return unknown(f"{failed} of {new.shape[0]} leaves fail lambda_max(Q) <= -{delta:g} on re-check "
+        return unknown(f"{failed} of {new.shape[0]} leaves fail {_claims(obligations)} on re-check "
                        f"(worst {worst:.4g} on box {worst_box}); `verify --search` looks again")
     diff = np.zeros(0)
     for k, ob in enumerate(obligations):
@@ -415,5 +423,5 @@ def _recheck_verdict(obligations, proof: Proof, new: np.ndarray, failed: int, wo
                        f"{', '.join(map(repr, unknown_names[:4]))} (a record field that nothing checks is refused)")
     ev["max_margin_disagreement"] = float(diff.max()) if diff.size else 0.0
     leaves_ = "the 1 stored leaf" if new.shape[0] == 1 else f"all {new.shape[0]} stored leaves"
-    return Report(CERTIFIED, "box", rho, f"{leaves_} re-checked: lambda_max(Q) <= -{delta:g} on each, and they "
+    return Report(CERTIFIED, "box", rho, f"{leaves_} re-checked: {_claims(obligations)} on each, and they "
                   "partition X", evidence=ev, proof=proof, seconds=time.time() - t0)

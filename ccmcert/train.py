@@ -25,7 +25,7 @@ from .bounds import q_upper_bound
 from .enclosures import algorithm1
 from .loop import ClosedLoop
 from .falsify import falsify, parameters_named, sample_boxes, sample_domain
-from .obligations import Contraction
+from .claims import obligations_for, region_search
 from .objective import region_loss
 from .parallel import Backend, Workers
 from .run import NullProgress, Run
@@ -33,7 +33,7 @@ from .prestabilize import (Prestabilization, baseline_time, candidates, high_gai
                            prestabilize, region_volume, with_baseline)
 from .obstruction import constant_metric_obstruction, unobstructed_scale
 from .report import FALSIFIED, UNKNOWN, Obstruction, Report
-from .search import plan_batch, region_search
+from .search import plan_batch
 from .theorem2 import theorem2
 from .gridbound import grid_bound
 from .errors import ConfigError
@@ -153,7 +153,7 @@ class _Session:
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
         cert, domain = self.spec.certificate, self.loop.plant.domain
-        ev = self.backend.evaluator([Contraction(self.loop, cert.delta)], self.spec.n, budget, self.run.max_memory)
+        ev = self.backend.evaluator(obligations_for(self.spec, self.loop), self.spec.n, budget, self.run.max_memory)
         return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.run.max_memory,
                              should_stop=self.run.should_stop, time_limit=time_limit, evaluator=ev)
 
@@ -249,7 +249,7 @@ class _BoxMethod:
 
     def __init__(self, s: _Session):
         cert = s.spec.certificate
-        plan_batch([Contraction(s.loop, cert.delta)], s.spec.n, cert.max_boxes, s.run.max_memory)  # refuse up front
+        plan_batch(obligations_for(s.spec, s.loop), s.spec.n, cert.max_boxes, s.run.max_memory)  # refuse up front
         self.final_done = False  # whether a full-budget search already ran
 
     def rounds(self, s: _Session) -> int:

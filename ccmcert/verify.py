@@ -34,12 +34,12 @@ from ._version import __version__
 from .artifact import Certificate
 from .falsify import confirmed_lower, falsify, parameters_named
 from .globality import constant_metric_obstruction
-from .obligations import Contraction
+from .claims import obligations_for, region_search
 from .parallel import Backend, Workers
 from .region import disagreements, region_of_attraction
 from .report import FALSIFIED, UNKNOWN, Obstruction, Report
 from .run import Run
-from .search import recheck, region_search
+from .search import recheck
 from .theorem2 import record_grid_points, theorem2, theorem2_numbers
 
 DTYPE = torch.float64
@@ -250,7 +250,7 @@ def _stored_proof(st: _State) -> Report:
     except ValueError as exc:
         return Report(UNKNOWN, "box", cert.rho, f"field proof is malformed: {exc}")
     o = st.options
-    obs = [Contraction(st.loop, cert.delta)]
+    obs = obligations_for(cert.system, st.loop, cert.delta)
     report = recheck(obs, cert.domain, proof, cert.rho, tolerance=o.tolerance, progress=st.run.progress,
                      evaluator=st.backend.evaluator(obs, cert.domain.shape[0], proof.n_nodes, st.run.max_memory))
     ev = report.evidence or {}
@@ -270,7 +270,7 @@ def _check_proof(st: _State) -> tuple:
     elif o.search:
         spec = cert.system
         max_boxes = o.max_boxes or spec.certificate.max_boxes
-        ev = st.backend.evaluator([Contraction(st.loop, cert.delta)], spec.n, max_boxes, st.run.max_memory)
+        ev = st.backend.evaluator(obligations_for(spec, st.loop, cert.delta), spec.n, max_boxes, st.run.max_memory)
         report = region_search(st.loop, cert.domain, cert.delta, max_boxes, spec.certificate.max_depth,
                                progress=st.run.progress, max_memory=st.run.max_memory, evaluator=ev)
     else:

@@ -17,7 +17,7 @@ LAYERS = {
               "definiteness", "stated", "run"],
     "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
-    "claims": ["obligations", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
+    "claims": ["obligations", "contraction", "claims", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
     "design": ["lqr", "synthesis", "obstruction", "prestabilize"],
     "file": ["record", "artifact", "verify"],
     "use": ["objective", "train", "grow", "pipeline", "simulate", "figures", "codegen", "export"],

@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from ccmcert.falsify import falsify
-from ccmcert.obligations import Contraction
+from ccmcert.contraction import Contraction
 from ccmcert.proof import decode, split
 from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.search import plan_batch, recheck, region_search
+from ccmcert.claims import region_search
+from ccmcert.search import plan_batch, recheck
 from ccmcert.theorem2 import theorem2
 from ccmcert.metrics import IdentityMetric
 from ccmcert.loop import ClosedLoop

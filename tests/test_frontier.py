@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccmcert.obligations import Contraction
+from ccmcert.contraction import Contraction
 from ccmcert.search import split_sides
 from ccmcert.spec import loads_system
 from ccmcert.train import build_loop

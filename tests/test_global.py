@@ -21,7 +21,7 @@ from ccmcert.enclosures import algorithm1, jacobian_natural, pre_activation
 from ccmcert.interval import Interval
 from ccmcert.proof import centres, leaves, shares, split, split_points
 from ccmcert.report import CERTIFIED, FALSIFIED, UNKNOWN
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.spec import loads_system
 from problems import linear_closed_loop, threshold_rho, verify_edited
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import builtins
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +23,11 @@ from ccmcert import artifact, parallel
 from ccmcert.cli import app
 from ccmcert.errors import ConfigError
 from ccmcert.gridbound import grid_bound
-from ccmcert.obligations import Contraction, InProcess
+from ccmcert.contraction import Contraction
+from ccmcert.obligations import InProcess
 from ccmcert.run import Run
-from ccmcert.search import plan_batch, recheck, region_search
+from ccmcert.claims import region_search
+from ccmcert.search import plan_batch, recheck
 from ccmcert.spec import load_system, loads_system
 from ccmcert.train import TrainResult, build_loop, record_from_training
 from ccmcert.verify import Options, verify_certificate
@@ -322,7 +325,12 @@ def test_a_short_run_does_not_wait_for_starting_workers():
     procs = list(local._ex._processes.values())
     local.close()  # the worker is still importing torch: closing stops it (no timing asserted:
     for p in procs:  # speed belongs in bench/parallel.py, and this machine may be loaded)
-        p.join(timeout=60)  # generous: a loaded 2-core CI machine may take seconds to reap it
+        # generous: a loaded 2-core CI machine may take seconds to reap it. join() is repeated:
+        # the pool's own thread may reap the worker at the same moment, and a join racing it
+        # returns before the exit code is stored, so one is_alive() may still say True
+        deadline = time.monotonic() + 60
+        while p.is_alive() and time.monotonic() < deadline:
+            p.join(timeout=0.05)
         assert not p.is_alive()
 
 

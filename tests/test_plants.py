@@ -22,7 +22,7 @@ from ccmcert.loop import ClosedLoop
 from ccmcert.metrics import ConstantMetric, make_metric
 from ccmcert.nets import Controller
 from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.spec import loads_system
 
 D = torch.float64

@@ -25,7 +25,7 @@ from ccmcert.bounds import lambda_max_lower, q_enclosure_at
 from ccmcert.loop import ClosedLoop
 from ccmcert.falsify import falsify
 from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.theorem2 import theorem2
 from ccmcert.cli import app
 from ccmcert.errors import SpecError

@@ -12,7 +12,7 @@ import pytest
 
 from ccmcert import synthesis as sy
 from ccmcert.report import CERTIFIED
-from ccmcert.search import region_search
+from ccmcert.claims import region_search
 from ccmcert.errors import ConfigError
 from ccmcert.spec import load_system, loads_system
 from ccmcert.run import Run
