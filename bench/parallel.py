@@ -225,7 +225,7 @@ def overhead_rows(cert: Path, batches: int = 60) -> list[dict]:
 
     from ccmcert import artifact, parallel
     from ccmcert.contraction import Contraction
-from ccmcert.obligations import InProcess
+    from ccmcert.obligations import InProcess
 
     c = artifact.load_certificate(cert)
     obs = [Contraction(c.loop(), c.delta)]

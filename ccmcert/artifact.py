@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from .errors import ArtifactError, CcmcertError, shown
-from .metrics import Metric, make_metric
+from .metric_kinds import KINDS as METRIC_KINDS, metric_from_config
+from .metrics import Metric
 from .nets import Controller
 from .record import CertificateRecord, encode_proof, plain, versions
 from .region import Region
@@ -272,30 +273,21 @@ def _controller(rec: CertificateRecord, spec: SystemSpec, x_star: torch.Tensor, 
 
 
 def _metric(rec: CertificateRecord, spec: SystemSpec, x_star: torch.Tensor, path: str) -> Metric:
+    """The record's metric, rebuilt by its kind (ccmcert.metric_kinds) and checked against the
+    embedded system after its state is loaded."""
     mc = rec.metric.get("config")
-    if not isinstance(mc, dict) or mc.get("kind") not in ("identity", "constant", "neural"):
+    if not isinstance(mc, dict) or mc.get("kind") not in METRIC_KINDS:
         raise ArtifactError(path, f"field metric.config.kind = {mc.get('kind') if isinstance(mc, dict) else mc!r}; "
-                            "allowed: identity, constant, neural")
+                            f"allowed: {', '.join(METRIC_KINDS)}")
     eps = mc.get("eps", 0.01)
     if not isinstance(eps, float) or not (math.isfinite(eps) and eps > 0):
         raise ArtifactError(path, f"field metric.config.eps = {eps!r} must be a positive number")
-    hid = 16
-    if mc["kind"] == "neural":
-        hid = _int(mc, "hidden", "metric", path)
-        if hid > MAX_WIDTH:
-            raise ArtifactError(path, f"field metric.config.hidden = {hid} is over the limit {MAX_WIDTH}")
-    kernel = torch.tensor(spec.kernel, dtype=DTYPE)
-    metric = make_metric(mc["kind"], spec.n, eps, kernel, x_star, None, hidden=hid)
-    _load_state(metric, rec.metric.get("state", {}), "metric", path)
-    if mc["kind"] == "neural":
-        if not torch.allclose(metric.kernel, kernel, atol=1e-12):
-            raise ArtifactError(path, "metric.state.kernel is not the basis of Ker(g^T) of the embedded system")
-        # The claim is about M(V^T (x - x*)) with the system's own V, whose V^T g is zero to
-        # round-off; the file's copy is only checked, never used.
-        with torch.no_grad():
-            metric.kernel.copy_(kernel)
-        if not torch.equal(metric.x_star, x_star):
-            raise ArtifactError(path, "metric.state.x_star disagrees with field 'x_star'")
+    try:
+        metric = metric_from_config(mc, spec, x_star)
+        _load_state(metric, rec.metric.get("state", {}), "metric", path)
+        metric.check_loaded(spec, x_star)
+    except ValueError as exc:
+        raise ArtifactError(path, str(exc)) from None
     return metric
 
 

@@ -422,7 +422,7 @@ def grid_bound_cmd(
     Two sound bounds: gridding with Lipschitz constants (Proposition 1) and interval
     enclosure over cells; prints both, the grid, the covering radius and the constants."""
     from .gridbound import grid_bound
-    from .metrics import IdentityMetric
+    from .metric_identity import IdentityMetric
     from .parallel import Backend
 
     try:

@@ -4,8 +4,8 @@ model, checked before it is written; `check_against`: re-check an existing expor
 Every export is staged in a temporary folder, evaluated from those very files (CasADi: loaded
 back; C: compiled and run; ONNX: onnxruntime), compared with the certificate's controller
 (`Controller.forward`) on the proof's leaf centres, x*, the corners of X and seeded random
-points of X, and only then moved into place. The formats themselves live in codegen.py
-(docs/export.md).
+points of X, and only then moved into place. The formats themselves are one module each,
+listed in export_formats.py (docs/export.md).
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import contextlib
 import hashlib
 import itertools
 import os
-import re
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -30,12 +29,11 @@ from .interval import inside_point
 from .proof import leaves
 from .report import CERTIFIED
 from .search import MAX_NODES
-from .codegen import BUILD, EXPORT_FORMAT, Weights, controller_weights, evaluate, read_metadata, require_onnx
+from .codegen import EXPORT_FORMAT, Weights, controller_weights
+from .export_formats import FORMATS
 from .errors import ArtifactError, ConfigError, ExportCheckError, ExportError, NotCertifiedError, shown
 
 DTYPE = torch.float64
-FORMATS = ("casadi", "c", "onnx")
-SUFFIX = {"casadi": ".casadi", "c": ".c", "onnx": ".onnx"}
 EXPORT_VERSION = 1
 TOLERANCE = 1e-12         # |exported - certified| <= TOLERANCE (1 + |certified|), per component
 RANDOM_POINTS = 10_000
@@ -214,13 +212,13 @@ def output_paths(fmt: str, output: str | Path) -> Path:
     """Validate the format and the output file name (its suffix must be the format's)."""
     if fmt not in FORMATS:
         raise ConfigError(f"format {shown(fmt)}: allowed: {', '.join(FORMATS)}")
-    output = Path(output)
-    if output.suffix.lower() != SUFFIX[fmt]:
-        raise ConfigError(f"{output}: the {fmt} format is written to a file ending in {SUFFIX[fmt]}, "
-                          f"e.g. {output.with_suffix(SUFFIX[fmt])}")
-    if fmt == "c" and not re.fullmatch(r"[A-Za-z0-9_.-]+", output.name):
-        raise ConfigError(f"{output}: the C file's name goes into its #include of the header; use letters, digits "
-                          "and _ . - only")
+    output, suffix = Path(output), FORMATS[fmt].suffix
+    if output.suffix.lower() != suffix:
+        raise ConfigError(f"{output}: the {fmt} format is written to a file ending in {suffix}, "
+                          f"e.g. {output.with_suffix(suffix)}")
+    why = FORMATS[fmt].check_name(output)
+    if why is not None:
+        raise ConfigError(f"{output}: {why}")
     if output.is_dir():
         raise ConfigError(f"{output}: is a directory")
     return output
@@ -229,16 +227,12 @@ def output_paths(fmt: str, output: str | Path) -> Path:
 def format_of(path: str | Path) -> tuple[str, Path]:
     """The format of an existing export from its file name, and its main file (.casadi, .c, .onnx)."""
     path = Path(path)
-    name = path.name.lower()
-    if name.endswith(".casadi.json"):
-        return "casadi", path.with_name(path.name[: -len(".json")])
-    if name.endswith(".h"):
-        return "c", path.with_suffix(".c")
-    for fmt, suffix in SUFFIX.items():
-        if name.endswith(suffix):
-            return fmt, path
+    for fmt in FORMATS.values():
+        main = fmt.main_file(path)
+        if main is not None:
+            return fmt.name, main
     raise ExportError(str(path), "cannot tell the export's format from its name: expected a file ending in "
-                      ".casadi, .c (or .h) or .onnx")
+                      f"{', '.join(f.suffix for f in FORMATS.values())} (or a file that belongs to one)")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -265,7 +259,7 @@ def _stage_and_check(cert: Certificate, fmt: str, files: dict, w: Weights, n_ran
         for p, data in files.items():
             (Path(tmp) / p.name).write_bytes(data)
         main = Path(tmp) / next(iter(files)).name
-        got, how = evaluate(fmt, main, X, w.n, w.m, fallback=w)
+        got, how = FORMATS[fmt].evaluate(main, X, w.n, w.m, fallback=w)
     return compare(got, want, X, leaves, how)
 
 
@@ -282,11 +276,10 @@ def export_controller(cert: Certificate, fmt: str, output: str | Path, *, force:
         raise NotCertifiedError(f"{cert.path}: the recorded verdict is {cert.verdict}, not CERTIFIED; refusing to "
                                 "export its controller (force=True, --force on the command line, exports it marked "
                                 "certified: false)")
-    if fmt == "onnx":
-        require_onnx()
+    FORMATS[fmt].available()
     meta = export_metadata(cert, fmt)
     w = controller_weights(cert.controller)
-    files = BUILD[fmt](w, meta, output)
+    files = FORMATS[fmt].build(w, meta, output)
     check = _stage_and_check(cert, fmt, files, w, n_random, seed)
     if not check.agrees:
         raise ExportCheckError(str(output), f"{disagreement(check)}; nothing was written")
@@ -308,11 +301,11 @@ def check_against(cert: Certificate, export_path: str | Path, n_random: int = RA
     fmt, path = format_of(export_path)
     if not path.is_file():
         raise ExportError(str(path), "no such file")
-    meta, problems = read_metadata(fmt, path)
+    meta, problems = FORMATS[fmt].read_metadata(path)
     problems += metadata_problems(meta, export_metadata(cert, fmt), cert.path)
     X, leaves = check_points(cert, n_random, seed)
     try:
-        got, how = evaluate(fmt, path, X, cert.system.n, cert.system.m)
+        got, how = FORMATS[fmt].evaluate(path, X, cert.system.n, cert.system.m)
         check = compare(got, certified_u(cert.controller, X), X, leaves, how)
     except ExportCheckError as exc:
         check = _not_evaluated(X, leaves, str(exc))

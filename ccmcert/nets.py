@@ -19,6 +19,8 @@ from torch import nn
 
 from .activation import leaky_softplus, leaky_softplus_slope
 
+MAX_LAYERS, MAX_WIDTH = 16, 4096  # the largest network a file may declare (hidden layers, units per layer)
+
 DTYPE = torch.float64
 
 

@@ -35,7 +35,7 @@ import torch
 
 from .errors import CcmcertError, ConfigError
 from .loop import ClosedLoop
-from .metrics import make_metric
+from .metric_kinds import metric_from_config
 from .nets import Controller
 from .obligations import InProcess, NotRegistered, Obligation, describe_obligation, rebuild_obligation
 from .search import DEFAULT_MAX_MEMORY, INTERPRETER_BYTES, plan_batch, store_bytes
@@ -156,9 +156,7 @@ def _plant(system: dict):
 
 
 def _metric(plant, rec: dict):
-    cfg = rec["config"]
-    metric = make_metric(cfg["kind"], cfg["n"], cfg.get("eps", 0.01), plant.kernel, plant.x_star, None,
-                         hidden=cfg.get("hidden", 16))
+    metric = metric_from_config(rec["config"], plant.spec, plant.x_star)
     metric.load_state_dict(rec["state"], strict=True)
     return metric.requires_grad_(False)
 

@@ -115,7 +115,7 @@ def high_gain(spec) -> Prestabilization | None:
     from . import synthesis
 
     if (spec.controller.prestabilize != "auto" or spec.input_bounds is not None or spec.n > AUTO_MAX_STATES
-            or spec.certificate.metric == "identity"):
+            or not spec.metric_kind.learned):
         return None
     try:
         samples = _samples(spec)

@@ -28,9 +28,10 @@ from .compile import CompiledExpr
 from .errors import SpecError, shown
 from .expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_tree
 from .interval import Interval
+from . import metric_kinds
+from .nets import MAX_LAYERS, MAX_WIDTH
 from .stated import Toward, enclosure, load_yaml, negative, number, rounded, setting, value
 
-MAX_LAYERS, MAX_WIDTH = 16, 4096
 _RESERVED = set(FUNCTIONS) | set(CONSTANTS)
 FAITHFUL_POINTS = 8  # points of the domain at which every entry of f and g is checked (ccmcert.expressions)
 
@@ -42,7 +43,8 @@ FAITHFUL_POINTS = 8  # points of the domain at which every entry of f and g is c
 class CertificateConfig:
     method: str = "box"          # box (branch and bound, the default) | thm2 (the paper's Theorem 2)
     rho: float = 0.1             # contraction rate
-    metric: str = "constant"     # identity | constant | neural
+    metric: str = "constant"     # identity | constant | neural (ccmcert.metric_kinds)
+    metric_width: int = 16       # hidden units of the neural metric's network
     eps: float = 0.01            # M = P^T P + eps I
     delta: float = 1e-6          # each leaf is certified with lambda_max(Q) <= -delta
     max_boxes: int = 3_000_000   # branch-and-bound budget (boxes examined)
@@ -80,7 +82,7 @@ _ZERO_ALLOWED = ("margin", "region_rounds")  # settings for which 0 is meaningfu
 _ROUNDED = {("certificate", "rho"): Toward.UP}  # settings a claim states, from their decimals (ccmcert.stated)
 METHODS = ("box", "thm2")  # certificate.method: the branch and bound (default) or the corrected Theorem 2
 _CHOICES = {("certificate", "method"): METHODS,
-            ("certificate", "metric"): ("identity", "constant", "neural"),
+            ("certificate", "metric"): tuple(metric_kinds.KINDS),
             ("controller", "prestabilize"): ("auto", "lmi", "lqr", "none"),
             ("certificate", "region"): ("exact", "grow")}
 
@@ -246,6 +248,11 @@ class SystemSpec:
     def plant(self):
         from .plant import Plant  # compiled lazily: parsing alone never builds evaluators
         return Plant(self)
+
+    @property
+    def metric_kind(self) -> type:
+        """The class of the file's metric kind (ccmcert.metric_kinds): what it is, never its name."""
+        return metric_kinds.kind(self.certificate.metric)
 
     @property
     def bounded(self) -> bool:
@@ -655,9 +662,11 @@ def _settings(data: dict, n: int, m: int, domain: np.ndarray, kernel: np.ndarray
     certificate = build_config(CertificateConfig, data.get("certificate"), path, "certificate")
     controller = build_config(ControllerConfig, data.get("controller"), path, "controller")
     train = build_config(TrainConfig, data.get("train"), path, "train")
-    if certificate.metric == "neural" and kernel.shape[1] == 0:
-        raise SpecError(path, "certificate.metric", "neural needs m < n: with g of full row rank, "
-                        "Ker(g^T) = {0} and the metric must be constant")
+    why = metric_kinds.kind(certificate.metric).check_system(kernel)
+    if why is not None:
+        raise SpecError(path, "certificate.metric", why)
+    if certificate.metric_width > MAX_WIDTH:
+        raise SpecError(path, "certificate.metric_width", f"{certificate.metric_width} is over the limit {MAX_WIDTH}")
     if controller.lqr:
         for k in controller.lqr:
             if k not in ("Q", "R"):

@@ -38,7 +38,7 @@ from .theorem2 import theorem2
 from .gridbound import grid_bound
 from .errors import ConfigError
 from .interval import Interval
-from .metrics import make_metric
+from .metric_kinds import metric_for
 from .nets import Controller
 
 DTYPE = torch.float64
@@ -67,8 +67,7 @@ def build_loop(spec, seed: int = 0, pre: Prestabilization | None = None) -> tupl
     if pre.zero_network:  # the network adds to a linear design that already contracts on the samples
         with torch.no_grad():
             ctrl.W_o.zero_()
-    metric = make_metric(cert.metric, spec.n, cert.eps, plant.kernel, plant.x_star,
-                         None if cert.metric == "identity" else pre.M0, seed=seed)
+    metric = metric_for(spec, pre.M0 if spec.metric_kind.learned else None, seed=seed)
     return ClosedLoop(plant, ctrl, metric, cert.rho), pre
 
 
@@ -308,7 +307,7 @@ class _Theorem2Method:
             gb = grid_bound(s.loop.plant, s.loop.metric, s.loop.rho, s.loop.plant.domain)
         self.c12 = gb.c1 + gb.c2
         # the structural limit (docs/theory.md, section 4): no training can make the rows hold
-        self.hopeless = spec.m < spec.n and self.c12 >= 0 and spec.certificate.metric == "identity"
+        self.hopeless = spec.m < spec.n and self.c12 >= 0 and not spec.metric_kind.learned
 
     def rounds(self, s: _Session) -> int:
         return s.start_round if self.hopeless else s.spec.train.rounds
@@ -318,7 +317,7 @@ class _Theorem2Method:
         return thm2_loss(s.loop, self.c12, cfg.margin, cfg.nu)
 
     def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:
-        if s.spec.certificate.metric == "constant":  # c1, c2 follow the trained metric
+        if s.spec.metric_kind.fixed_kind and s.spec.metric_kind.learned:  # c1, c2 follow the trained constant metric
             with torch.no_grad():
                 gb = grid_bound(s.loop.plant, s.loop.metric, s.loop.rho, s.loop.plant.domain)
             self.c12 = gb.c1 + gb.c2
@@ -459,7 +458,8 @@ def _obstructed(s: _Session) -> Report | None:
     can contract on X at the rate with any controller (ccmcert.obstruction): no weights of the
     network can make the certificate true, so training would spend its time for nothing."""
     spec, base = s.spec, s.baseline
-    if base is None or base.certified or spec.certificate.method != "box" or spec.certificate.metric != "constant":
+    kind = spec.metric_kind
+    if base is None or base.certified or spec.certificate.method != "box" or not (kind.fixed_kind and kind.learned):
         return None
     ob = constant_metric_obstruction(spec, s.loop.rho)
     if ob is None or not ob.proved:
@@ -494,7 +494,8 @@ def _method(s: _Session):
     spec = s.spec
     if spec.certificate.method == "thm2":
         return _Theorem2Method(s)
-    if spec.input_bounds is not None and spec.certificate.metric == "constant" and spec.train.region_rounds > 0:
+    kind = spec.metric_kind
+    if spec.input_bounds is not None and kind.fixed_kind and kind.learned and spec.train.region_rounds > 0:
         return _RegionMethod(s)
     return _BoxMethod(s)
 

@@ -9,7 +9,8 @@ from torch import Tensor
 
 from ccmcert import activation as act
 from ccmcert.loop import ClosedLoop
-from ccmcert.metrics import ConstantMetric, IdentityMetric
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_identity import IdentityMetric
 from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
 

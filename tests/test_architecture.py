@@ -15,12 +15,12 @@ PKG = Path(__file__).resolve().parents[1] / "ccmcert"
 LAYERS = {
     "rules": ["_version", "errors", "_rounding", "interval", "affine", "activation", "compile", "expressions", "exact", "equilibrium",
               "definiteness", "stated", "run"],
-    "model": ["spec", "plant", "nets", "metrics", "enclosures", "loop"],
+    "model": ["spec", "plant", "nets", "metrics", "metric_identity", "metric_constant", "metric_neural", "metric_kinds", "enclosures", "loop"],
     "bounds": ["bounds", "gridbound"],
     "claims": ["obligations", "contraction", "claims", "proof", "report", "globality", "search", "falsify", "theorem2", "limits", "tube", "region", "parallel"],
     "design": ["lqr", "synthesis", "obstruction", "prestabilize"],
     "file": ["record", "artifact", "verify"],
-    "use": ["objective", "train", "grow", "pipeline", "simulate", "figures", "codegen", "export"],
+    "use": ["objective", "train", "grow", "pipeline", "simulate", "figures", "codegen", "export_casadi", "export_c", "export_onnx", "export_formats", "export"],
     "interface": ["_interrupt", "render", "cli", "__init__", "__main__"],
 }
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}

@@ -18,7 +18,9 @@ from ccmcert.enclosures import algorithm1, controller_jacobian_box, controller_v
 from ccmcert.loop import ClosedLoop
 from ccmcert.metrics import FlowBox
 from ccmcert.interval import Interval
-from ccmcert.metrics import ConstantMetric, IdentityMetric, NeuralMetric
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_identity import IdentityMetric
+from ccmcert.metric_neural import NeuralMetric
 from ccmcert.nets import Controller
 from ccmcert.spec import load_system
 

@@ -12,7 +12,7 @@ from ccmcert.report import CERTIFIED, FALSIFIED
 from ccmcert.claims import region_search
 from ccmcert.search import plan_batch, recheck
 from ccmcert.theorem2 import theorem2
-from ccmcert.metrics import IdentityMetric
+from ccmcert.metric_identity import IdentityMetric
 from ccmcert.loop import ClosedLoop
 from ccmcert.spec import load_system
 

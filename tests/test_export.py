@@ -28,7 +28,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert import codegen
+from ccmcert import codegen, export_c, export_formats
 from ccmcert.artifact import load_certificate
 from ccmcert.cli import app
 from ccmcert.errors import ExportCheckError, ExportError, NotCertifiedError
@@ -39,8 +39,9 @@ from ccmcert.nets import Controller
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
-FORMATS = ("casadi", "c", "onnx")
-SUFFIX = {"casadi": ".casadi", "c": ".c", "onnx": ".onnx"}
+FORMATS = tuple(export_formats.FORMATS)  # every registered format goes through every test below
+SUFFIX = {name: f.suffix for name, f in export_formats.FORMATS.items()}
+assert {"casadi": ".casadi", "c": ".c", "onnx": ".onnx"}.items() <= SUFFIX.items()
 runner = CliRunner(mix_stderr=False) if "mix_stderr" in inspect.signature(CliRunner.__init__).parameters \
     else CliRunner()
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
@@ -256,7 +257,7 @@ def thresholded_softplus(self, s):
 
 def test_the_check_refuses_an_inaccurate_formula(pendulum, tmp_path, monkeypatch):
     cert = variant(pendulum, tmp_path, (16, 16), True, target=50.0)
-    monkeypatch.setattr(codegen._CasadiOps, "softplus", thresholded_softplus)
+    monkeypatch.setattr(codegen.CasadiOps, "softplus", thresholded_softplus)
     out = out_path(tmp_path, "casadi")
     with pytest.raises(ExportCheckError, match="disagrees with the certificate's controller.*nothing was written"):
         export_controller(cert, "casadi", out)
@@ -388,7 +389,7 @@ def test_a_forced_export_relabelled_certified_is_caught(pendulum, tmp_path):
 
 
 def test_without_a_compiler_c_is_checked_through_casadi_and_cannot_be_rechecked(pendulum, tmp_path, monkeypatch):
-    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(export_c, "find_compiler", lambda: None)
     cert = load_certificate(pendulum[0])
     res = export_controller(cert, "c", out_path(tmp_path, "c"))
     assert res.check.agrees and "no C compiler" in res.check.evaluated_by

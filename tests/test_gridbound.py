@@ -7,7 +7,8 @@ from typer.testing import CliRunner
 
 from ccmcert.cli import app
 from ccmcert.gridbound import grid_bound
-from ccmcert.metrics import ConstantMetric, IdentityMetric
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_identity import IdentityMetric
 from ccmcert.spec import load_system
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,9 +9,12 @@ import pytest
 import torch
 from torch.func import jacrev, vmap
 
-from ccmcert.metrics import ConstantMetric, IdentityMetric, NeuralMetric, make_metric
+from ccmcert import metric_kinds
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_identity import IdentityMetric
+from ccmcert.metric_neural import NeuralMetric
 from ccmcert.nets import Controller
-from ccmcert.spec import load_system
+from ccmcert.spec import load_system, loads_system
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,11 +232,21 @@ def test_constant_and_identity_metrics():
     assert float(torch.linalg.eigvalsh(cm.matrix().detach())[0]) >= 0.01 * (1 - 1e-12)  # P^T P + eps I, any P
 
 
-def test_make_metric():
-    spec = SPECS["pendulum"]
-    dyn = spec.plant
+def test_every_metric_kind_is_built_from_the_file_and_rebuilt_from_its_config():
+    base = SPECS["pendulum"].source
     for kind, cls in (("identity", IdentityMetric), ("constant", ConstantMetric), ("neural", NeuralMetric)):
-        m = make_metric(kind, 2, 0.01, dyn.kernel, dyn.x_star)
+        assert "metric: constant}" in base
+        spec = loads_system(base.replace("metric: constant}", f"metric: {kind}, metric_width: 7}}"))
+        assert spec.metric_kind is cls
+        m = metric_kinds.metric_for(spec)
         assert isinstance(m, cls) and m.kind == kind
-    with pytest.raises(ValueError):
-        make_metric("bogus", 2, 0.01, dyn.kernel, dyn.x_star)
+        again = metric_kinds.metric_from_config(m.config(), spec, spec.plant.x_star)
+        again.load_state_dict(m.state_dict())
+        again.check_loaded(spec, spec.plant.x_star)
+        assert again.config() == m.config()
+        if kind == "neural":
+            assert m.hidden == 7  # certificate.metric_width
+    with pytest.raises(ValueError, match="allowed: identity, constant, neural"):
+        metric_kinds.kind("bogus")
+    with pytest.raises(ValueError, match="metric.config.hidden"):
+        metric_kinds.metric_from_config({"kind": "neural", "hidden": 0}, SPECS["pendulum"], SPECS["pendulum"].plant.x_star)

@@ -19,7 +19,8 @@ from ccmcert.enclosures import controller_value_box
 from ccmcert.falsify import falsify
 from ccmcert.interval import Interval
 from ccmcert.loop import ClosedLoop
-from ccmcert.metrics import ConstantMetric, make_metric
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_neural import NeuralMetric
 from ccmcert.nets import Controller
 from ccmcert.report import CERTIFIED, FALSIFIED
 from ccmcert.claims import region_search
@@ -121,7 +122,8 @@ def random_loop(path, seed: int, metric: str = "constant") -> ClosedLoop:
         for p in ctrl.parameters():
             p.add_(0.3 * torch.randn(p.shape, generator=gen, dtype=D))
     P = torch.eye(spec.n, dtype=D) + 0.2 * torch.randn(spec.n, spec.n, generator=gen, dtype=D)
-    met = make_metric(metric, spec.n, 0.01, dyn.kernel, dyn.x_star, P.T @ P, hidden=5, seed=seed)
+    met = (ConstantMetric(spec.n, 0.01, P.T @ P) if metric == "constant"
+           else NeuralMetric(spec.n, dyn.kernel, dyn.x_star, 5, 0.01, P.T @ P, seed))
     if metric == "neural":
         with torch.no_grad():
             met.W2.add_(0.2 * torch.randn(met.W2.shape, generator=gen, dtype=D))

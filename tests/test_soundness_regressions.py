@@ -31,7 +31,8 @@ from ccmcert.cli import app
 from ccmcert.errors import SpecError
 from ccmcert.gridbound import grid_bound
 from ccmcert.interval import Interval
-from ccmcert.metrics import ConstantMetric, IdentityMetric
+from ccmcert.metric_constant import ConstantMetric
+from ccmcert.metric_identity import IdentityMetric
 from ccmcert.nets import Controller
 from ccmcert.spec import loads_system
 
