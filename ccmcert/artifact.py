@@ -262,8 +262,7 @@ def _controller(rec: CertificateRecord, spec: SystemSpec, x_star: torch.Tensor, 
         raise ArtifactError(path, f"field controller.config.alpha = {alpha!r} must lie in (0, 1)")
     if not isinstance(scale, float) or not math.isfinite(scale):
         raise ArtifactError(path, f"field controller.config.scale = {scale!r} must be a finite number")
-    ctrl = Controller(n, m, tuple(hidden), alpha, x_star, torch.tensor(spec.u_star, dtype=DTYPE),
-                      None, scale, bool(cc.get("anchor", True)))
+    ctrl = Controller.from_config(cc, x_star, torch.tensor(spec.u_star, dtype=DTYPE))
     _load_state(ctrl, rec.controller.get("state"), "controller", path)
     if not np.allclose(ctrl.u_star.numpy(), spec.u_star, rtol=0, atol=1e-9):
         raise ArtifactError(path, "controller.state.u_star disagrees with the embedded system's equilibrium input")

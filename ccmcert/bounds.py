@@ -1,6 +1,12 @@
 """The structured definiteness test of Q over boxes, and Q's enclosure at points.
 
-    Q(x) = Mdot(x) + Sym[M(x) A(x)] + 2 rho M(x),   A(x) = df/dx(x) + g du/dx(x)
+    Q(x) = Mdot(x) + Sym[M(x) A(x)] + 2 rho M(x),   A(x) = df/dx + sum_j u_j(x) dg_j/dx + g(x) du/dx
+
+(the sum and g(x) for an input matrix that varies with x or with uncertain parameters; a
+constant g contributes g du/dx only). A is assembled three ways, each for its use: in floats at
+points (ClosedLoop.jacobian, which ranks candidate points), in intervals at points
+(`q_enclosure_at`, which proves a counterexample) and over boxes split into the parts the
+structured test rotates separately (`_enclose`: df/dx with the g terms, du/dx, and g at a centre).
 
 `q_upper_bound` returns, for each box B, a number that is >= lambda_max(Q(x)) for every x in
 B (docs/theory.md, section 5): Q is affine in the entries of df/dx and du/dx, which range over

@@ -3,9 +3,8 @@ section 8.2). Training runs on x* + s (X - x*) for growing s and stops at the fi
 cannot certify; the certificate is the last certified one, and its file records s (field
 domain_scale), so that `verify` rebuilds the sub-box from the embedded system file and checks
 the claim there, never trusting the box. Every scale starts fresh, from the linear designs
-for its own sub-box (ccmcert.prestabilize): measured on quadrotor10_wide, the LMI designed for
-each sub-box certifies up to 5/8 at once, and training from the design for 6/8 certified it,
-where weights warm-started from the 5/8 certificate were FALSIFIED (docs/results.md).
+for its own sub-box (ccmcert.prestabilize), not from the last scale's weights (the measurement
+that chose this is in docs/results.md).
 
 A grown run is interruptible and resumable like a single one: its checkpoint is the training
 state of the scale in progress with the run's own state under the key "grow" (the scale, the

@@ -56,6 +56,20 @@ class Controller(nn.Module):
         return {"n": self.n, "m": self.m, "hidden": list(self.hidden), "alpha": self.alpha,
                 "scale": self.scale, "anchor": self.anchor}
 
+    @classmethod
+    def from_config(cls, cfg: dict, x_star: torch.Tensor, u_star: torch.Tensor) -> "Controller":
+        """The controller a `config()` describes, before its state is loaded (the caller checks
+        the config first where it comes from a file)."""
+        return cls(cfg["n"], cfg["m"], tuple(cfg["hidden"]), cfg["alpha"], x_star, u_star, None, cfg["scale"],
+                   bool(cfg.get("anchor", True)))
+
+    def zero_network(self, bias: bool = True) -> None:
+        """u = u* - K (x - x*) (with anchor): the network's output weights (and its bias) set to zero."""
+        with torch.no_grad():
+            self.W_o.zero_()
+            if bias:
+                self.b_o.zero_()
+
     def layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [(W, b) for W, b in zip(self.weights, self.biases)]
 

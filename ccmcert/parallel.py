@@ -43,7 +43,7 @@ from .spec import loads_system
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
-WORKER_BYTES = 384 << 20    # one worker process: interpreter, torch, casadi, the rebuilt model (measured 260 MB)
+WORKER_BYTES = 384 << 20    # one worker process: interpreter, torch, casadi, the rebuilt model (docs/performance.md)
 LOCAL_MIN_SECONDS = 0.05    # a call expected to take less than this here stays here (process pool)
 START_AFTER = 0.5           # seconds of bounds computed here after which the workers are started
 PROBE = 8                   # where sending did not pay, every PROBE-th call is sent again
@@ -162,9 +162,7 @@ def _metric(plant, rec: dict):
 
 
 def _controller(plant, rec: dict) -> Controller:
-    c = rec["config"]
-    ctrl = Controller(c["n"], c["m"], tuple(c["hidden"]), c["alpha"], plant.x_star, plant.u_star, None, c["scale"],
-                      c["anchor"])
+    ctrl = Controller.from_config(rec["config"], plant.x_star, plant.u_star)
     ctrl.load_state_dict(rec["state"], strict=True)
     return ctrl.requires_grad_(False)
 

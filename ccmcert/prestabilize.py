@@ -63,7 +63,7 @@ def _lqr(spec, message: str = "") -> Prestabilization:
     return Prestabilization("lqr", K, M0, False, message or "LQR on the linearization at x*, Riccati metric")
 
 
-AUTO_MAX_STATES = 12  # measured: 16 states 24 s, 24 states 30 s of SDP; 10 states 1 to 3 s
+AUTO_MAX_STATES = 12  # the high-gain SDP's size limit (its timings: docs/performance.md, Constants)
 SAMPLE_WORK = 12_800  # Jacobian samples x n^2 of the LMI (the grid is coarsened beyond it): an SDP's cost
 
 
@@ -163,8 +163,7 @@ def _ellipsoid(spec, samples) -> Prestabilization | None:
 
 def lqr_first(spec) -> Prestabilization:
     """Under `auto` without input limits, the design tried before any SDP: LQR, kept where its
-    linear controller alone certifies X (measured: pendulum, inverted pendulum and quadrotor10
-    certify at once, and the LMI designs would add 0.9 to 1.9 s, mostly cvxpy's import)."""
+    linear controller alone certifies X (why LQR first: docs/performance.md, Constants)."""
     return _lqr(spec, "auto tried LQR first: its linear controller alone certifies X, so no LMI design was solved")
 
 
@@ -207,16 +206,13 @@ def linear_part(loop):
     from .loop import ClosedLoop
 
     ctrl = copy.deepcopy(loop.controller)
-    with torch.no_grad():
-        ctrl.W_o.zero_()
-        ctrl.b_o.zero_()
+    ctrl.zero_network()
     return ClosedLoop(loop.plant, ctrl, loop.metric, loop.rho)
 
 
 def baseline_time(time_limit: float | None) -> float:
     """Seconds for one baseline of a run of `time_limit` seconds: BASELINE_TIME, and up to
-    BASELINE_TIME_MAX for long runs (measured: quadrotor10_wide's LMI design on x* + 0.875 (X - x*)
-    needs 18,615 boxes, 26 to 100 s on 2 cores, and the 900 s run trained a network instead)."""
+    BASELINE_TIME_MAX for long runs (the measurement that set them: docs/performance.md, Constants)."""
     if time_limit is None:
         return BASELINE_TIME
     return min(BASELINE_TIME_MAX, max(BASELINE_TIME, BASELINE_SHARE * float(time_limit)))

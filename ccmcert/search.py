@@ -28,7 +28,7 @@ from .run import NullProgress
 DTYPE = torch.float64
 Tensor = torch.Tensor
 DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
-MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (measured 1.3-1.9x slower per box at 8192)
+MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (docs/performance.md, Constants)
 REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have
 INTERPRETER_BYTES = 256 << 20  # the interpreter, torch and the model itself

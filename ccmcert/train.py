@@ -65,8 +65,7 @@ def build_loop(spec, seed: int = 0, pre: Prestabilization | None = None) -> tupl
     ctrl = Controller(spec.n, spec.m, cc.hidden, cc.alpha, plant.x_star, plant.u_star, pre.K, cc.scale, cc.anchor,
                       seed)
     if pre.zero_network:  # the network adds to a linear design that already contracts on the samples
-        with torch.no_grad():
-            ctrl.W_o.zero_()
+        ctrl.zero_network(bias=False)
     metric = metric_for(spec, pre.M0 if spec.metric_kind.learned else None, seed=seed)
     return ClosedLoop(plant, ctrl, metric, cert.rho), pre
 
@@ -169,7 +168,7 @@ def _start(spec, run: Run, fresh: bool, backend: Backend | None = None):
         loop, pre = build_loop(spec, seed)
         return loop, pre, None
     if spec.controller.prestabilize == "auto" and spec.input_bounds is None:
-        # LQR first: where its linear controller alone certifies X (about 0.01 s), no SDP is solved
+        # LQR first: where its linear controller alone certifies X, no SDP is solved
         loop, pre = build_loop(spec, seed, lqr_first(spec))
         pre, rep = with_baseline(pre, loop, max_memory, backend, probe=True)
         if rep is not None and rep.certified:
@@ -344,9 +343,7 @@ class _RegionMethod(_BoxMethod):
         self.best: tuple[float, dict, Report] | None = None
         self.after, self.rounds_after = 0, s.spec.train.region_rounds
         if s.baseline is not None and s.baseline.certified:  # the linear part alone: the region to beat
-            with torch.no_grad():
-                s.loop.controller.W_o.zero_()
-                s.loop.controller.b_o.zero_()
+            s.loop.controller.zero_network()
             self.keep(s, s.baseline)
 
     def keep(self, s: _Session, report: Report) -> None:
@@ -417,9 +414,7 @@ def _train(spec, run: Run, checkpoint, resume, backend) -> TrainResult:
     method = _method(s)
     if s.baseline is not None and s.baseline.certified and not isinstance(method, _RegionMethod):
         # the linear controller alone is certified on X: the network has nothing to add
-        with torch.no_grad():
-            s.loop.controller.W_o.zero_()
-            s.loop.controller.b_o.zero_()
+        s.loop.controller.zero_network()
         return _falsified_or(s, s.baseline, 0)
     if s.baseline is not None and s.baseline.unbounded_failure:
         # an unbounded box no split can finish, for any weights (ccmcert.globality): nothing to train

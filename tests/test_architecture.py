@@ -66,3 +66,32 @@ def test_functions_read_as_named_steps(path):
     long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(ast.parse(path.read_text()))
             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80]
     assert not long, long
+
+
+def _doc_layers() -> dict[str, list[str]]:
+    """docs/architecture.md's table: layer -> its modules, in order."""
+    text = (PKG.parent / "docs/architecture.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) > 3 and cells[1] in LAYERS:
+            rows[cells[1]] = [m.strip(" `") for m in cells[2].split(",")]
+    return rows
+
+
+def test_the_architecture_page_lists_the_layers_of_the_code():
+    assert _doc_layers() == LAYERS
+
+
+def test_the_readme_layout_lists_every_module_in_layer_order():
+    text = (PKG.parent / "README.md").read_text()
+    block = text[text.index("## Layout"):]
+    block = block[block.index("```") + 3:]
+    block = block[:block.index("```")]
+    named = []
+    for line in block.splitlines():
+        head = line.strip().split("  ")[0]
+        named += [w.strip(",")[:-3] for w in head.split() if w.strip(",").endswith(".py")]
+    assert sorted(named) == sorted(RANK), set(named) ^ set(RANK)
+    ranks = [RANK[m] for m in named]
+    assert ranks == sorted(ranks), [m for m, r, s in zip(named, ranks, sorted(ranks)) if r != s]

@@ -297,6 +297,7 @@ def test_q_upper_bound_sound_with_rohn_and_in_training_mode(name, kind):
     assert ctrl.W_o.grad is not None and bool(torch.isfinite(ctrl.W_o.grad).all())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,kind", CASES)
 def test_q_upper_bound_gap_shrinks_with_the_box(name, kind):
     spec = SPECS[name]

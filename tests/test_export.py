@@ -218,6 +218,7 @@ def test_c_metadata_comment_and_entry_point(pendulum, tmp_path):
 # ------------------------------------------------------------------ other controllers
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hidden", [(16,), (12, 8)], ids=["one_layer", "two_layers"])
 @pytest.mark.parametrize("anchor", [False, True], ids=["no_anchor", "anchor"])
 @pytest.mark.parametrize("fmt", FORMATS)
@@ -232,6 +233,7 @@ def test_anchor_and_depth(pendulum, tmp_path, fmt, hidden, anchor):
     assert (np.abs(got[-1] - u_star).max() < 1e-12) == anchor, (got[-1], u_star)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", [50.0, 1000.0])
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_large_preactivations_stay_accurate(pendulum, tmp_path, fmt, target):
@@ -294,6 +296,7 @@ def perturb_casadi(path: Path, cert) -> None:
     codegen.casadi_function(dataclasses.replace(w, W_o=w.W_o * (1 + 1e-6))).save(str(path))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_a_changed_weight_is_caught(pendulum, tmp_path, fmt):
     needs(fmt)

@@ -809,6 +809,7 @@ def test_matmul_func3_corrected(data, n, k, p, seed):
 
 @SETTINGS
 @given(st.data(), st.integers(0, 2**31))
+@pytest.mark.slow
 def test_matmul_func3_batched(data, seed):
     A = data.draw(interval_matrices((2, 2, 3)))
     B = data.draw(interval_matrices((2, 3, 2)))

@@ -14,6 +14,7 @@ from ccmcert.metric_constant import ConstantMetric
 from ccmcert.metric_identity import IdentityMetric
 from ccmcert.metric_neural import NeuralMetric
 from ccmcert.nets import Controller
+from ccmcert.errors import SpecError
 from ccmcert.spec import load_system, loads_system
 
 F64 = torch.float64
@@ -246,6 +247,9 @@ def test_every_metric_kind_is_built_from_the_file_and_rebuilt_from_its_config():
         assert again.config() == m.config()
         if kind == "neural":
             assert m.hidden == 7  # certificate.metric_width
+    for bad in ("5000", "0", "2.5"):
+        with pytest.raises(SpecError, match="certificate.metric_width"):
+            loads_system(base.replace("metric: constant}", f"metric: neural, metric_width: {bad}}}"))
     with pytest.raises(ValueError, match="allowed: identity, constant, neural"):
         metric_kinds.kind("bogus")
     with pytest.raises(ValueError, match="metric.config.hidden"):

@@ -67,6 +67,7 @@ def test_two_kinds_together_discharge_both_on_every_leaf():
                                                                           loop.rho).reason
 
 
+@pytest.mark.slow
 def test_worker_processes_rebuild_any_registered_kind(monkeypatch, one_thread):
     """A spawned worker starts with no kind registered: it imports the module the description
     names, so it computes the toy's bounds, bit for bit this process's, in the same batches."""
