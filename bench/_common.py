@@ -22,7 +22,7 @@ def machine() -> dict:
 
 def run_cli(*args, cwd=None) -> tuple[int, float, str]:
     t = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "ccmcert.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "ccmcert.cli.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
     return p.returncode, time.perf_counter() - t, p.stdout + p.stderr
 
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import torch
 
-from ccmcert.bounds import q_upper_bound
-from ccmcert.interval import Interval
-from ccmcert.spec import load_system
-from ccmcert.train import build_loop
+from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.arith.interval import Interval
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import build_loop
 
 SYSTEMS = Path(__file__).resolve().parents[1] / "systems"
 

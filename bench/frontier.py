@@ -10,7 +10,7 @@ bench/out/frontier.json.
 
 Linear side: the strongest linear designs ccmcert has, each with the network output zero and
 checked by ccmcert's branch and bound with bench/lmi.py's budget (MAX_BOXES, TIME_LIMIT s):
-the linear parts training itself starts from (ccmcert.prestabilize.candidates: the roundest-
+the linear parts training itself starts from (ccmcert.design.prestabilize.candidates: the roundest-
 metric LMI, the LQR), then bench/lmi.py's margin-maximising LMI at two gain bounds. The first
 that certifies names the column's tag (lmi-round, lqr, lmi-margin). The domain x* + s (X - x*)
 is scanned over SCALES upwards at the file's rho, and rho over the bench/lmi.RATES from the
@@ -19,7 +19,7 @@ file's rho upwards on the file's X, each until the first rate or scale that is n
 starts at the file's). An early version checked bench/lmi.py's design alone, which certifies
 less than the roundest-metric one on quadrotor10_wide (scale 0.5 against 0.625).
 
-Network side: `ccmcert.train` with the file's defaults (the linear part it picks, then the
+Network side: `ccmcert.train.train` with the file's defaults (the linear part it picks, then the
 network), verified as `ccmcert train` does (`record_from_training`: verify's verdict), tagged
 "net" where the certificate's network output is not zero and "lin" where training kept a
 linear part alone (LQR where the LMI failed, say), tried
@@ -30,7 +30,7 @@ lmi.py's margin design, which training does not try (a point tagged lmi-margin i
 `ccmcert train` may still have to train).
 
 Limit of the constant metric (columns const_m_scale, const_m_rho): the first grid point at
-which ccmcert.obstruction proves that no constant metric contracts, whatever the controller
+which ccmcert.design.obstruction proves that no constant metric contracts, whatever the controller
 (a dual certificate on the grid of df/dx's coordinates): a network with a constant metric
 certifies nothing there or beyond, so a gain past it needs a metric that varies with x.
 
@@ -51,12 +51,12 @@ import torch
 import yaml
 
 from _common import ROOT, machine, table, write_json
-from ccmcert import prestabilize as ps
-from ccmcert import synthesis as sy
-from ccmcert.obstruction import constant_metric_obstruction
-from ccmcert.claims import region_search
-from ccmcert.spec import load_system, loads_system
-from ccmcert.train import build_loop, record_from_training, train
+from ccmcert.design import prestabilize as ps
+from ccmcert.design import synthesis as sy
+from ccmcert.design.obstruction import constant_metric_obstruction
+from ccmcert.claims.required import region_search
+from ccmcert.model.spec import load_system, loads_system
+from ccmcert.train.train import build_loop, record_from_training, train
 from ccmcert.run import Run
 from lmi import MAX_BOXES, POINTS, RATES, TIME_LIMIT, certified_design, skipped
 
@@ -89,7 +89,7 @@ def with_rate(spec, rho: float):
 
 
 def linear_report(spec, pre):
-    """The branch and bound's report on one of training's linear parts (ccmcert.prestabilize)
+    """The branch and bound's report on one of training's linear parts (ccmcert.design.prestabilize)
     alone on `spec` (bench/lmi.py's budget), None without a linear part."""
     if pre.K is None:
         return None
@@ -99,7 +99,7 @@ def linear_report(spec, pre):
 
 
 def candidate_ok(spec, pre) -> bool:
-    """Whether one of training's linear parts (ccmcert.prestabilize), alone, certifies `spec`."""
+    """Whether one of training's linear parts (ccmcert.design.prestabilize), alone, certifies `spec`."""
     rep = linear_report(spec, pre)
     return rep is not None and rep.certified
 
@@ -172,7 +172,7 @@ def frontier(variants: list, time_limit: float | None) -> dict:
 
 def first_obstructed(variants: list) -> str:
     """The first grid point (upwards) at which no constant metric contracts, whatever the
-    controller (ccmcert.obstruction): no network with a constant metric certifies it or beyond;
+    controller (ccmcert.design.obstruction): no network with a constant metric certifies it or beyond;
     "n/a" where the test does not apply (g(x), Ker(g^T) not on state axes)."""
     for v, sp in variants:
         ob = constant_metric_obstruction(sp)
@@ -234,7 +234,7 @@ def main() -> None:
     print(table(rows, ["system", "n", "file_rho", "lin_scale", "net_scale", "const_m_scale", "lin_rho", "net_rho",
                        "const_m_rho", "net_train_s", "seconds", "note"]))
     print("scales:", SCALES, "rates:", RATES, "training seconds per network run:", time_limit)
-    print("const_m_*: the first grid point where no constant metric contracts with any controller (ccmcert.obstruction)")
+    print("const_m_*: the first grid point where no constant metric contracts with any controller (ccmcert.design.obstruction)")
     print("machine:", machine())
     print("wrote", write_json("frontier", merged(rows, time_limit, only)))
 

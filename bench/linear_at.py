@@ -1,5 +1,5 @@
 """Every linear design ccmcert has, alone (network output zero), on x* + s (X - x*) of a shipped
-system: training's candidates (ccmcert.prestabilize.candidates: the roundest-metric LMI, the
+system: training's candidates (ccmcert.design.prestabilize.candidates: the roundest-metric LMI, the
 LQR), then the high-gain design that `auto` tries after them (prestabilize.high_gain), each
 checked by the branch and bound with bench/lmi.py's budget (frontier.linear_report). Prints a
 table: the design's message (cond(M), |K|), the verdict, seconds, boxes, leaves, and the share
@@ -16,8 +16,8 @@ import time
 import torch
 
 from _common import ROOT, machine, table
-from ccmcert import prestabilize as ps
-from ccmcert.spec import load_system
+from ccmcert.design import prestabilize as ps
+from ccmcert.model.spec import load_system
 from frontier import linear_report, scaled
 
 

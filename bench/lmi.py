@@ -1,5 +1,5 @@
 """The linear baseline of issue 12: for every shipped system (method box), the robust
-contraction LMI's K and M (ccmcert/synthesis.py) with the network output zero, checked by
+contraction LMI's K and M (ccmcert/design/synthesis.py) with the network output zero, checked by
 ccmcert's own branch and bound on the file's X. Prints a table and writes bench/out/lmi.json.
 
     python bench/lmi.py                      # every system in systems/ (a few minutes on 2 cores)
@@ -21,9 +21,9 @@ import time
 import torch
 
 from _common import ROOT, machine, table, write_json
-from ccmcert import synthesis as sy
-from ccmcert.claims import region_search
-from ccmcert.spec import load_system
+from ccmcert.design import synthesis as sy
+from ccmcert.claims.required import region_search
+from ccmcert.model.spec import load_system
 
 sys.path.insert(0, str(ROOT / "tests"))
 from problems import linear_closed_loop  # noqa: E402  the one place that builds ccmcert's loop classes

@@ -4,7 +4,7 @@ for a shipped system on x* + s (X - x*), the least cond(W) of a constant dual me
     controller-free:  V^T (A W + W A^T + 2 rho W) V <= 0          (any controller: K(x) pointwise)
     common gain:      A W + W A^T - g Y - Y^T g^T + 2 rho W <= 0  (one linear u = -K x, K = Y W^-1)
 
-at every state of synthesis.grid_points, and ccmcert.obstruction's verdict (a proof that the
+at every state of synthesis.grid_points, and ccmcert.design.obstruction's verdict (a proof that the
 first is infeasible). The two condition numbers bound the metric either controller class needs on
 the grid: where they are close, a network has little room over the linear controller with a
 constant metric, and where the obstruction is proved, none at all with a metric of cond(M)
@@ -20,9 +20,9 @@ import sys
 import numpy as np
 
 from _common import ROOT, table
-from ccmcert import synthesis as sy
-from ccmcert.obstruction import constant_metric_obstruction
-from ccmcert.spec import load_system
+from ccmcert.design import synthesis as sy
+from ccmcert.design.obstruction import constant_metric_obstruction
+from ccmcert.model.spec import load_system
 from frontier import scaled
 
 KAPPA_MAX, Y_MAX = 1e7, 1e5  # bounds that keep the SDPs bounded, far past what the verifier can use

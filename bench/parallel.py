@@ -78,7 +78,7 @@ def cli(*args, timeout: float = 3600) -> tuple[int, float, dict | None, str, flo
 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "ccmcert.cli", *map(str, args)], capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-m", "ccmcert.cli.cli", *map(str, args)], capture_output=True, text=True,
                        env=ENV, timeout=timeout)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -147,7 +147,7 @@ def ceiling_rows(name: str, cert: Path) -> list[dict]:
     """What the machine gives two processes at the time: one `verify --search --workers 1` alone,
     then two at once (no ccmcert code shared). 2 x alone / slower of the pair is the most two
     processes could gain then."""
-    args = [sys.executable, "-m", "ccmcert.cli", "verify", str(cert), "--search", "--workers", "1", "--json"]
+    args = [sys.executable, "-m", "ccmcert.cli.cli", "verify", str(cert), "--search", "--workers", "1", "--json"]
     t = time.perf_counter()
     subprocess.run(args, env=ENV, capture_output=True, check=True)
     alone = time.perf_counter() - t
@@ -166,9 +166,10 @@ def ceiling_rows(name: str, cert: Path) -> list[dict]:
 
 def library_search(cert: Path, workers, evaluator_stats: dict | None = None):
     """`verify --search`'s branch and bound of a certificate, called as a library, on `workers`."""
-    from ccmcert import artifact, parallel
-    from ccmcert.contraction import Contraction
-    from ccmcert.claims import region_search
+    from ccmcert.artifact import artifact
+    from ccmcert.parallel import parallel
+    from ccmcert.claims.contraction import Contraction
+    from ccmcert.claims.required import region_search
 
     c = artifact.load_certificate(cert)
     loop = c.loop()
@@ -223,9 +224,11 @@ def overhead_rows(cert: Path, batches: int = 60) -> list[dict]:
     (a pool of one process; a LocalCluster of one worker process), for small and full batches."""
     import distributed
 
-    from ccmcert import artifact, parallel
-    from ccmcert.contraction import Contraction
-    from ccmcert.obligations import InProcess
+    from ccmcert.artifact import artifact
+
+    from ccmcert.parallel import parallel
+    from ccmcert.claims.contraction import Contraction
+    from ccmcert.claims.obligations import InProcess
 
     c = artifact.load_certificate(cert)
     obs = [Contraction(c.loop(), c.delta)]
@@ -303,8 +306,9 @@ def available_rows(certs: dict) -> list[dict]:
     """How far more workers can go on these searches: a call of b batches takes at least
     ceil(b / W) batch times on W workers, so sum(b) / sum(ceil(b / W)) bounds the speed-up of the
     bounds (the rest of the search, splitting and bookkeeping, is the caller's)."""
-    from ccmcert import artifact, parallel
-    from ccmcert.claims import region_search
+    from ccmcert.artifact import artifact
+    from ccmcert.parallel import parallel
+    from ccmcert.claims.required import region_search
 
     rows = []
     for name, cert in certs.items():
@@ -337,7 +341,7 @@ def cluster_rows(cert: Path, n_workers: int = 4) -> list[dict]:
     import distributed
     import psutil
 
-    from ccmcert import parallel
+    from ccmcert.parallel import parallel
 
     address = f"tcp://127.0.0.1:{_free_port()}"
     sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",

@@ -15,10 +15,10 @@ import torch
 torch.set_num_threads(1)  # as the CLI does: many small batched ops
 
 from _common import ROOT, machine, run_cli, table, write_json
-from ccmcert.artifact import load_certificate
-from ccmcert.bounds import q_upper_bound
-from ccmcert.enclosures import controller_jacobian_box
-from ccmcert.interval import Interval
+from ccmcert.artifact.artifact import load_certificate
+from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.model.enclosures import controller_jacobian_box
+from ccmcert.arith.interval import Interval
 
 
 def stage_times(cert, B: int = 1024, reps: int = 5) -> dict:

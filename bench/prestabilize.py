@@ -1,7 +1,7 @@
 """The train-to-verdict comparison of issue 12, item 5: every shipped system trained with its
 own file's settings, except controller.prestabilize, set to each of the modes compared (lqr
 and auto; the file's own value is shown), with seed 0, through the library as `ccmcert train`
-runs it (ccmcert.train.train, then record_from_training: the verdict the file would hold),
+runs it (ccmcert.train.train.train, then record_from_training: the verdict the file would hold),
 each run in a new Python process. Prints a table and writes bench/out/prestabilize.json.
 
     taskset -c 1 python bench/prestabilize.py                 # every system in systems/ (twice each)
@@ -36,8 +36,8 @@ import yaml
 
 from _common import ROOT, machine, table, write_json
 from ccmcert.errors import CcmcertError
-from ccmcert.spec import loads_system
-from ccmcert.train import record_from_training, train
+from ccmcert.model.spec import loads_system
+from ccmcert.train.train import record_from_training, train
 from ccmcert.run import Run
 
 SEED = 0

@@ -17,10 +17,10 @@ from pathlib import Path
 import torch
 
 from _common import ROOT, machine, write_json
-from ccmcert.bounds import q_upper_bound
-from ccmcert.interval import Interval
-from ccmcert.spec import load_system
-from ccmcert.train import build_loop
+from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.arith.interval import Interval
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import build_loop
 
 KINDS = {
     "broken system files and options refused (exit 2, one line, no traceback)": ("test_bad_inputs.py", None),

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from _common import ROOT, machine, run_cli, table, write_json
-from ccmcert.region import in_region
+from ccmcert.region.region import in_region
 
 TIME_LIMIT = 300  # seconds of training per run (--time-limit)
 

@@ -10,7 +10,7 @@ Prints a table, writes bench/out/roa.json and, for two states, bench/out/roa_<ro
 
 Columns: `certified` the area (volume) of the certified region of `ccmcert train` with the
 file's settings and `prestabilize: auto` (under input limits: the best linear part, then
-train.region_rounds rounds enlarging the region, ccmcert.objective); `lqr` and `lmi` those of
+train.region_rounds rounds enlarging the region, ccmcert.train.objective); `lqr` and `lmi` those of
 the linear controllers alone (0 where the linear controller is not certified on X); `basin` the
 volume of the points of X whose saturated trajectory reaches x* (grid fraction times vol X);
 `cert/basin` the share of the simulated basin that is certified; `gain` the certified region
@@ -28,10 +28,10 @@ import torch
 import yaml
 
 from _common import ROOT, machine, table, write_json
-from ccmcert.prestabilize import candidates, with_baseline
-from ccmcert.region import Region
-from ccmcert.spec import loads_system
-from ccmcert.train import build_loop, record_from_training, train
+from ccmcert.design.prestabilize import candidates, with_baseline
+from ccmcert.region.region import Region
+from ccmcert.model.spec import loads_system
+from ccmcert.train.train import build_loop, record_from_training, train
 from ccmcert.run import Run
 
 D = torch.float64
@@ -147,8 +147,8 @@ def plot(name: str, loop, roa: dict | None, lqr_roa: dict | None, start, ok) -> 
 
 
 def lqr_region(text: str, name: str) -> dict | None:
-    from ccmcert.prestabilize import linear_part
-    from ccmcert.region import region_of_attraction
+    from ccmcert.design.prestabilize import linear_part
+    from ccmcert.region.region import region_of_attraction
 
     spec = loads_system(with_settings(text, controller={"prestabilize": "lqr"}), f"{name}.yaml")
     loop, pre = build_loop(spec, 0, candidates(spec)[0])

@@ -30,9 +30,9 @@ BOXES, DEPTH = 20_000, 30
 
 def _region_search():
     try:
-        from ccmcert.claims import region_search  # 0.3.0 after issue 27
+        from ccmcert.claims.required import region_search  # 0.3.0 after issue 27
     except ImportError:
-        from ccmcert.search import region_search  # 0.3.0 before it
+        from ccmcert.claims.search import region_search  # 0.3.0 before it
     return region_search
 
 
@@ -47,9 +47,9 @@ def fingerprint(trees) -> str:
 
 
 def searched(path: Path) -> dict:
-    from ccmcert.prestabilize import linear_part
-    from ccmcert.spec import load_system
-    from ccmcert.train import build_loop
+    from ccmcert.design.prestabilize import linear_part
+    from ccmcert.model.spec import load_system
+    from ccmcert.train.train import build_loop
 
     spec = load_system(path)
     loop, _ = build_loop(spec, 0)
@@ -68,7 +68,7 @@ def trained(path: Path, tmp: Path) -> dict:
                        text=True, cwd=tmp)
     if not out.exists():
         return {"exit": p.returncode, "verdict": "no file", "stderr": p.stderr[-300:]}
-    from ccmcert.artifact import read_record
+    from ccmcert.artifact.artifact import read_record
 
     rec = read_record(out)
     roa = rec.roa or {}

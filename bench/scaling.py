@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 from _common import machine, table, write_json
-from ccmcert.enclosures import algorithm1, controller_jacobian_affine, controller_jacobian_box
-from ccmcert.interval import Interval
-from ccmcert.nets import Controller
+from ccmcert.model.enclosures import algorithm1, controller_jacobian_affine, controller_jacobian_box
+from ccmcert.arith.interval import Interval
+from ccmcert.model.nets import Controller
 
 DTYPE = torch.float64
 NS = (2, 4, 8, 16, 32, 64, 128)

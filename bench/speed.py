@@ -37,14 +37,14 @@ import time
 import numpy as np
 import torch
 
-from ccmcert.definiteness import ROHN_MAX_N
+from ccmcert.arith.definiteness import ROHN_MAX_N
 from _common import ROOT, machine, table, write_json
-from ccmcert.bounds import q_upper_bound
-from ccmcert.enclosures import controller_jacobian_box
-from ccmcert.interval import Interval
-from ccmcert.nets import Controller
-from ccmcert.spec import load_system
-from ccmcert.train import build_loop
+from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.model.enclosures import controller_jacobian_box
+from ccmcert.arith.interval import Interval
+from ccmcert.model.nets import Controller
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import build_loop
 from tightness import IMMRAX, LINBP_NA, immrax_methods, immrax_status
 
 DTYPE = torch.float64

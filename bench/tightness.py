@@ -53,11 +53,11 @@ import numpy as np
 import torch
 
 from _common import ROOT, machine, table, write_json
-from ccmcert.enclosures import algorithm1, controller_jacobian_box
-from ccmcert.interval import Interval
-from ccmcert.nets import Controller
-from ccmcert.spec import load_system
-from ccmcert.train import build_loop
+from ccmcert.model.enclosures import algorithm1, controller_jacobian_box
+from ccmcert.arith.interval import Interval
+from ccmcert.model.nets import Controller
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import build_loop
 
 DTYPE = torch.float64
 HALF_WIDTHS = (0.01, 0.1, 1.0)

@@ -10,12 +10,19 @@ from __future__ import annotations
 
 import importlib
 
-from ._version import __version__
+from ccmcert._version import __version__
 
-_EXPORTS = {"Certificate": "artifact", "load_certificate": "artifact", "ArtifactError": "errors",
+# The floors of the package, from the rules up to the command line: a module imports only
+# modules of its own subpackage or of one below (and the ground modules _version, errors, run,
+# _interrupt beside this file). tests/test_architecture.py checks it, and that docs/architecture.md
+# and the README list the same.
+LAYERS = ("arith", "system", "model", "claims", "region", "parallel", "design", "artifact", "sim", "export", "train",
+          "cli")
+
+_EXPORTS = {"Certificate": "artifact.artifact", "load_certificate": "artifact.artifact", "ArtifactError": "errors",
             "CcmcertError": "errors", "ConfigError": "errors", "SpecError": "errors", "UnsupportedOpError": "errors",
-            "SystemSpec": "spec", "load_system": "spec", "loads_system": "spec", "certify": "pipeline",
-            "Certified": "pipeline", "Run": "run"}
+            "SystemSpec": "model.spec", "load_system": "model.spec", "loads_system": "model.spec",
+            "certify": "train.pipeline", "Certified": "train.pipeline", "Run": "run"}
 
 __all__ = ["Certificate", "load_certificate", "load_system", "loads_system", "SystemSpec", "certify", "Certified", "Run",
            "CcmcertError", "ConfigError",

@@ -2,7 +2,7 @@
 
 Not sys.exit: CPython marks a KeyboardInterrupt that passed through C code running Python (an
 import's) as unhandled even once caught, and such an interpreter ends itself by SIGINT (-2)
-instead of with the exit code. Kept apart from ccmcert.cli so that ccmcert.__main__ can use it
+instead of with the exit code. Kept apart from ccmcert.cli.cli so that ccmcert.__main__ can use it
 before the heavy imports."""
 
 import os

@@ -42,7 +42,7 @@ class Run:
 
     time_limit   seconds of training before the final verification (None: the file's train.time_limit)
     max_memory   bytes the verifier may use (None: DEFAULT_MAX_MEMORY); it plans batches that fit
-    workers      a ccmcert.parallel.Workers, where the verifier's batches go (None: this process)
+    workers      a ccmcert.parallel.parallel.Workers, where the verifier's batches go (None: this process)
     progress     a Progress
     should_stop  called between steps; True stops the run at the next safe point (Ctrl-C, SIGTERM)
     seed         the random seed of weights and samples
@@ -56,7 +56,7 @@ class Run:
     seed: int = 0
 
     def __post_init__(self):
-        from .errors import ConfigError
+        from ccmcert.errors import ConfigError
 
         if self.time_limit is not None and not (float(self.time_limit) > 0 and float(self.time_limit) < float("inf")):
             raise ConfigError(f"time limit {self.time_limit!r}: must be a positive number of seconds")

@@ -7,12 +7,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ccmcert import activation as act
-from ccmcert.loop import ClosedLoop
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.nets import Controller
-from ccmcert.spec import loads_system
+from ccmcert.model import activation as act
+from ccmcert.model.loop import ClosedLoop
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.nets import Controller
+from ccmcert.model.spec import loads_system
 
 
 # xdot1 = -x1 + x2^2 (unactuated), xdot2 = u on [-1, 1]^2. With V = e1, (CF) is 2 (rho - 1) W11 +
@@ -104,8 +104,8 @@ def activation_curvature_pieces(t: Tensor, alpha: float) -> tuple[Tensor, Tensor
 def verify_edited(path, out, **changes):
     """verify's result on the certificate at `path` with some record fields replaced (written to
     `out` first, as an edited file would be)."""
-    from ccmcert.artifact import load_certificate, read_record, save
-    from ccmcert.verify import verify_certificate
+    from ccmcert.artifact.artifact import load_certificate, read_record, save
+    from ccmcert.artifact.verify import verify_certificate
 
     save(read_record(path).replace(**changes), out)
     return verify_certificate(load_certificate(out))

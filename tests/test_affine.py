@@ -1,4 +1,4 @@
-"""ccmcert.affine: affine forms enclose every value they stand for, and the affine
+"""ccmcert.arith.affine: affine forms enclose every value they stand for, and the affine
 enclosure of du/dx (bounds.controller_jacobian_affine) encloses sampled Jacobians and is
 much tighter than interval propagation on small boxes.
 
@@ -17,12 +17,12 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ccmcert import affine as af
-from ccmcert import activation as act
-from ccmcert.enclosures import controller_jacobian_affine, controller_jacobian_box, jacobian_natural
-from ccmcert.interval import Interval
+from ccmcert.arith import affine as af
+from ccmcert.model import activation as act
+from ccmcert.model.enclosures import controller_jacobian_affine, controller_jacobian_box, jacobian_natural
+from ccmcert.arith.interval import Interval
 from problems import activation_curvature_pieces, activation_slope_pieces
-from ccmcert.nets import Controller
+from ccmcert.model.nets import Controller
 
 F64 = torch.float64
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

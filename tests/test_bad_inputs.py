@@ -2,7 +2,7 @@
 that names the file, the key and the bad value, never a traceback (unless --debug).
 
 Each file in tests/bad/systems/ is a small variation of systems/pendulum.yaml. The
-table below is run through `ccmcert.spec.load_system` (SpecError naming file, key,
+table below is run through `ccmcert.model.spec.load_system` (SpecError naming file, key,
 value) and through the CLI (`train` and `grid-bound`: exit 2, one line, no traceback).
 
 """
@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from ccmcert.cli import app
+from ccmcert.cli.cli import app
 from ccmcert.errors import SpecError
-from ccmcert.spec import load_system
+from ccmcert.model.spec import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT / "tests" / "bad" / "systems"
@@ -195,7 +195,7 @@ def test_payload_refused_in_a_real_process(tmp_path):
     """The console entry point, real stdout/stderr and exit code: the __import__ payload
     is refused (exit 2, one line) and never runs."""
     path = BAD / "import_payload.yaml"
-    cmd = [sys.executable, "-c", "from ccmcert.cli import main; main()", "train", str(path)]
+    cmd = [sys.executable, "-c", "from ccmcert.cli.cli import main; main()", "train", str(path)]
     p = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "Traceback" not in p.stderr and p.stdout == ""

@@ -1,4 +1,4 @@
-"""ccmcert.bounds: Algorithm 1, the per-box controller Jacobian enclosure and the
+"""ccmcert.claims.bounds: Algorithm 1, the per-box controller Jacobian enclosure and the
 structured upper bound of lambda_max(Q(x)) over a box (THEORY.md sections 3 and 5).
 
 Soundness is checked against sampled points, made adversarial by a few steps of
@@ -13,16 +13,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from ccmcert.bounds import q_upper_bound
-from ccmcert.enclosures import algorithm1, controller_jacobian_box, controller_value_box
-from ccmcert.loop import ClosedLoop
-from ccmcert.metrics import FlowBox
-from ccmcert.interval import Interval
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.metric_neural import NeuralMetric
-from ccmcert.nets import Controller
-from ccmcert.spec import load_system
+from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.model.enclosures import algorithm1, controller_jacobian_box, controller_value_box
+from ccmcert.model.loop import ClosedLoop
+from ccmcert.model.metrics import FlowBox
+from ccmcert.arith.interval import Interval
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.metric_neural import NeuralMetric
+from ccmcert.model.nets import Controller
+from ccmcert.model.spec import load_system
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
@@ -405,7 +405,7 @@ def test_kernel_is_exact_where_g_has_zero_rows_and_mdot_accounts_otherwise():
         spec = SPECS[name]
         metric = random_metric(spec, "neural", 1)
         assert float(metric.kernel_residual(spec.plant.g).max()) == 0.0, name
-    from ccmcert.spec import loads_system
+    from ccmcert.model.spec import loads_system
     spec = loads_system("name: tilted\nstates: [x1, x2]\ninputs: [u]\nf:\n  - x2 + sin(x1)\n  - -x1 - x2\n"
                         "g:\n  - [1]\n  - [3]\nequilibrium:\n  x: [0, 0]\n"
                         "domain:\n  x1: [-1, 1]\n  x2: [-1, 1]\ncertificate: {metric: neural}\n")

@@ -5,16 +5,16 @@ import numpy as np
 import pytest
 import torch
 
-from ccmcert.falsify import falsify
-from ccmcert.contraction import Contraction
-from ccmcert.proof import decode, split
-from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.claims import region_search
-from ccmcert.search import plan_batch, recheck
-from ccmcert.theorem2 import theorem2
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.loop import ClosedLoop
-from ccmcert.spec import load_system
+from ccmcert.claims.falsify import falsify
+from ccmcert.claims.contraction import Contraction
+from ccmcert.claims.proof import decode, split
+from ccmcert.claims.report import CERTIFIED, FALSIFIED
+from ccmcert.claims.required import region_search
+from ccmcert.claims.search import plan_batch, recheck
+from ccmcert.claims.theorem2 import theorem2
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.loop import ClosedLoop
+from ccmcert.model.spec import load_system
 
 from problems import linear_loop, threshold_rho
 
@@ -49,7 +49,7 @@ def test_linear_threshold_is_respected(case):
 def test_identity_metric_never_certifies_the_pendulum():
     """THEORY.md section 2: A_11 = 0 so Q_11 = 2 rho > 0 with M = I, whatever the controller."""
     spec = load_system("systems/pendulum.yaml")
-    from ccmcert.train import build_loop
+    from ccmcert.train.train import build_loop
     loop, _ = build_loop(spec)
     loop = ClosedLoop(loop.plant, loop.controller, IdentityMetric(2), 0.5)
     rep = region_search(loop, loop.plant.domain, 1e-6, 5000, 10)
@@ -119,7 +119,7 @@ def test_recheck_rejects_a_proof_for_a_weakened_controller():
 
 def test_theorem2_structural_limit_is_explained():
     spec = load_system("systems/pendulum.yaml")
-    from ccmcert.train import build_loop
+    from ccmcert.train.train import build_loop
     loop, _ = build_loop(spec)
     rep = theorem2(loop, loop.plant.domain)
     assert rep.verdict != CERTIFIED

@@ -1,4 +1,4 @@
-"""ccmcert.compile: the one table of operations, checked against CasADi (CONVENTIONS.md, habit 6).
+"""ccmcert.system.compile: the one table of operations, checked against CasADi (CONVENTIONS.md, habit 6).
 
 For every entry of `OPS`, a small SX expression that produces that operation is compiled;
 the torch evaluator must agree with CasADi's own numeric evaluation (casadi.Function) and
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import torch
 
-from ccmcert.compile import OPS, CompiledExpr
+from ccmcert.system.compile import OPS, CompiledExpr
 from ccmcert.errors import CcmcertError, UnsupportedOpError
-from ccmcert.interval import Interval
-from ccmcert.spec import load_system
+from ccmcert.arith.interval import Interval
+from ccmcert.model.spec import load_system
 
 F64 = torch.float64
 SYSTEMS = sorted((Path(__file__).resolve().parents[1] / "systems").glob("*.yaml"))
@@ -334,7 +334,7 @@ domain:
 
 
 def test_every_parser_function_compiles_with_derivatives():
-    from ccmcert.spec import loads_system
+    from ccmcert.model.spec import loads_system
 
     spec = loads_system(ALL_FUNCTIONS_SYSTEM)
     dyn = spec.plant

@@ -9,7 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 import ccmcert
-from ccmcert.cli import app
+from ccmcert.cli.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -1,4 +1,4 @@
-"""ccmcert.export and ccmcert.codegen: the certified controller as CasADi, C and ONNX.
+"""ccmcert.export.export and ccmcert.export.codegen: the certified controller as CasADi, C and ONNX.
 
 Every format is evaluated here by code of the test's own (a CasADi loop, a C program built by
 the test, a plain onnxruntime session) against the certificate's controller, for anchor on and
@@ -28,14 +28,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert import codegen, export_c, export_formats
-from ccmcert.artifact import load_certificate
-from ccmcert.cli import app
+from ccmcert.export import codegen, export_c, export_formats
+from ccmcert.artifact.artifact import load_certificate
+from ccmcert.cli.cli import app
 from ccmcert.errors import ExportCheckError, ExportError, NotCertifiedError
-from ccmcert.export import (RANDOM_POINTS, TOLERANCE, check_against, check_points, export_controller,
+from ccmcert.export.export import (RANDOM_POINTS, TOLERANCE, check_against, check_points, export_controller,
                             leaf_centres)
-from ccmcert.activation import leaky_softplus
-from ccmcert.nets import Controller
+from ccmcert.model.activation import leaky_softplus
+from ccmcert.model.nets import Controller
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64

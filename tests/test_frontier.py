@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccmcert.contraction import Contraction
-from ccmcert.search import split_sides
-from ccmcert.spec import loads_system
-from ccmcert.train import build_loop
+from ccmcert.claims.contraction import Contraction
+from ccmcert.claims.search import split_sides
+from ccmcert.model.spec import loads_system
+from ccmcert.train.train import build_loop
 from problems import linear_closed_loop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,8 +43,8 @@ def test_the_split_sides_are_the_states_q_depends_on():
 
 
 def test_the_split_choice_cuts_only_those_sides_and_reports_the_bounds_of_its_cuts():
-    from ccmcert.obligations import InProcess
-    from ccmcert.search import choose_splits
+    from ccmcert.claims.obligations import InProcess
+    from ccmcert.claims.search import choose_splits
 
     spec = loads_system(SYSTEM)
     K = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
@@ -87,9 +87,9 @@ def test_the_time_limit_counts_the_split_choice_ahead(monkeypatch):
     training round overran its verifier's limit by minutes)."""
     import time as real_time
 
-    from ccmcert import search as search_mod
-    from ccmcert.obligations import InProcess
-    from ccmcert.search import Budget, search
+    from ccmcert.claims import search as search_mod
+    from ccmcert.claims.obligations import InProcess
+    from ccmcert.claims.search import Budget, search
 
     text = (ROOT / "systems" / "pendulum.yaml").read_text().replace("omega: [-4, 4]", "omega: [-32, 32]")
     spec = loads_system(text.replace("theta: [pi/4 - 1.5, pi/4 + 1.5]", "theta: [pi/4 - pi, pi/4 + pi]"))
@@ -125,8 +125,8 @@ def test_best_cuts_no_side_far_thinner_than_the_widest(monkeypatch):
     """`best` looks one cut ahead, so it can thin one side without end while another never
     bounds better halved; past search.MAX_ASPECT the thin side is not cut again, and the
     greedy choice without the cap does cut it on the same boxes (the test can fail)."""
-    from ccmcert import search
-    from ccmcert.obligations import InProcess
+    from ccmcert.claims import search
+    from ccmcert.claims.obligations import InProcess
 
     spec = loads_system(TWO_SIDES)
     loop = linear_closed_loop(spec, np.array([[1.0, 2.0, 0.0]]), np.eye(3), 0.1)

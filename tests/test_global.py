@@ -12,17 +12,17 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert import activation as act
-from ccmcert import interval as iv
-from ccmcert.artifact import load_certificate, read_record
-from ccmcert.bounds import lambda_max_lower, q_enclosure_at, q_upper_bound
-from ccmcert.cli import app
-from ccmcert.enclosures import algorithm1, jacobian_natural, pre_activation
-from ccmcert.interval import Interval
-from ccmcert.proof import centres, leaves, shares, split, split_points
-from ccmcert.report import CERTIFIED, FALSIFIED, UNKNOWN
-from ccmcert.claims import region_search
-from ccmcert.spec import loads_system
+from ccmcert.model import activation as act
+from ccmcert.arith import interval as iv
+from ccmcert.artifact.artifact import load_certificate, read_record
+from ccmcert.claims.bounds import lambda_max_lower, q_enclosure_at, q_upper_bound
+from ccmcert.cli.cli import app
+from ccmcert.model.enclosures import algorithm1, jacobian_natural, pre_activation
+from ccmcert.arith.interval import Interval
+from ccmcert.claims.proof import centres, leaves, shares, split, split_points
+from ccmcert.claims.report import CERTIFIED, FALSIFIED, UNKNOWN
+from ccmcert.claims.required import region_search
+from ccmcert.model.spec import loads_system
 from problems import linear_closed_loop, threshold_rho, verify_edited
 
 D = torch.float64
@@ -118,7 +118,7 @@ def test_the_slope_enclosure_on_an_unbounded_pre_activation_is_alpha_to_one():
 
 
 def _random_controller(n=3, m=2, hidden=(5, 4), seed=0):
-    from ccmcert.nets import Controller
+    from ccmcert.model.nets import Controller
 
     gen = torch.Generator().manual_seed(seed)
     K = torch.randn(m, n, generator=gen, dtype=D)
@@ -235,7 +235,7 @@ def test_a_known_global_threshold_is_certified_below_and_never_above():
 def test_bounds_and_gradients_stay_finite_on_unbounded_boxes():
     """The learner's bound over unbounded boxes is finite here (cos is bounded, du/dx too), and
     so is its gradient: no inf - inf or 0 * inf reaches the weights."""
-    from ccmcert.train import build_loop
+    from ccmcert.train.train import build_loop
 
     spec = _sin_system(0.1)
     loop, _ = build_loop(spec)
@@ -275,7 +275,7 @@ def test_manchester3d_on_r3_says_why_no_constant_metric_can():
     data = yaml.safe_load((ROOT / "systems" / "manchester3d.yaml").read_text())
     data["domain"] = {s: [-INF, INF] for s in data["states"]}
     spec = loads_system(yaml.safe_dump(data))
-    from ccmcert.train import build_loop
+    from ccmcert.train.train import build_loop
 
     loop, _ = build_loop(spec)
     rep = region_search(loop, loop.plant.domain, 1e-6, 10_000, 30)
@@ -312,7 +312,7 @@ def test_the_pendulum_is_certified_on_all_of_r2_and_says_global(global_pendulum)
 
 @pytest.mark.slow
 def test_trajectories_from_far_away_converge_at_the_certified_rate(global_pendulum):
-    from ccmcert.simulate import simulate
+    from ccmcert.sim.simulate import simulate
 
     res = simulate(load_certificate(global_pendulum), n=4, seed=1)
     assert max(t.initial_distance for t in res.trajectories) >= 99.0
@@ -327,7 +327,7 @@ def test_the_global_controller_exports_and_rechecks_in_every_format(global_pendu
     `verify --against` both succeed."""
     import shutil
 
-    from ccmcert.export import check_points
+    from ccmcert.export.export import check_points
 
     if fmt == "onnx":
         pytest.importorskip("onnxruntime", reason="the onnx format needs the export extra: pip install 'ccmcert[export]'")
@@ -347,7 +347,7 @@ def test_a_partition_of_less_than_r2_is_not_certified(global_pendulum, tmp_path)
     res = verify_edited(global_pendulum, tmp_path / "edited.pt", domain=torch.tensor([[-10.0, 10.0], [-10.0, 10.0]], dtype=D))
     assert not res.report.certified and any(d.startswith("domain") for d in res.disagreements)
     # a proof whose tree ends before it covers its root
-    from ccmcert.record import pack_bits
+    from ccmcert.artifact.record import pack_bits
 
     proof = read_record(global_pendulum).proof
     tree = {**proof["trees"][0], **pack_bits(np.array([1], dtype=np.uint8)),  # the root cut, its children missing
@@ -359,7 +359,7 @@ def test_a_partition_of_less_than_r2_is_not_certified(global_pendulum, tmp_path)
 def test_input_limits_on_r2_give_the_exact_linear_level_and_u_stays_in_u():
     """With u = u* - K (x - x*) the largest M-level on which u in U is ubar^2 / (k M^-1 k'), and
     on X = R^2 the search reaches it below its finite cap."""
-    from ccmcert.region import region_of_attraction
+    from ccmcert.region.region import region_of_attraction
 
     spec = _sin_system(0.1, "input_bounds: {u: [-2, 3]}\n")
     loop = linear_closed_loop(spec, K_GAIN, M_FIXED, 0.1)
@@ -381,7 +381,7 @@ def test_a_domain_unbounded_in_some_coordinates_keeps_the_ellipsoid_inside_its_b
     """Regression: a domain with one bounded and one unbounded coordinate once gave an infinite
     level (a global claim) although only the slab was certified. Here the closed loop contracts on
     |x1| <= 0.5 and diverges for x1 beyond ~1.5, so a global claim would be false."""
-    from ccmcert.region import in_region, region_of_attraction
+    from ccmcert.region.region import in_region, region_of_attraction
 
     spec = loads_system("""
 name: slab
@@ -416,8 +416,8 @@ def test_cut_points_stay_finite_and_inside_near_the_largest_double():
 
 
 def test_a_failing_half_line_far_out_ends_the_search_with_the_reason():
-    from ccmcert.globality import unbounded_failure
-    from ccmcert.train import build_loop
+    from ccmcert.claims.globality import unbounded_failure
+    from ccmcert.train.train import build_loop
 
     loop, _ = build_loop(_sin_system(0.1))
     boxes = torch.tensor([[[-INF, -2e9], [3e9, INF]], [[0.0, 1.0], [0.0, 1.0]]], dtype=D)
@@ -427,7 +427,7 @@ def test_a_failing_half_line_far_out_ends_the_search_with_the_reason():
 
 
 def test_the_falsifier_samples_unbounded_sides_far_out():
-    from ccmcert.falsify import sample_domain
+    from ccmcert.claims.falsify import sample_domain
 
     dom = torch.tensor([[-INF, INF], [0.0, INF], [-1.0, 1.0]], dtype=D)
     x = sample_domain(dom, torch.zeros(3, dtype=D), 20000, torch.Generator().manual_seed(0))
@@ -436,7 +436,7 @@ def test_the_falsifier_samples_unbounded_sides_far_out():
 
 
 def test_input_limits_on_a_slab_keep_the_ellipsoid_in_the_slab_and_u_in_u():
-    from ccmcert.region import region_of_attraction
+    from ccmcert.region.region import region_of_attraction
 
     spec = loads_system("""
 name: limited_slab
@@ -462,8 +462,8 @@ def test_the_lmi_designs_for_r2_from_the_vertices_of_a_bounded_jacobian():
     """On R^2 the pendulum's df/dx still has a finite enclosure (cos theta in [-1, 1]): its vertices
     hold df/dx over all of X, so auto's LMI designs a linear controller that contracts globally,
     here at rho = 0.1, where the LQR part (designed for the rate) does not certify R^2."""
-    from ccmcert import synthesis as sy
-    from ccmcert.prestabilize import candidates
+    from ccmcert.design import synthesis as sy
+    from ccmcert.design.prestabilize import candidates
     import yaml
 
     data = yaml.safe_load((ROOT / "systems" / "pendulum_global.yaml").read_text())
@@ -482,7 +482,7 @@ def test_the_lmi_designs_for_r2_from_the_vertices_of_a_bounded_jacobian():
 def test_on_an_unbounded_domain_the_loss_holds_the_global_enclosure_and_it_pulls_the_weights():
     """The learner's interval term includes X itself on an unbounded domain (and not on a bounded
     one), and its gradient moves the network where that bound is positive."""
-    from ccmcert.train import box_loss, build_loop, interval_boxes
+    from ccmcert.train.train import box_loss, build_loop, interval_boxes
 
     gen = torch.Generator().manual_seed(0)
     loop, _ = build_loop(_sin_system(0.5))

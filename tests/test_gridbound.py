@@ -5,11 +5,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert.cli import app
-from ccmcert.gridbound import grid_bound
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.spec import load_system
+from ccmcert.cli.cli import app
+from ccmcert.claims.gridbound import grid_bound
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.spec import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
 

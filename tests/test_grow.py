@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ccmcert.artifact import load_certificate, read_record, save
-from ccmcert.cli import app
+from ccmcert.artifact.artifact import load_certificate, read_record, save
+from ccmcert.cli.cli import app
 from ccmcert.errors import ArtifactError
-from ccmcert.spec import loads_system, scaled_domain
-from ccmcert.verify import verify_certificate
+from ccmcert.model.spec import loads_system, scaled_domain
+from ccmcert.artifact.verify import verify_certificate
 from ccmcert.run import Run
 
 # xdot = x^3 + u with the LQR gain K = 2 and (almost) no training: contraction at rate 0.5 holds
@@ -100,7 +100,7 @@ def test_the_verdict_names_the_sub_box(cubic):
 def test_every_scale_starts_from_the_linear_designs_for_its_sub_box():
     """A scale whose linear part alone is certified needs no training (0 rounds): each scale starts
     fresh with the designs for its own sub-box, not from the last scale's trained weights."""
-    from ccmcert.grow import grow
+    from ccmcert.train.grow import grow
 
     grown = grow(loads_system(CUBIC), Run(time_limit=60))
     steps = grown.steps
@@ -135,7 +135,7 @@ class StopAtScale:
 
 @pytest.mark.parametrize("at", [0.125, 0.375])  # the first scale, and a later one that fails
 def test_a_grown_run_interrupted_at_any_scale_resumes_to_the_same_verdict(at):
-    from ccmcert.grow import grow
+    from ccmcert.train.grow import grow
 
     spec = loads_system(TRAINED)
     whole = grow(spec, Run(time_limit=120))
@@ -154,8 +154,8 @@ def test_a_grown_run_interrupted_at_any_scale_resumes_to_the_same_verdict(at):
 
 
 def test_the_cli_resumes_a_grown_run_and_reports_the_whole_run(tmp_path):
-    from ccmcert.artifact import save as save_checkpoint
-    from ccmcert.grow import grow
+    from ccmcert.artifact.artifact import save as save_checkpoint
+    from ccmcert.train.grow import grow
 
     system, out = tmp_path / "cubic.yaml", tmp_path / "cubic.pt"
     system.write_text(TRAINED)
@@ -182,7 +182,7 @@ def test_a_grown_runs_progress_lines_name_the_scale(tmp_path):
 
 def test_a_checkpoint_of_another_file_or_a_malformed_one_is_refused():
     from ccmcert.errors import ConfigError
-    from ccmcert.grow import grow
+    from ccmcert.train.grow import grow
 
     spec = loads_system(TRAINED)
     saved, stop = [], StopAtScale(0.375)

@@ -29,9 +29,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-import ccmcert.artifact
-from ccmcert.artifact import load_certificate, read_record
-from ccmcert.cli import app
+import ccmcert.artifact.artifact
+from ccmcert.artifact.artifact import load_certificate, read_record
+from ccmcert.cli.cli import app
 from ccmcert.errors import ArtifactError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -276,7 +276,7 @@ def test_pickle_refusal_is_one_line_in_a_real_process(good, tmp_path):
     path = tmp_path / "evil.pt"
     marker = tmp_path / "PWNED_MARKER"
     path.write_bytes(pickle.dumps(SystemCall(marker)))
-    cmd = [sys.executable, "-c", "from ccmcert.cli import main; main()", "verify", str(path)]
+    cmd = [sys.executable, "-c", "from ccmcert.cli.cli import main; main()", "verify", str(path)]
     p = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert not marker.exists()
     assert p.returncode == 2 and "Traceback" not in p.stderr
@@ -291,7 +291,7 @@ def test_size_limit_refuses_before_reading(good):
 
 
 def test_size_limit_follows_max_bytes(good, monkeypatch):
-    monkeypatch.setattr(ccmcert.artifact, "MAX_BYTES", 1000)
+    monkeypatch.setattr(ccmcert.artifact.artifact, "MAX_BYTES", 1000)
     assert_refused(good[0], ["over the limit", "1000"])
 
 

@@ -11,13 +11,13 @@ import torch
 from problems import linear_closed_loop, verify_edited
 from typer.testing import CliRunner
 
-from ccmcert.artifact import load_certificate, read_record, save
-from ccmcert.cli import app
-from ccmcert.limits import input_level, v_lower
-from ccmcert.nets import Controller
-from ccmcert.region import region_of_attraction
-from ccmcert.spec import loads_system
-from ccmcert.verify import verify_certificate
+from ccmcert.artifact.artifact import load_certificate, read_record, save
+from ccmcert.cli.cli import app
+from ccmcert.region.limits import input_level, v_lower
+from ccmcert.model.nets import Controller
+from ccmcert.region.region import region_of_attraction
+from ccmcert.model.spec import loads_system
+from ccmcert.artifact.verify import verify_certificate
 
 D = torch.float64
 

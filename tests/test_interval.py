@@ -1,4 +1,4 @@
-"""Property tests for every rule of ccmcert.interval (CONVENTIONS.md, habit 5).
+"""Property tests for every rule of ccmcert.arith.interval (CONVENTIONS.md, habit 5).
 
 Method: draw float64 intervals (finite, moderate magnitude, with degenerate zero-width
 intervals and boundary values), sample points inside them (the endpoints always
@@ -21,9 +21,9 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from ccmcert import activation as act
-from ccmcert import interval as iv
-from ccmcert.interval import Interval
+from ccmcert.model import activation as act
+from ccmcert.arith import interval as iv
+from ccmcert.arith.interval import Interval
 from problems import activation_curvature_pieces, activation_slope_pieces
 
 F64 = torch.float64

@@ -1,4 +1,4 @@
-"""ccmcert.nets: the controller's analytic Jacobian, the anchored equilibrium, and the
+"""ccmcert.model.nets: the controller's analytic Jacobian, the anchored equilibrium, and the
 neural contraction metric's structure (THEORY.md sections 2, 3 and 8)."""
 
 from __future__ import annotations
@@ -9,13 +9,13 @@ import pytest
 import torch
 from torch.func import jacrev, vmap
 
-from ccmcert import metric_kinds
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.metric_neural import NeuralMetric
-from ccmcert.nets import Controller
+from ccmcert.model import metric_kinds
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.metric_neural import NeuralMetric
+from ccmcert.model.nets import Controller
 from ccmcert.errors import SpecError
-from ccmcert.spec import load_system, loads_system
+from ccmcert.model.spec import load_system, loads_system
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,15 +13,17 @@ import pytest
 import torch
 from toy_obligation import Parabola
 
-from ccmcert import obligations, parallel
-from ccmcert.claims import obligations_for
-from ccmcert.contraction import Contraction
-from ccmcert.obligations import InProcess
-from ccmcert.proof import Tree
-from ccmcert.report import CERTIFIED, FALSIFIED, UNKNOWN
-from ccmcert.search import Budget, recheck, search
-from ccmcert.spec import load_system
-from ccmcert.train import build_loop
+from ccmcert.claims import obligations
+
+from ccmcert.parallel import parallel
+from ccmcert.claims.required import obligations_for
+from ccmcert.claims.contraction import Contraction
+from ccmcert.claims.obligations import InProcess
+from ccmcert.claims.proof import Tree
+from ccmcert.claims.report import CERTIFIED, FALSIFIED, UNKNOWN
+from ccmcert.claims.search import Budget, recheck, search
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import build_loop
 
 ROOT = Path(__file__).resolve().parents[1]
 SQUARE = torch.tensor([[-1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64)
@@ -104,7 +106,7 @@ def test_an_unregistered_obligation_is_named_and_a_kind_registers_once():
 
 
 def test_the_search_knows_no_obligation_by_type():
-    tree = ast.parse((ROOT / "ccmcert/search.py").read_text())
+    tree = ast.parse((ROOT / "ccmcert/claims/search.py").read_text())
     names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | {
         a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
     assert not names & {"Contraction", "isinstance", "ClosedLoop"}, names & {"Contraction", "isinstance", "ClosedLoop"}

@@ -1,4 +1,4 @@
-"""ccmcert.obstruction: where no constant metric can contract with any controller, proved by a
+"""ccmcert.design.obstruction: where no constant metric can contract with any controller, proved by a
 dual certificate; checked on systems whose answer is known by hand, against sampled metrics, and
 on the issue-14 quadrotor whose full region it rules out."""
 
@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from ccmcert import obstruction as ob
+from ccmcert.design import obstruction as ob
 from ccmcert.errors import ConfigError
-from ccmcert.report import CERTIFIED, UNKNOWN
-from ccmcert.spec import load_system, loads_system
-from ccmcert.synthesis import grid_points, jacobians_at
-from ccmcert.train import train
+from ccmcert.claims.report import CERTIFIED, UNKNOWN
+from ccmcert.model.spec import load_system, loads_system
+from ccmcert.design.synthesis import grid_points, jacobians_at
+from ccmcert.train.train import train
 
 import problems
 
@@ -185,7 +185,7 @@ def test_training_stops_at_once_where_no_constant_metric_can():
 def test_the_command_says_why_it_stopped(tmp_path):
     from typer.testing import CliRunner
 
-    from ccmcert.cli import app
+    from ccmcert.cli.cli import app
 
     sysf = tmp_path / "square.yaml"
     sysf.write_text(SQUARE.format(rho=1.25))

@@ -1,4 +1,4 @@
-"""ccmcert.parallel: the verifier's batches on worker processes and on a Dask cluster give the
+"""ccmcert.parallel.parallel: the verifier's batches on worker processes and on a Dask cluster give the
 results of one process bit for bit (verdict, split bits and sides, leaf margins), because they
 are the same batches; the run's memory limit holds for all processes together; a missing Dask
 extra is a clear error.
@@ -19,18 +19,20 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from ccmcert import artifact, parallel
-from ccmcert.cli import app
+from ccmcert.artifact import artifact
+
+from ccmcert.parallel import parallel
+from ccmcert.cli.cli import app
 from ccmcert.errors import ConfigError
-from ccmcert.gridbound import grid_bound
-from ccmcert.contraction import Contraction
-from ccmcert.obligations import InProcess
+from ccmcert.claims.gridbound import grid_bound
+from ccmcert.claims.contraction import Contraction
+from ccmcert.claims.obligations import InProcess
 from ccmcert.run import Run
-from ccmcert.claims import region_search
-from ccmcert.search import plan_batch, recheck
-from ccmcert.spec import load_system, loads_system
-from ccmcert.train import TrainResult, build_loop, record_from_training
-from ccmcert.verify import Options, verify_certificate
+from ccmcert.claims.required import region_search
+from ccmcert.claims.search import plan_batch, recheck
+from ccmcert.model.spec import load_system, loads_system
+from ccmcert.train.train import TrainResult, build_loop, record_from_training
+from ccmcert.artifact.verify import Options, verify_certificate
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMS = ["pendulum", "inverted_pendulum", "vanderpol", "manchester3d", "coupled_oscillators", "quadrotor10"]

@@ -6,13 +6,13 @@ from __future__ import annotations
 import pytest
 
 import ccmcert
-from ccmcert import artifact
-from ccmcert.artifact import load_certificate
+from ccmcert.artifact import artifact
+from ccmcert.artifact.artifact import load_certificate
 from ccmcert.errors import CcmcertError, ConfigError
-from ccmcert.pipeline import certify, checkpoint_path
+from ccmcert.train.pipeline import certify, checkpoint_path
 from ccmcert.run import Run
-from ccmcert.spec import loads_system
-from ccmcert.verify import verify_certificate
+from ccmcert.model.spec import loads_system
+from ccmcert.artifact.verify import verify_certificate
 
 # xdot = -x + u on [-1, 1] at rate 0.5: the LQR gain alone contracts on X, so the run certifies
 # in its first verifier call; `rounds: 2` leaves a round to interrupt.

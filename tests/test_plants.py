@@ -12,19 +12,19 @@ import torch
 from problems import threshold_rho, verify_edited
 from typer.testing import CliRunner
 
-from ccmcert.artifact import load_certificate, read_record
-from ccmcert.bounds import lambda_max_lower, q_enclosure_at, q_upper_bound
-from ccmcert.cli import app
-from ccmcert.enclosures import controller_value_box
-from ccmcert.falsify import falsify
-from ccmcert.interval import Interval
-from ccmcert.loop import ClosedLoop
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_neural import NeuralMetric
-from ccmcert.nets import Controller
-from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.claims import region_search
-from ccmcert.spec import loads_system
+from ccmcert.artifact.artifact import load_certificate, read_record
+from ccmcert.claims.bounds import lambda_max_lower, q_enclosure_at, q_upper_bound
+from ccmcert.cli.cli import app
+from ccmcert.model.enclosures import controller_value_box
+from ccmcert.claims.falsify import falsify
+from ccmcert.arith.interval import Interval
+from ccmcert.model.loop import ClosedLoop
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_neural import NeuralMetric
+from ccmcert.model.nets import Controller
+from ccmcert.claims.report import CERTIFIED, FALSIFIED
+from ccmcert.claims.required import region_search
+from ccmcert.model.spec import loads_system
 
 D = torch.float64
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -111,7 +111,7 @@ UNCERTAIN = ROOT / "systems" / "pendulum_uncertain.yaml"
 
 
 def random_loop(path, seed: int, metric: str = "constant") -> ClosedLoop:
-    from ccmcert.spec import load_system
+    from ccmcert.model.spec import load_system
 
     spec = load_system(path)
     dyn = spec.plant
@@ -308,8 +308,8 @@ def test_theorem2_refuses_a_state_dependent_g():
 
 def test_grid_bound_takes_the_parameter_box_into_its_sup():
     """c2 of grid-bound bounds lambda_max(Sym[M df/dx]) at sampled states and parameters."""
-    from ccmcert.gridbound import grid_bound
-    from ccmcert.spec import load_system
+    from ccmcert.claims.gridbound import grid_bound
+    from ccmcert.model.spec import load_system
 
     spec = load_system(UNCERTAIN)
     dyn = spec.plant
@@ -358,7 +358,7 @@ def test_the_tube_follows_from_the_metric_and_the_region(disturbed_cert):
 
 @pytest.mark.slow
 def test_disturbed_rollouts_stay_in_the_region_and_end_in_the_tube(disturbed_cert):
-    from ccmcert.simulate import simulate
+    from ccmcert.sim.simulate import simulate
 
     cert = load_certificate(disturbed_cert)
     res = simulate(cert, n=12, disturbance=True, t_final=12.0)
@@ -382,14 +382,14 @@ def test_an_edited_tube_is_not_certified(disturbed_cert, tmp_path, field, value)
 
 def test_simulate_disturbance_needs_one_in_the_file(uncertain_cert):
     from ccmcert.errors import ConfigError
-    from ccmcert.simulate import simulate
+    from ccmcert.sim.simulate import simulate
 
     with pytest.raises(ConfigError, match="declares no disturbance"):
         simulate(load_certificate(uncertain_cert), n=2, disturbance=True)
 
 
 def test_the_once_refused_g_of_x_file_is_a_valid_system():
-    from ccmcert.spec import load_system
+    from ccmcert.model.spec import load_system
 
     spec = load_system(ROOT / "tests" / "systems" / "g_depends_on_x.yaml")
     assert not spec.g_constant
@@ -414,7 +414,7 @@ def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert
 
 @pytest.mark.slow
 def test_simulate_at_sampled_parameters_holds_the_claim(uncertain_cert):
-    from ccmcert.simulate import simulate
+    from ccmcert.sim.simulate import simulate
 
     cert = load_certificate(uncertain_cert)
     res = simulate(cert, n=8, parameters="sampled", t_final=20.0)

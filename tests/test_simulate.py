@@ -1,4 +1,4 @@
-"""`ccmcert.simulate` and the `simulate` command, on a pendulum certificate trained here
+"""`ccmcert.sim.simulate` and the `simulate` command, on a pendulum certificate trained here
 (a short run: the LQR-prestabilized controller certifies in the first round)."""
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert import artifact
-from ccmcert.cli import app
-from ccmcert.figures import plot
-from ccmcert.simulate import simulate, write_csv
-from ccmcert.spec import load_system
-from ccmcert.train import record_from_training, train
+from ccmcert.artifact import artifact
+from ccmcert.cli.cli import app
+from ccmcert.sim.figures import plot
+from ccmcert.sim.simulate import simulate, write_csv
+from ccmcert.model.spec import load_system
+from ccmcert.train.train import record_from_training, train
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

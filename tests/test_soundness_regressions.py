@@ -21,20 +21,20 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ccmcert.bounds import lambda_max_lower, q_enclosure_at
-from ccmcert.loop import ClosedLoop
-from ccmcert.falsify import falsify
-from ccmcert.report import CERTIFIED, FALSIFIED
-from ccmcert.claims import region_search
-from ccmcert.theorem2 import theorem2
-from ccmcert.cli import app
+from ccmcert.claims.bounds import lambda_max_lower, q_enclosure_at
+from ccmcert.model.loop import ClosedLoop
+from ccmcert.claims.falsify import falsify
+from ccmcert.claims.report import CERTIFIED, FALSIFIED
+from ccmcert.claims.required import region_search
+from ccmcert.claims.theorem2 import theorem2
+from ccmcert.cli.cli import app
 from ccmcert.errors import SpecError
-from ccmcert.gridbound import grid_bound
-from ccmcert.interval import Interval
-from ccmcert.metric_constant import ConstantMetric
-from ccmcert.metric_identity import IdentityMetric
-from ccmcert.nets import Controller
-from ccmcert.spec import loads_system
+from ccmcert.claims.gridbound import grid_bound
+from ccmcert.arith.interval import Interval
+from ccmcert.model.metric_constant import ConstantMetric
+from ccmcert.model.metric_identity import IdentityMetric
+from ccmcert.model.nets import Controller
+from ccmcert.model.spec import loads_system
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64

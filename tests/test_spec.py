@@ -1,4 +1,4 @@
-"""ccmcert.spec: system files are parsed, never evaluated, and validated once.
+"""ccmcert.model.spec: system files are parsed, never evaluated, and validated once.
 
 Every error a user can cause is a SpecError naming the key; nothing else escapes
 `loads_system` (fuzzed with hypothesis).
@@ -17,10 +17,10 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ccmcert import spec as spec_mod
+from ccmcert.model import spec as spec_mod
 from ccmcert.errors import CcmcertError, SpecError
-from ccmcert.expressions import parse_expr
-from ccmcert.spec import SystemSpec, load_system, loads_system
+from ccmcert.system.expressions import parse_expr
+from ccmcert.model.spec import SystemSpec, load_system, loads_system
 
 ROOT = Path(__file__).resolve().parents[1]
 PENDULUM = ROOT / "systems" / "pendulum.yaml"

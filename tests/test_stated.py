@@ -1,5 +1,5 @@
 """Every number a system file states is read at its exact value and rounded the way that keeps the
-claim sound, or refused (ccmcert.stated, issue 26).
+claim sound, or refused (ccmcert.system.stated, issue 26).
 
 The schema test is generated from the files themselves: every leaf of a complete system file and
 of every shipped one is replaced, in turn, by an expression that float64 folds to another value
@@ -25,10 +25,10 @@ import yaml
 from hypothesis import given, settings, strategies as st
 
 from ccmcert.errors import SpecError
-from ccmcert.interval import Interval
-from ccmcert.spec import loads_system
-from ccmcert.stated import Toward, load_yaml, rounded
-from ccmcert.tube import disturbance_gain
+from ccmcert.arith.interval import Interval
+from ccmcert.model.spec import loads_system
+from ccmcert.system.stated import Toward, load_yaml, rounded
+from ccmcert.region.tube import disturbance_gain
 
 ROOT = Path(__file__).resolve().parents[1]
 CANCEL = "(2**53 + 1) - 2**53"  # exactly 1; 0 in float64
@@ -150,8 +150,8 @@ def test_every_leaf_of_every_shipped_file_is_read_exactly_or_refused(path):
 def test_a_folded_reading_would_be_caught(v):
     # the walk's premise: the parser's CasADi expression folds the cancelling form to v - 1,
     # and its exact value is v as written
-    from ccmcert.exact import exact_value
-    from ccmcert.expressions import parse_expr
+    from ccmcert.system.exact import exact_value
+    from ccmcert.system.expressions import parse_expr
 
     text = cancelling(v)
     assert float(ca.evalf(parse_expr(text, {}, "x.yaml", "k"))) == v - 1
@@ -283,7 +283,7 @@ def test_integers_are_read_exactly_and_nested_powers_are_enclosed():
 
 
 def test_rho_spelled_the_yaml_1_1_way_and_a_command_line_override_are_read_from_their_decimals(tmp_path):
-    from ccmcert.cli import _load_spec
+    from ccmcert.cli.cli import _load_spec
 
     for spelled in ("3e-1", "30e-2", "0.3"):
         spec = loads_system(PENDULUM.replace("rho: 0.5", f"rho: {spelled}"), "rho.yaml")
@@ -340,9 +340,9 @@ FUNCTIONS = ["sin", "cos", "tan", "atan", "tanh", "sinh", "cosh", "exp", "log", 
        st.sampled_from(FUNCTIONS), st.booleans())
 def test_every_function_is_enclosed_at_exact_and_at_dyadic_arguments(arg, fn, cancel):
     """mpmath.iv's exp and log miss the true value at dyadic arguments (cosh(2**-120) as [1, 1]);
-    ccmcert.exact evaluates the functions itself. With `cancel`, f(x) - f(x_float) exposes a miss
+    ccmcert.system.exact evaluates the functions itself. With `cancel`, f(x) - f(x_float) exposes a miss
     of the size of the function's own error."""
-    from ccmcert.exact import endpoints, exact_value
+    from ccmcert.system.exact import endpoints, exact_value
 
     with mpmath.workdps(3000):
         x = _mp_eval(arg)
@@ -424,7 +424,7 @@ def _train(tmp_path, text: str) -> tuple[int, dict]:
 
     from typer.testing import CliRunner
 
-    from ccmcert.cli import app
+    from ccmcert.cli.cli import app
 
     system = tmp_path / "system.yaml"
     system.write_text(text)

@@ -1,4 +1,4 @@
-"""Convex synthesis (ccmcert/synthesis.py): the robust contraction LMI against systems with a
+"""Convex synthesis (ccmcert/design/synthesis.py): the robust contraction LMI against systems with a
 known threshold, its K and M re-verified by the branch and bound (the SDP is never the
 certificate), the solver fallbacks, and the largest invariant ellipsoid against a hand
 computation."""
@@ -10,11 +10,11 @@ import math
 import numpy as np
 import pytest
 
-from ccmcert import synthesis as sy
-from ccmcert.report import CERTIFIED
-from ccmcert.claims import region_search
+from ccmcert.design import synthesis as sy
+from ccmcert.claims.report import CERTIFIED
+from ccmcert.claims.required import region_search
 from ccmcert.errors import ConfigError
-from ccmcert.spec import load_system, loads_system
+from ccmcert.model.spec import load_system, loads_system
 from ccmcert.run import Run
 
 from problems import SQUARE, linear_closed_loop, linear_yaml
@@ -174,7 +174,7 @@ def test_invariant_ellipsoid_infeasible_rate_is_a_result():
 
 
 def _trained(tmp_path, rho: float, prestabilize: str):
-    from ccmcert.train import record_from_training, train
+    from ccmcert.train.train import record_from_training, train
     text = linear_yaml(A_UNC, B_UNC, rho=rho, metric="constant").replace(
         "certificate:", f"controller: {{prestabilize: {prestabilize}, hidden: [8]}}\n"
         "train: {rounds: 1, steps: 5, batch: 128, falsify: 500}\ncertificate:")
@@ -207,7 +207,7 @@ def test_an_infeasible_lmi_falls_back_to_lqr_with_its_reason(tmp_path):
 def test_an_unbounded_domain_takes_lqr_under_auto():
     """The LMI needs Jacobian samples over a bounded domain: on an unbounded side that df/dx
     depends on, auto (the default) takes LQR and says why, instead of failing."""
-    from ccmcert.prestabilize import candidates
+    from ccmcert.design.prestabilize import candidates
 
     spec = loads_system("""
 name: unbounded
@@ -271,7 +271,7 @@ def test_the_high_gain_design_refuses_a_varying_g():
 
 
 def test_auto_tries_the_high_gain_design_only_where_it_applies():
-    from ccmcert import prestabilize as ps
+    from ccmcert.design import prestabilize as ps
 
     spec = loads_system(SQUARE.format(rho=0.9))
     high = ps.high_gain(spec)
@@ -287,7 +287,7 @@ def test_auto_tries_the_high_gain_design_only_where_it_applies():
 
 
 def test_training_solves_the_high_gain_design_only_after_the_candidates_fail(monkeypatch):
-    from ccmcert import train as tr
+    from ccmcert.train import train as tr
 
     spec = loads_system(SQUARE.format(rho=0.5))
     monkeypatch.setattr(tr, "high_gain", lambda spec: pytest.fail("solved although a candidate certified"))

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ccmcert._rounding import down, up
-from ccmcert.obligations import register
+from ccmcert.arith._rounding import down, up
+from ccmcert.claims.obligations import register
 
 
 @register("parabola")

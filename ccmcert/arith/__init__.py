@@ -1,0 +1,1 @@
+"""Outward-rounded arithmetic: round-off allowances, intervals, affine forms, definiteness tests."""

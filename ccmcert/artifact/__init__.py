@@ -1,0 +1,1 @@
+"""The certificate file: the typed record, safe load and atomic save, and verify."""

@@ -1,0 +1,1 @@
+"""The `ccmcert` command line."""

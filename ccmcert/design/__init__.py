@@ -1,0 +1,1 @@
+"""Linear designs: LQR, the convex synthesis, the constant-metric obstruction, the prestabilization."""

@@ -1,0 +1,1 @@
+"""The certified controller u(x) as a CasADi Function, C source or an ONNX model, checked."""

@@ -1,0 +1,1 @@
+"""The system file read exactly: expressions, their evaluators, exact constants, the plant."""
