@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from ccmcert.artifact.artifact import load_certificate, read_record, save
 from ccmcert.cli.cli import app
-from ccmcert.errors import ArtifactError
+from ccmcert.errors import ArtifactError, ConfigError
 from ccmcert.model.spec import loads_system, scaled_domain
 from ccmcert.artifact.verify import verify_certificate
 from ccmcert.run import Run
@@ -194,3 +194,23 @@ def test_a_checkpoint_of_another_file_or_a_malformed_one_is_refused():
         grow(spec, resume={**state, "grow": {**state["grow"], "index": 99}})
     with pytest.raises(ConfigError, match="malformed"):
         grow(spec, resume={**state, "grow": {"index": 0}})
+
+
+def test_a_checkpoints_record_is_written_with_the_verdict_of_its_re_verification():
+    """The record of the last certified scale comes back from the checkpoint (a file): the
+    certificate written from it states what verify finds now, not what the checkpoint says."""
+    from ccmcert.train.grow import grow
+
+    spec = loads_system(TRAINED)
+    saved, stop = [], StopAtScale(0.375)
+    grow(spec, Run(progress=stop, should_stop=stop), checkpoint=saved.append)
+    state = saved[-1]
+    rec = state["grow"]["record"]
+    assert rec is not None and rec["verdict"]["verdict"] == "CERTIFIED"
+    bad = {**rec, "roa": {**rec["roa"], "ball_radius": rec["roa"]["ball_radius"] * 4}}  # a region it does not prove
+    resumed = grow(spec, Run(should_stop=lambda: True), resume={**state, "grow": {**state["grow"], "record": bad}})
+    written, final = resumed.certificate()
+    assert not final.report.certified and written.verdict["verdict"] == str(final.report.verdict) != "CERTIFIED"
+    assert written.roa is None
+    with pytest.raises(ConfigError, match="another version"):
+        grow(spec, resume={k: v for k, v in state.items() if k != "system_yaml"})  # a checkpoint naming no file

@@ -206,6 +206,8 @@ BROKEN = {  # name: (make(good, tmp_path) -> path, substrings)
         "hidden", [16, 16]))), ["controller.state", "shape"]),
     "metric_kind_bogus": (lambda g, t: write(t, mutated(g, lambda r: r["metric"]["config"].__setitem__(
         "kind", "__import__"))), ["metric.config.kind", "__import__"]),
+    "metric_kind_unhashable": (lambda g, t: write(t, mutated(g, lambda r: r["metric"]["config"].__setitem__(
+        "kind", ["neural"]))), ["metric.config.kind", "neural"]),
     "embedded_yaml_broken": (lambda g, t: write(t, mutated(g, lambda r: r.__setitem__("system_yaml", "name: [\n"))),
                              ["system_yaml", "YAML syntax error"]),
     "embedded_yaml_payload": (lambda g, t: write(t, mutated(g, lambda r: r.__setitem__(

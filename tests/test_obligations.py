@@ -110,3 +110,17 @@ def test_the_search_knows_no_obligation_by_type():
     names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | {
         a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
     assert not names & {"Contraction", "isinstance", "ClosedLoop"}, names & {"Contraction", "isinstance", "ClosedLoop"}
+
+
+def test_a_claim_needs_obligations_with_distinct_names_and_their_own_evidence():
+    with pytest.raises(ValueError, match="share a name"):
+        search([Parabola(0.3), Parabola(0.4)], SQUARE, BUDGET)
+    with pytest.raises(ValueError, match="at least one"):
+        search([], SQUARE, BUDGET)
+
+    class Loud(Parabola):
+        def summary(self):
+            return {"leaves": 0}
+
+    with pytest.raises(ValueError, match="states evidence the search states itself"):
+        search([Loud(0.3)], SQUARE, BUDGET)

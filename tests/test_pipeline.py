@@ -97,3 +97,41 @@ def test_run_defaults():
     run = Run()
     assert run.memory == 4 << 30 and run.limit(12.0) == 12.0 and not run.should_stop()
     assert Run(time_limit=3).limit(12.0) == 3.0 and run.replace(seed=4).seed == 4
+
+
+# xdot = -x + x^3 + u with LQR: contraction at rate 0.5 holds near 0 but not at x = 1 (df/dx = 2 there)
+CUBIC = """
+name: cubic
+states: [x]
+inputs: [u]
+f: [-x + x**3]
+g: [[1]]
+equilibrium: {x: [0]}
+domain: {x: [-1, 1]}
+certificate: {rho: 0.5}
+controller: {hidden: [4], prestabilize: lqr}
+train: {rounds: 1, steps: 1, falsify: 500, linear_first: false}
+"""
+
+
+@pytest.mark.parametrize("how", ["replace", "in place"])
+def test_a_spec_changed_after_its_parse_is_verified_from_its_text(tmp_path, how):
+    """The parse is reused only while the object is exactly what parsing its text gave: a spec
+    whose domain was shrunk (by dataclasses.replace or in place) certifies on the small box, but
+    the file embeds the text, whose X it does not contract on: not CERTIFIED, as verify says."""
+    import dataclasses
+
+    import numpy as np
+
+    spec = loads_system(CUBIC)
+    assert spec.is_untouched_parse() and spec.grown(0.5).parsed.is_untouched_parse()
+    if how == "replace":
+        small = dataclasses.replace(spec, domain=np.array([[-0.5, 0.5]]))
+    else:
+        small = spec
+        small.domain[0] = [-0.5, 0.5]
+    assert not small.parsed.is_untouched_parse()
+    done = certify(small, Run(time_limit=60), tmp_path / "cubic.pt")
+    again = verify_certificate(load_certificate(tmp_path / "cubic.pt"))
+    assert not done.certified and not again.report.certified
+    assert load_certificate(tmp_path / "cubic.pt").record.verdict_name == str(again.report.verdict)

@@ -203,9 +203,10 @@ def certificate_from_record(rec: CertificateRecord, path: str, known: SystemSpec
     """Check a record against its embedded system, and build the system, controller and metric
     from it. `train` uses it on the record it is about to write, so that the verdict it writes
     comes from `verify`'s checks; it passes the system it parsed as `known`, used only where
-    its text is the record's embedded text byte for byte (the parse is deterministic, so parsing
-    it again would give the same system)."""
-    if known is not None and known.parsed.source == rec.system_yaml:
+    its text is the record's embedded text byte for byte and the object is still exactly what
+    the parse returned (`SystemSpec.is_untouched_parse`: the parse is deterministic, so parsing
+    again would give the same system); anything else is parsed afresh."""
+    if known is not None and known.parsed.source == rec.system_yaml and known.parsed.is_untouched_parse():
         spec = known.parsed
     else:
         try:
@@ -275,7 +276,7 @@ def _metric(rec: CertificateRecord, spec: SystemSpec, x_star: torch.Tensor, path
     """The record's metric, rebuilt by its kind (ccmcert.model.metric_kinds) and checked against the
     embedded system after its state is loaded."""
     mc = rec.metric.get("config")
-    if not isinstance(mc, dict) or mc.get("kind") not in METRIC_KINDS:
+    if not isinstance(mc, dict) or not isinstance(mc.get("kind"), str) or mc["kind"] not in METRIC_KINDS:
         raise ArtifactError(path, f"field metric.config.kind = {mc.get('kind') if isinstance(mc, dict) else mc!r}; "
                             f"allowed: {', '.join(METRIC_KINDS)}")
     eps = mc.get("eps", 0.01)

@@ -243,12 +243,33 @@ def _percent_down(fraction: float) -> str:
     return f"{math.floor(fraction * 1e4) / 100:.2f}%"
 
 
+RESERVED = frozenset({"boxes", "leaves", "depth", "nodes", "roots", "certified_fraction", "worst_box", "worst_bound",
+                      "worst_leaf_bound", "open_boxes", "failed_leaves", "max_margin_disagreement", "lambda_lower",
+                      "obligation", "unbounded_failure", "unbounded_leaves"})  # the search's own evidence
+
+
 def _summary(obligations) -> dict:
-    """The plain fields the obligations state in a report's evidence (contraction: its delta)."""
+    """The plain fields the obligations state in a report's evidence (contraction: its delta);
+    an obligation may not restate the search's own fields."""
     out = {}
     for ob in obligations:
-        out.update(ob.summary())
+        fields = ob.summary()
+        if set(fields) & RESERVED:
+            raise ValueError(f"the obligation {ob.name!r} states evidence the search states itself: "
+                             f"{sorted(set(fields) & RESERVED)}")
+        out.update(fields)
     return out
+
+
+def checked(obligations: Sequence[Obligation]) -> Sequence[Obligation]:
+    """The obligations of a claim: at least one, each under its own name (the proof keys every
+    leaf's bounds by it, so two of one name would leave one of them unrecorded)."""
+    names = [ob.name for ob in obligations]
+    if not names:
+        raise ValueError("a claim needs at least one obligation")
+    if len(set(names)) != len(names):
+        raise ValueError(f"two obligations share a name: {names}")
+    return obligations
 
 
 def _worst(obligations) -> str:
@@ -283,7 +304,7 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
     """Branch and bound over sub-boxes of `domain` (n, 2) (module docstring), within
     `budget.max_memory` bytes (see `plan_batch`). `rho` is only stated in the report (the rate
     of the certificate it belongs to); the obligations carry everything the bounds use."""
-    progress = progress or NullProgress()
+    progress, obligations = progress or NullProgress(), checked(obligations)
     if evaluator is None:
         evaluator = InProcess(plan_batch(obligations, domain.shape[0], budget.max_boxes, budget.max_memory))
     st = _Search(obligations, domain, budget, evaluator, rho, sides=split_sides(obligations, domain.shape[0]))
@@ -354,7 +375,7 @@ def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho
     """Re-check a stored proof without searching: decode the leaves (which partition X by
     construction), recompute every obligation's bound on each, require its threshold, and
     compare with the recorded margins."""
-    progress = progress or NullProgress()
+    progress, obligations = progress or NullProgress(), checked(obligations)
     t0 = time.time()
     if evaluator is None:
         evaluator = InProcess(plan_batch(obligations, domain.shape[0], proof.n_nodes, max_memory))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import hashlib
 import keyword
 import math
 from dataclasses import dataclass, field
@@ -208,9 +209,14 @@ class SystemSpec:
 
     @property
     def parsed(self) -> "SystemSpec":
-        """The system exactly as its `source` parses (before `grown` or `with_overrides`): what a
-        reader of a certificate embedding this text builds, so it is not parsed again here."""
+        """The system as its `source` parsed (before `grown` or `with_overrides`)."""
         return self.origin if self.origin is not None else self
+
+    def is_untouched_parse(self) -> bool:
+        """Whether this object is what `loads_system` returned for its `source`, unchanged since:
+        only then may a reader of a certificate embedding that text use it instead of parsing
+        the text again (ccmcert.artifact.certificate_from_record)."""
+        return getattr(self, "_as_parsed", None) == _content(self)
 
     @property
     def n(self) -> int:
@@ -314,11 +320,42 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     if certificate.method == "thm2" and dyn.g_p is not None:
         raise SpecError(path, "certificate.method", "thm2 needs a constant g (its bound of M g du/dx takes g as "
                         "one matrix); g here depends on the state or on an uncertain parameter: use box")
-    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
+    spec = SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
                       x=x, f=dyn.f, g=g_star, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
                       certificate=certificate, controller=controller, train=train, source=text, path=str(path),
                       input_bounds=limits, uncertain=uncertain, p=dyn.p, f_p=dyn.f_p, g_p=dyn.g_p,
                       disturbance=disturbance, x_star_box=x_star_box)
+    object.__setattr__(spec, "_as_parsed", _content(spec))  # what `is_untouched_parse` compares with
+    return spec
+
+
+def _content(spec: "SystemSpec") -> str:
+    """SHA-256 of every field a claim rests on, the arrays by their bytes: changes by
+    `dataclasses.replace` (a new object, without the parse's mark) or in place (the arrays and
+    dicts are mutable) make a spec no longer the parse of its text."""
+    h = hashlib.sha256()
+
+    def add(v) -> None:
+        if isinstance(v, np.ndarray):
+            h.update(f"a{v.dtype}{v.shape}".encode() + np.ascontiguousarray(v).tobytes())
+        elif isinstance(v, dict):
+            h.update(b"d")
+            for k in sorted(v, key=str):
+                h.update(str(k).encode())
+                add(v[k])
+        elif isinstance(v, (list, tuple)):
+            h.update(b"l%d" % len(v))
+            for item in v:
+                add(item)
+        elif dataclasses.is_dataclass(v):
+            add({f.name: getattr(v, f.name) for f in dataclasses.fields(v)})
+        elif isinstance(v, (ca.SX, ca.DM)):
+            h.update(str(v).encode())
+        else:
+            h.update(repr(v).encode())
+
+    add({f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "origin"})
+    return h.hexdigest()
 
 
 def _states_and_inputs(data: dict, path: str) -> tuple[tuple, tuple]:

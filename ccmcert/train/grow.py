@@ -48,12 +48,15 @@ class Grown:
         run = run or Run()
         if self.result is not None:
             return record_from_training(self.spec, self.result, run, domain_scale=self.scale)
-        from ccmcert.artifact.artifact import certificate_from_record
+        from ccmcert.artifact.artifact import certificate_from_record, verdict_record
         from ccmcert.artifact.record import CertificateRecord
         from ccmcert.artifact.verify import verify_certificate
 
         rec = CertificateRecord.from_plain(copy.deepcopy(self.record), self.spec.path)
-        return rec, verify_certificate(certificate_from_record(rec, self.spec.path, known=self.spec), run=run)
+        final = verify_certificate(certificate_from_record(rec, self.spec.path, known=self.spec), run=run)
+        # the checkpoint's record is re-verified, and what the file states is this verification's
+        # verdict (a checkpoint is a file too: its recorded verdict is never trusted)
+        return rec.replace(verdict=verdict_record(final.report), roa=rec.roa if final.report.certified else None), final
 
 
 @dataclasses.dataclass
@@ -81,7 +84,7 @@ def _resumed(spec, resume: dict | None, scales: tuple) -> tuple[_GrowState, dict
     refused (the record it holds is verified afresh anyway before it is written)."""
     if resume is None or "grow" not in resume:
         return _GrowState(), None
-    if resume.get("system_yaml", spec.source) != spec.source:
+    if resume.get("system_yaml") != spec.source:  # a checkpoint that does not say which file is refused too
         raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
                           "delete it or train without --resume")
     try:
@@ -107,7 +110,7 @@ def grow(spec, run: Run | None = None, checkpoint=None, resume: dict | None = No
 
     def save(st: dict) -> None:
         if checkpoint is not None:
-            checkpoint({**st, "grow": gs.state(run)})
+            checkpoint({**st, "system_yaml": spec.source, "grow": gs.state(run)})
 
     for j in range(gs.index, len(scales)):
         s, gs.index = scales[j], j

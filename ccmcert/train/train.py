@@ -146,7 +146,7 @@ class _Session:
     def state(self, rnd: int) -> dict:
         return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
                 "optimizer": self.opt.state_dict(), "round": rnd, "elapsed": self.elapsed(),
-                "hard_boxes": self.hard, "history": self.history, "seed": self.run.seed}
+                "hard_boxes": self.hard, "history": self.history, "seed": self.run.seed, "system_yaml": self.spec.source}
 
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
@@ -227,7 +227,7 @@ def _session(spec, run: Run, resume, backend: Backend) -> _Session:
                  run, run.limit(cfg.time_limit), backend, hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
     elapsed0 = 0.0
     if resume is not None:
-        if resume.get("system_yaml", spec.source) != spec.source:
+        if resume.get("system_yaml") != spec.source:  # a checkpoint that does not say which file is refused too
             raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
                               "delete it or train without --resume")
         loop.controller.load_state_dict(resume["controller"])
