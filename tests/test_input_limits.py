@@ -84,6 +84,7 @@ def test_without_limits_the_region_is_the_domains():
     assert 0.999 * c_box <= roa["ellipsoid"]["level"] <= c_box
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_network_level_holds_on_samples(seed):
     """A random network (not linear): every sampled point with V(x) <= level has u in U, and the
@@ -132,6 +133,7 @@ def tight(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_the_recorded_region_is_on_the_safe_side_of_the_recomputed_one(tight):
     """The file claims a little less than verify recomputes (so that another machine's ulps never
     turn an honest file into a disagreement), and verify accepts it."""

@@ -161,6 +161,7 @@ def test_where_the_test_does_not_apply():
     assert "full row rank" in ob.applies(full)
 
 
+@pytest.mark.slow
 def test_the_steep_quadrotors_full_region_is_ruled_out_and_a_smaller_box_is_not():
     """issue 14: systems/quadrotor_hcd_steep.yaml on its X needs a state-dependent metric; on
     x* + 0.875 (X - x*) a constant one may still do (the LMI there is feasible on the grid)."""
@@ -182,6 +183,7 @@ def test_training_stops_at_once_where_no_constant_metric_can():
     assert "obstruction" not in train(_square(0.75)).report.evidence
 
 
+@pytest.mark.slow
 def test_the_command_says_why_it_stopped(tmp_path):
     from typer.testing import CliRunner
 

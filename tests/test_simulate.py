@@ -57,6 +57,7 @@ def _tampered(cert_path: Path, tmp_path: Path, **roa_changes) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_starts_in_region_satisfy_the_bound_and_converge(cert, run):
     assert len(run.trajectories) == 9 and len(run.baseline) == 9
     inside = [tr for tr in run.trajectories if tr.started_in_region]

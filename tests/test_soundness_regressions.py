@@ -124,7 +124,7 @@ def skew_loop(text: str, k: float, metric: str):
 FAMILY = [(2.0 ** e, d, s) for e in (53, 55, 57, 60) for d, s in ((8, 3), (8, 5), (4, 1), (16, 9))]
 
 
-@pytest.mark.parametrize("a,d,s", [pytest.param(*c, marks=() if c[:2] in ((2.0 ** 53, 8), (2.0 ** 60, 16)) else pytest.mark.slow) for c in FAMILY])
+@pytest.mark.parametrize("a,d,s", [pytest.param(*c, marks=() if c == (2.0 ** 53, 8, 3) else pytest.mark.slow) for c in FAMILY])
 @pytest.mark.parametrize("metric", ["identity", "scalar", "off-diagonal"])
 def test_every_method_agrees_with_the_exact_answer_on_skew_systems(a, d, s, metric):
     ulp = math.ulp(a)
@@ -251,7 +251,7 @@ FAST_SHIPPED = {"pendulum", "pendulum_global", "vanderpol"}  # the others train 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=() if p.stem in FAST_SHIPPED else pytest.mark.slow)
                                   for p in sorted((ROOT / "systems").glob("*.yaml"))], ids=lambda p: p.stem)
 def test_train_and_verify_agree_on_every_shipped_system(tmp_path, path):
-    t_code, tj, v_code, vj = _cli_pair(tmp_path, path.read_text(), path.stem, "--time-limit", 20)
+    t_code, tj, v_code, vj = _cli_pair(tmp_path, path.read_text(), path.stem, "--time-limit", 10)
     assert tj["verdict"] == vj["verdict"], (tj["report"]["reason"], vj["report"]["reason"])
     assert t_code == v_code
 
@@ -289,7 +289,7 @@ def _chain(n: int) -> str:
             "controller: {hidden: [8], scale: 0.01}\ntrain: {rounds: 1, steps: 5, batch: 128, falsify: 200}\n")
 
 
-@pytest.mark.parametrize("n", [16, pytest.param(24, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("n", [pytest.param(16, marks=pytest.mark.slow), pytest.param(24, marks=pytest.mark.slow)])
 def test_grid_respects_its_budget_for_any_dimension(n):
     spec = loads_system(_chain(n))
     t0 = time.time()
