@@ -13,6 +13,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
+from ccmcert.errors import ConfigError
+
 DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
 
 
@@ -56,8 +58,6 @@ class Run:
     seed: int = 0
 
     def __post_init__(self):
-        from ccmcert.errors import ConfigError
-
         if self.time_limit is not None and not (float(self.time_limit) > 0 and float(self.time_limit) < float("inf")):
             raise ConfigError(f"time limit {self.time_limit!r}: must be a positive number of seconds")
         if self.max_memory is not None and not (isinstance(self.max_memory, int) and self.max_memory > 0):

@@ -23,11 +23,10 @@ from ccmcert.errors import ConfigError
 from ccmcert.claims.obligations import InProcess, Obligation
 from ccmcert.claims.proof import Proof, Tree, centres, leaves, shares, single_root, split, unbounded
 from ccmcert.claims.report import CERTIFIED, FALSIFIED, UNKNOWN, Obstruction, Report
-from ccmcert.run import NullProgress
+from ccmcert.run import DEFAULT_MAX_MEMORY, NullProgress
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
-DEFAULT_MAX_MEMORY = 4 << 30  # bytes the verifier may use (--max-memory)
 MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (docs/performance.md, Constants)
 REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have

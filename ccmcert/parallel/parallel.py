@@ -34,11 +34,12 @@ from typing import Callable, Sequence
 import torch
 
 from ccmcert.errors import CcmcertError, ConfigError
+from ccmcert.run import DEFAULT_MAX_MEMORY
 from ccmcert.model.loop import ClosedLoop
 from ccmcert.model.metric_kinds import metric_from_config
 from ccmcert.model.nets import Controller
 from ccmcert.claims.obligations import InProcess, NotRegistered, Obligation, describe_obligation, rebuild_obligation
-from ccmcert.claims.search import DEFAULT_MAX_MEMORY, INTERPRETER_BYTES, plan_batch, store_bytes
+from ccmcert.claims.search import INTERPRETER_BYTES, plan_batch, store_bytes
 from ccmcert.model.spec import loads_system
 
 DTYPE = torch.float64

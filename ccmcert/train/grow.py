@@ -20,7 +20,7 @@ import time
 
 from ccmcert.errors import ConfigError
 from ccmcert.run import Run
-from ccmcert.train.train import TrainResult, record_from_training, train
+from ccmcert.train.train import TrainResult, check_checkpoint_source, record_from_training, train
 
 SCALES = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
 TRAIN_KEYS = ("controller", "metric", "optimizer", "round", "elapsed")  # a checkpoint's training state
@@ -84,9 +84,7 @@ def _resumed(spec, resume: dict | None, scales: tuple) -> tuple[_GrowState, dict
     refused (the record it holds is verified afresh anyway before it is written)."""
     if resume is None or "grow" not in resume:
         return _GrowState(), None
-    if resume.get("system_yaml") != spec.source:  # a checkpoint that does not say which file is refused too
-        raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
-                          "delete it or train without --resume")
+    check_checkpoint_source(spec, resume)
     try:
         g = resume["grow"]
         st = _GrowState(int(g["index"]), list(g["steps"]), float(g["before"]), int(g["rounds"]), None, g.get("record"))

@@ -217,6 +217,13 @@ def _sampled_contraction(loop, N: int = 4096) -> float:
     return float((lam < 0).to(DTYPE).mean())
 
 
+def check_checkpoint_source(spec, resume: dict) -> None:
+    """A checkpoint resumes only the system text it was made for (one that names none is refused too)."""
+    if resume.get("system_yaml") != spec.source:
+        raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
+                          "delete it or train without --resume")
+
+
 def _session(spec, run: Run, resume, backend: Backend) -> _Session:
     """A fresh run, or one resumed from a checkpoint of the same system file."""
     cfg = spec.train
@@ -227,9 +234,7 @@ def _session(spec, run: Run, resume, backend: Backend) -> _Session:
                  run, run.limit(cfg.time_limit), backend, hard=torch.zeros(0, spec.n, 2, dtype=DTYPE))
     elapsed0 = 0.0
     if resume is not None:
-        if resume.get("system_yaml") != spec.source:  # a checkpoint that does not say which file is refused too
-            raise ConfigError(f"{spec.path}: the checkpoint was made for another version of this system file; "
-                              "delete it or train without --resume")
+        check_checkpoint_source(spec, resume)
         loop.controller.load_state_dict(resume["controller"])
         loop.metric.load_state_dict(resume["metric"])
         if "optimizer" in resume:  # a checkpoint (a resume dict without one starts a fresh optimizer)
