@@ -69,20 +69,19 @@ def test_resume_without_a_checkpoint_or_an_output_is_refused(tmp_path):
         certify(loads_system(STABLE), Run(), bad, resume=True)
 
 
-def test_the_system_is_parsed_once(tmp_path, monkeypatch):
-    """The record embeds the spec's own text, so verifying it reuses the parse; a record whose
-    text differs is still parsed from its own text."""
+def test_verification_reads_the_embedded_text_afresh(tmp_path, monkeypatch):
+    """The record is verified as a reader would see it: the embedded text is parsed once more,
+    never taken from the caller's object (which may have been changed since its parse)."""
     spec = loads_system(STABLE)
+    parsed = []
 
-    def refuse(*a, **k):
-        raise AssertionError("parsed again")
+    def counted(text, path="<string>"):
+        parsed.append(path)
+        return loads_system(text, path)
 
-    monkeypatch.setattr(artifact, "loads_system", refuse)
+    monkeypatch.setattr(artifact, "loads_system", counted)
     done = certify(spec, Run(time_limit=60), tmp_path / "once.pt")
-    assert done.certified
-    rec = artifact.read_record(tmp_path / "once.pt")
-    with pytest.raises(AssertionError, match="parsed again"):
-        artifact.certificate_from_record(rec.replace(system_yaml=rec.system_yaml + "# edited\n"), "x.pt", known=spec)
+    assert done.certified and parsed == [f"{spec.path}[system_yaml]"]
 
 
 @pytest.mark.parametrize("kw,match", [({"time_limit": 0}, "time limit"), ({"time_limit": float("inf")}, "time limit"),
@@ -116,21 +115,19 @@ train: {rounds: 1, steps: 1, falsify: 500, linear_first: false}
 
 @pytest.mark.parametrize("how", ["replace", "in place"])
 def test_a_spec_changed_after_its_parse_is_verified_from_its_text(tmp_path, how):
-    """The parse is reused only while the object is exactly what parsing its text gave: a spec
-    whose domain was shrunk (by dataclasses.replace or in place) certifies on the small box, but
-    the file embeds the text, whose X it does not contract on: not CERTIFIED, as verify says."""
+    """A spec whose domain was shrunk after its parse (by dataclasses.replace or in place) trains
+    on the small box, but the file embeds the text, on whose X the loop does not contract: the
+    verdict written is verify's on that text, not CERTIFIED."""
     import dataclasses
 
     import numpy as np
 
     spec = loads_system(CUBIC)
-    assert spec.is_untouched_parse() and spec.grown(0.5).parsed.is_untouched_parse()
     if how == "replace":
         small = dataclasses.replace(spec, domain=np.array([[-0.5, 0.5]]))
     else:
         small = spec
         small.domain[0] = [-0.5, 0.5]
-    assert not small.parsed.is_untouched_parse()
     done = certify(small, Run(time_limit=60), tmp_path / "cubic.pt")
     again = verify_certificate(load_certificate(tmp_path / "cubic.pt"))
     assert not done.certified and not again.report.certified

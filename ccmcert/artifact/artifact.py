@@ -199,20 +199,17 @@ def load_certificate(path: str | Path) -> Certificate:
     return certificate_from_record(read_record(path), str(path))
 
 
-def certificate_from_record(rec: CertificateRecord, path: str, known: SystemSpec | None = None) -> Certificate:
+def certificate_from_record(rec: CertificateRecord, path: str) -> Certificate:
     """Check a record against its embedded system, and build the system, controller and metric
     from it. `train` uses it on the record it is about to write, so that the verdict it writes
-    comes from `verify`'s checks; it passes the system it parsed as `known`, used only where
-    its text is the record's embedded text byte for byte and the object is still exactly what
-    the parse returned (`SystemSpec.is_untouched_parse`: the parse is deterministic, so parsing
-    again would give the same system); anything else is parsed afresh."""
-    if known is not None and known.parsed.source == rec.system_yaml and known.parsed.is_untouched_parse():
-        spec = known.parsed
-    else:
-        try:
-            spec = loads_system(rec.system_yaml, f"{path}[system_yaml]")
-        except CcmcertError as exc:
-            raise ArtifactError(path, f"the embedded system file is invalid: {exc}") from None
+    comes from `verify`'s checks. The embedded text is always parsed afresh here, also when the
+    caller holds a parse of the same text: verification reads the file as a reader would, and a
+    caller's object may have been changed since its parse (a reuse was tried and refused, see
+    docs/reliability.md)."""
+    try:
+        spec = loads_system(rec.system_yaml, f"{path}[system_yaml]")
+    except CcmcertError as exc:
+        raise ArtifactError(path, f"the embedded system file is invalid: {exc}") from None
     if rec.domain_scale is not None:  # a grown certificate: its claim is on the scaled sub-box of X
         if not (math.isfinite(rec.domain_scale) and 0.0 < rec.domain_scale <= 1.0):
             raise ArtifactError(path, f"field domain_scale = {shown(rec.domain_scale)} must lie in (0, 1]")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import hashlib
 import keyword
 import math
 from dataclasses import dataclass, field
@@ -205,18 +204,6 @@ class SystemSpec:
     g_p: ca.SX | None = None   # g of (x, p), (n, m) (None: the constant g)
     disturbance: dict | None = None  # {"matrix": (n, q) array E, "enclosure": (lo, hi) of E, "bound": w}: xdot = f + g u + E w, |w|_2 <= w
     x_star_box: np.ndarray | None = None  # (n, 2): the file's x* enclosed ([x*, x*] where its value is a float)
-    origin: "SystemSpec | None" = field(default=None, compare=False, repr=False)  # the parse of `source` this was derived from
-
-    @property
-    def parsed(self) -> "SystemSpec":
-        """The system as its `source` parsed (before `grown` or `with_overrides`)."""
-        return self.origin if self.origin is not None else self
-
-    def is_untouched_parse(self) -> bool:
-        """Whether this object is what `loads_system` returned for its `source`, unchanged since:
-        only then may a reader of a certificate embedding that text use it instead of parsing
-        the text again (ccmcert.artifact.certificate_from_record)."""
-        return getattr(self, "_as_parsed", None) == _content(self)
 
     @property
     def n(self) -> int:
@@ -266,11 +253,11 @@ class SystemSpec:
 
     def grown(self, scale: float) -> "SystemSpec":
         """The system on the sub-box x* + scale (X - x*) of its domain (certificate.region: grow)."""
-        return dataclasses.replace(self, domain=scaled_domain(self.domain, self.x_star, scale), origin=self.parsed)
+        return dataclasses.replace(self, domain=scaled_domain(self.domain, self.x_star, scale))
 
     def with_overrides(self, **changes) -> "SystemSpec":
         """A copy with some fields replaced (e.g. a widened domain or another rho)."""
-        return dataclasses.replace(self, **changes, origin=self.parsed)
+        return dataclasses.replace(self, **changes)
 
 
 def scaled_domain(domain: np.ndarray, x_star: np.ndarray, scale: float) -> np.ndarray:
@@ -320,42 +307,11 @@ def loads_system(text: str, path: str = "<string>") -> SystemSpec:
     if certificate.method == "thm2" and dyn.g_p is not None:
         raise SpecError(path, "certificate.method", "thm2 needs a constant g (its bound of M g du/dx takes g as "
                         "one matrix); g here depends on the state or on an uncertain parameter: use box")
-    spec = SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
+    return SystemSpec(name=name, description=description, states=states, inputs=inputs, parameters=params,
                       x=x, f=dyn.f, g=g_star, x_star=x_star, u_star=u_star, domain=domain, kernel=kernel,
                       certificate=certificate, controller=controller, train=train, source=text, path=str(path),
                       input_bounds=limits, uncertain=uncertain, p=dyn.p, f_p=dyn.f_p, g_p=dyn.g_p,
                       disturbance=disturbance, x_star_box=x_star_box)
-    object.__setattr__(spec, "_as_parsed", _content(spec))  # what `is_untouched_parse` compares with
-    return spec
-
-
-def _content(spec: "SystemSpec") -> str:
-    """SHA-256 of every field a claim rests on, the arrays by their bytes: changes by
-    `dataclasses.replace` (a new object, without the parse's mark) or in place (the arrays and
-    dicts are mutable) make a spec no longer the parse of its text."""
-    h = hashlib.sha256()
-
-    def add(v) -> None:
-        if isinstance(v, np.ndarray):
-            h.update(f"a{v.dtype}{v.shape}".encode() + np.ascontiguousarray(v).tobytes())
-        elif isinstance(v, dict):
-            h.update(b"d")
-            for k in sorted(v, key=str):
-                h.update(str(k).encode())
-                add(v[k])
-        elif isinstance(v, (list, tuple)):
-            h.update(b"l%d" % len(v))
-            for item in v:
-                add(item)
-        elif dataclasses.is_dataclass(v):
-            add({f.name: getattr(v, f.name) for f in dataclasses.fields(v)})
-        elif isinstance(v, (ca.SX, ca.DM)):
-            h.update(str(v).encode())
-        else:
-            h.update(repr(v).encode())
-
-    add({f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "origin"})
-    return h.hexdigest()
 
 
 def _states_and_inputs(data: dict, path: str) -> tuple[tuple, tuple]:

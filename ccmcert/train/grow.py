@@ -53,7 +53,7 @@ class Grown:
         from ccmcert.artifact.verify import verify_certificate
 
         rec = CertificateRecord.from_plain(copy.deepcopy(self.record), self.spec.path)
-        final = verify_certificate(certificate_from_record(rec, self.spec.path, known=self.spec), run=run)
+        final = verify_certificate(certificate_from_record(rec, self.spec.path), run=run)
         # the checkpoint's record is re-verified, and what the file states is this verification's
         # verdict (a checkpoint is a file too: its recorded verdict is never trusted)
         return rec.replace(verdict=verdict_record(final.report), roa=rec.roa if final.report.certified else None), final

@@ -10,8 +10,9 @@ It owns what `ccmcert train` does between parsing its options and rendering the 
 
 An interruption (the run's `should_stop`) ends the run after its current step with the
 checkpoint written and the old output untouched: `Certified.interrupted` is then True and
-nothing is verified or written. The system is parsed once: the record's embedded text is the
-spec's own, so verification reuses that parse (ccmcert.artifact.artifact.certificate_from_record).
+nothing is verified or written. The system file is parsed once for training (`--method` and
+`--rho` are written into its text before that parse) and once more by the verification of the
+record, which reads the embedded text as any reader of the file would.
 """
 
 from __future__ import annotations

@@ -546,7 +546,7 @@ def record_from_training(spec, result: TrainResult, run: Run | None = None, doma
                        c1=nums["c1"], c2=nums["c2"], roa=roa, falsifier=result.falsifier, seed=run.seed,
                        training=training, domain_scale=domain_scale)
     checked = CertificateRecord.from_plain(copy.deepcopy(rec.to_plain()), spec.path)  # as a reader would see it
-    final = verify_certificate(certificate_from_record(checked, spec.path, known=spec), run=run.replace(
+    final = verify_certificate(certificate_from_record(checked, spec.path), run=run.replace(
         progress=NullProgress(), seed=0))
     written = rec.roa if final.report.certified else None  # the shaded region verify accepted
     return rec.replace(verdict=verdict_record(final.report), roa=written), final
