@@ -270,9 +270,8 @@ def _check_proof(st: _State) -> tuple:
     elif o.search:
         spec = cert.system
         max_boxes = o.max_boxes or spec.certificate.max_boxes
-        ev = st.backend.evaluator(obligations_for(spec, st.loop, cert.delta), spec.n, max_boxes, st.run.max_memory)
         report = region_search(st.loop, cert.domain, cert.delta, max_boxes, spec.certificate.max_depth,
-                               progress=st.run.progress, max_memory=st.run.max_memory, evaluator=ev)
+                               progress=st.run.progress, max_memory=st.run.max_memory, backend=st.backend)
     else:
         report = _stored_proof(st)
     st.proof_report = report

@@ -26,9 +26,12 @@ def obligations_for(spec, loop: ClosedLoop, delta: float | None = None) -> list[
 def region_search(loop: ClosedLoop, domain, delta: float, max_boxes: int, max_depth: int,
                   progress=None, time_limit: float | None = None, keep_failed: int = 4096,
                   should_stop: Callable[[], bool] = lambda: False, max_memory: int | None = None,
-                  split_rule: str = "best", evaluator=None):
+                  split_rule: str = "best", evaluator=None, backend=None):
     """The branch and bound on `obligations_for` the loop's system with leaf margin `delta`, over
-    `domain`, with the budget's settings as arguments."""
+    `domain`, with the budget's settings as arguments; on the workers of `backend` (a
+    ccmcert.parallel.parallel.Backend) where one is given and no `evaluator`."""
+    obligations = obligations_for(loop.plant.spec, loop, delta)
+    if evaluator is None and backend is not None:
+        evaluator = backend.evaluator(obligations, domain.shape[0], max_boxes, max_memory)
     budget = Budget(max_boxes, max_depth, time_limit, max_memory, keep_failed, split_rule)
-    return search(obligations_for(loop.plant.spec, loop, delta), domain, budget, loop.rho, evaluator, progress,
-                  should_stop)
+    return search(obligations, domain, budget, loop.rho, evaluator, progress, should_stop)

@@ -218,7 +218,7 @@ def train(
     Progress shows round, loss and the certified fraction of X. Ctrl-C (or SIGTERM)
     stops after the current step, keeps any existing certificate file untouched, and
     leaves a resumable checkpoint (use --resume). Exits 0 only if CERTIFIED."""
-    from ccmcert.train.pipeline import certify, checkpoint_path
+    from ccmcert.train.pipeline import certify
 
     try:
         if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
@@ -239,7 +239,7 @@ def train(
     if done.grown is not None:
         console.print(render.grow_steps(done.grown.steps))
     if done.interrupted:
-        console.print(_interrupted_text(system, output, checkpoint_path(output), done.checkpoints_written, done.grown,
+        console.print(_interrupted_text(system, output, done.checkpoint, done.checkpoints_written, done.grown,
                                         done.result))
         raise typer.Exit(EXIT_NOT_CERTIFIED)
     _report_trained(done, as_json)

@@ -225,18 +225,15 @@ def with_baseline(pre: Prestabilization, loop, max_memory: int | None = None, ba
     (ccmcert.parallel.parallel.Backend) if given; returns the prestabilization with the baseline's
     summary, and the verifier's report (None without a linear part). `probe` gives it the small
     budget of auto's LQR-first check (PROBE_MAX_BOXES, PROBE_TIME)."""
-    from ccmcert.claims.required import obligations_for, region_search
+    from ccmcert.claims.required import region_search
 
     if pre.K is None:
         return replace(pre, baseline={"verdict": "none", "reason": "no linear part"}), None
     cert = loop.plant.spec.certificate
     boxes = PROBE_MAX_BOXES if probe else int(BASELINE_MAX_BOXES * seconds / BASELINE_TIME)
     lin, budget = linear_part(loop), min(cert.max_boxes, boxes)
-    evaluator = None if backend is None else backend.evaluator(obligations_for(lin.plant.spec, lin), loop.plant.n,
-                                                               budget, max_memory)
     rep = region_search(lin, loop.plant.domain, cert.delta, budget, cert.max_depth,
-                        time_limit=PROBE_TIME if probe else seconds,
-                        max_memory=max_memory, evaluator=evaluator)
+                        time_limit=PROBE_TIME if probe else seconds, max_memory=max_memory, backend=backend)
     ev = rep.evidence
     baseline = {"verdict": rep.verdict.value, "rho": loop.rho, "seconds": rep.seconds,
                 "boxes": ev.get("boxes"), "leaves": ev.get("leaves"),

@@ -151,9 +151,8 @@ class _Session:
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
         cert, domain = self.spec.certificate, self.loop.plant.domain
-        ev = self.backend.evaluator(obligations_for(self.spec, self.loop), self.spec.n, budget, self.run.max_memory)
         return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.run.max_memory,
-                             should_stop=self.run.should_stop, time_limit=time_limit, evaluator=ev)
+                             should_stop=self.run.should_stop, time_limit=time_limit, backend=self.backend)
 
     def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
         return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
