@@ -1,10 +1,15 @@
 """CasADi expression graph -> batched float64 torch evaluator and interval evaluator.
 
 A CasADi SX function is a straight-line program ("algorithm") of elementary
-operations. `CompiledExpr` walks that program once per call, applying either the
-torch rule or the interval rule of each operation from the single table `OPS`.
-An operation not in the table raises `UnsupportedOpError` when the expression is
-compiled, never when it is evaluated: there is no fallback that could be unsound.
+operations. `CompiledExpr` rewrites it once into levels (`Schedule`): an operation's level is
+one more than its arguments' highest, and the operations of one level that apply the same rule
+run as one torch call on the stacked rows of all their arguments. A call then costs a few tensor
+operations per (level, rule) pair instead of several per scalar instruction (docs/performance.md,
+"The plant's program"). The rules of `OPS` are element-wise, so each entry of a stacked call is
+the value, or the enclosure, that the rule gives that entry alone. The mpmath evaluation
+(`exact`) walks the instructions one by one. An operation not in the table raises
+`UnsupportedOpError` when the expression is compiled, never when it is evaluated: there is no
+fallback that could be unsound.
 """
 
 from __future__ import annotations
@@ -106,6 +111,98 @@ OPS: dict[int, OpRule] = {
 
 _OP_NAMES = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
 _ZERO = object()
+CHUNK_BYTES = 32 << 20  # the rows of a call's values (lower and upper) per batch chunk: they stay within this
+
+
+@dataclass(frozen=True)
+class _Group:
+    """Operations of one level that apply one rule: their arguments' rows, their results' rows."""
+
+    rule: OpRule
+    args: tuple[Tensor, ...]  # (k,) row indices, one tensor per argument
+    start: int                # the results fill rows start .. start + k
+    stop: int
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """The program in static single assignment, by levels: rows 0 .. n-1 hold the inputs, the
+    next rows the distinct constants, then each group's results in order."""
+
+    n_inputs: int
+    n_rows: int
+    constants: Tensor  # (C,) float64, rows n_inputs .. n_inputs + C
+    groups: tuple[_Group, ...]
+    outputs: Tensor    # (rows * cols,) row of each entry, column-major
+
+
+def _nodes(program: list, n_entries: int) -> tuple[list, list]:
+    """The program's values as nodes ("in", i) | ("const", v) | ("op", rule, argument nodes),
+    and the node of each output entry (structural zeros: a constant 0)."""
+    nodes, slot, known = [], {}, {}
+
+    def node(key) -> int:
+        if key not in known:
+            known[key] = len(nodes)
+            nodes.append(key)
+        return known[key]
+
+    outs = [None] * n_entries
+    for ins in program:
+        kind = ins[0]
+        if kind == "in":
+            slot[ins[1]] = node(("in", ins[2]))
+        elif kind == "const":  # keyed by the bits: -0.0 and 0.0 stay apart
+            slot[ins[1]] = node(("const", torch.tensor(ins[2], dtype=torch.float64).view(torch.int64).item(), ins[2]))
+        elif kind == "assign":
+            slot[ins[1]] = slot[ins[2]]
+        elif kind == "op":
+            nodes.append(("op", ins[2], tuple(slot[i] for i in ins[3])))
+            slot[ins[1]] = len(nodes) - 1
+        else:
+            outs[ins[2]] = slot[ins[1]]
+    zero = None
+    for k, o in enumerate(outs):
+        if o is None:
+            zero = node(("const", 0, 0.0)) if zero is None else zero
+            outs[k] = zero
+    return nodes, outs
+
+
+def _group_key(nodes: list, node: tuple, name: str) -> tuple:
+    """Operations that may share one call: the same rule (and, for a constant power, the same exponent)."""
+    rule = node[1]
+    if rule.name != "constpow":
+        return (rule.name,)
+    exponent = nodes[node[2][1]]
+    if exponent[0] != "const":
+        raise UnsupportedOpError(f"{name}: a constant power whose exponent is not a constant has no interval rule")
+    return (rule.name, exponent[1])
+
+
+def schedule(program: list, n_inputs: int, n_entries: int, name: str) -> Schedule:
+    """The `Schedule` of a straight-line program (module docstring)."""
+    nodes, outs = _nodes(program, n_entries)
+    level = [0] * len(nodes)
+    groups: dict[tuple, list[int]] = {}
+    for i, nd in enumerate(nodes):
+        if nd[0] == "op":
+            level[i] = 1 + max((level[a] for a in nd[2]), default=0)
+            groups.setdefault((level[i],) + _group_key(nodes, nd, name), []).append(i)
+    row = {i: nd[1] for i, nd in enumerate(nodes) if nd[0] == "in"}
+    consts = [i for i, nd in enumerate(nodes) if nd[0] == "const"]
+    row.update({i: n_inputs + k for k, i in enumerate(consts)})
+    at, made = n_inputs + len(consts), []
+    for key in sorted(groups):
+        members = groups[key]
+        row.update({i: at + k for k, i in enumerate(members)})
+        rule = nodes[members[0]][1]
+        args = tuple(torch.tensor([row[nodes[i][2][j]] for i in members], dtype=torch.long)
+                     for j in range(rule.arity))
+        made.append(_Group(rule, args, at, at + len(members)))
+        at += len(members)
+    return Schedule(n_inputs, at, torch.tensor([nodes[i][2] for i in consts], dtype=torch.float64),
+                    tuple(made), torch.tensor([row[o] for o in outs], dtype=torch.long))
 
 
 class CompiledExpr:
@@ -142,13 +239,16 @@ class CompiledExpr:
                     f"{name}: operation {_OP_NAMES.get(op, op)} has no sound interval rule; "
                     f"supported: {', '.join(sorted(r.name for r in OPS.values()))}"
                 )
+        self.schedule = schedule(self._program, self.n, self.rows * self.cols, name)
 
     @property
     def op_names(self) -> frozenset[str]:
         """The names of the operations the expression uses."""
         return frozenset(ins[2].name for ins in self._program if ins[0] == "op")
 
-    def _run(self, inputs: list, make_const, apply, batch_shape, like) -> list:
+    def _run(self, inputs: list, make_const, apply) -> list:
+        """The instructions one by one (the mpmath evaluation, and the reference the tests
+        compare the schedule with)."""
         work: dict[int, object] = {}
         outs: list = [_ZERO] * (self.rows * self.cols)  # entries no instruction writes are structural zeros
         for ins in self._program:
@@ -165,29 +265,51 @@ class CompiledExpr:
                 outs[ins[2]] = work[ins[1]]
         return [make_const(0.0) if o is _ZERO else o for o in outs]
 
+    def _chunk(self) -> int:
+        return max(1, CHUNK_BYTES // (16 * self.schedule.n_rows))
+
+    def _matrix(self, rows: Tensor) -> Tensor:
+        """(rows * cols, B) entries, column-major -> (B, rows, cols)."""
+        B = rows.shape[1]
+        return rows.T.reshape(B, self.cols, self.rows).transpose(1, 2)
+
+    def _values(self, x: Tensor) -> Tensor:
+        """Every row of the schedule at the points x (B, n): (n_rows, B)."""
+        sc = self.schedule
+        v = torch.empty(sc.n_rows, x.shape[0], dtype=x.dtype)
+        v[:sc.n_inputs] = x.T
+        v[sc.n_inputs:sc.n_inputs + sc.constants.numel()] = sc.constants.to(x.dtype)[:, None]
+        for g in sc.groups:
+            v[g.start:g.stop] = g.rule.torch(*[v.index_select(0, a) for a in g.args])
+        return v
+
     def __call__(self, x: Tensor) -> Tensor:
-        B = x.shape[0]
-        cols = [x[:, i] for i in range(self.n)]
-        const = lambda c: torch.full((B,), c, dtype=x.dtype)  # noqa: E731
-        outs = self._run(cols, const, lambda r, a: r.torch(*a), (B,), x)
-        outs = [o.expand(B) if o.dim() == 1 else o.reshape(1).expand(B) for o in outs]
-        # CasADi is column-major: nonzero k of a dense matrix is (k % rows, k // rows).
-        return torch.stack(outs, dim=-1).reshape(B, self.cols, self.rows).transpose(1, 2)
+        parts = [self._values(x[s:s + self._chunk()]).index_select(0, self.schedule.outputs)
+                 for s in range(0, max(1, x.shape[0]), self._chunk())]
+        return self._matrix(torch.cat(parts, 1))
+
+    def _enclosures(self, box: Interval) -> Interval:
+        """Every row of the schedule enclosed over the boxes: (n_rows, B) each."""
+        sc = self.schedule
+        B, c = box.lo.shape[0], sc.constants.to(box.lo.dtype)[:, None]
+        lo = torch.empty(sc.n_rows, B, dtype=box.lo.dtype)
+        hi = torch.empty_like(lo)
+        lo[:sc.n_inputs], hi[:sc.n_inputs] = box.lo.T, box.hi.T
+        lo[sc.n_inputs:sc.n_inputs + c.shape[0]], hi[sc.n_inputs:sc.n_inputs + c.shape[0]] = c, c
+        for g in sc.groups:
+            r = g.rule.interval(*[Interval(lo.index_select(0, a), hi.index_select(0, a)) for a in g.args])
+            lo[g.start:g.stop], hi[g.start:g.stop] = r.lo, r.hi
+        return Interval(lo, hi)
 
     def exact(self, x: list) -> list:
         """The expression's entries at one point x (n mpmath numbers), column-major, evaluated at
         the current mpmath precision; None where an operation is undefined there."""
-        return self._run(list(x), mpmath.mpf, lambda r, a: r.exact(*a), (), None)
+        return self._run(list(x), mpmath.mpf, lambda r, a: r.exact(*a))
 
     def interval(self, box: Interval) -> Interval:
-        B = box.lo.shape[0]
-        cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(self.n)]
-
-        def const(c: float) -> Interval:
-            t = torch.full((B,), c, dtype=box.lo.dtype)
-            return Interval(t, t)
-
-        outs = self._run(cols, const, lambda r, a: r.interval(*a), (B,), box.lo)
-        lo = torch.stack([o.lo for o in outs], -1).reshape(B, self.cols, self.rows).transpose(1, 2)
-        hi = torch.stack([o.hi for o in outs], -1).reshape(B, self.cols, self.rows).transpose(1, 2)
-        return Interval(lo, hi)
+        out, los, his = self.schedule.outputs, [], []
+        for s in range(0, max(1, box.lo.shape[0]), self._chunk()):
+            r = self._enclosures(Interval(box.lo[s:s + self._chunk()], box.hi[s:s + self._chunk()]))
+            los.append(r.lo.index_select(0, out))
+            his.append(r.hi.index_select(0, out))
+        return Interval(self._matrix(torch.cat(los, 1)), self._matrix(torch.cat(his, 1)))
