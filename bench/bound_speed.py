@@ -1,51 +1,244 @@
-"""The per-call time of the verifier's bound (q_upper_bound) on 1024 small boxes of three shipped
-systems' domains, one torch thread: the figure issue 11 compares before and after a change.
-Prints {system: [min ms, median ms]} over 25 calls.
+"""Time to verdict (issue 28): boxes per CPU second and the achieved flop rate of the verifier's
+bound, alone and inside the branch and bound, against a one-core float64 matmul measured in the
+same run.
 
-    taskset -c 0 python bench/bound_speed.py                          # this checkout
-    PYTHONPATH=/path/to/old/checkout taskset -c 0 python bench/bound_speed.py   # another one
+On cartpole, quadrotor2d and two_link_arm (the untrained closed loops of `build_loop`, seed 0,
+LQR-prestabilised: what the verifier sees before training), one torch thread:
 
-(alternate the two a few times on a quiet machine and compare the minima)
+  bound   q_upper_bound on B boxes (centres uniform in the domain, half-width 1% of its extent)
+          for B = 16 .. 4096: CPU ms per call (best of the repetitions), boxes per CPU second,
+          flops per box and GFLOP/s;
+  search  the branch and bound on the loop's linear part over the file's domain, within
+          `--boxes` boxes (as bench/same_proofs.py): verdict, boxes, leaves, worst bound, CPU
+          seconds, boxes per CPU second, GFLOP/s; with `--workers 2` also on two processes
+          (wall seconds: the CPU time of the workers is not this process's).
+
+Flops are counted by a dispatch mode over every aten call (`Flops`): a matrix product counts
+2 m n k, a symmetric eigenvalue problem 4 n^3 / 3 + 9 n^2 (tridiagonal reduction and QR steps),
+every other call one flop per output entry (comparisons, copies and index operations included:
+an upper figure for the element-wise part). The peak is a 2048 x 2048 float64 matmul on one
+thread, best of 3, measured at the start of each run.
+
+    taskset -c 0 python bench/bound_speed.py                              # this checkout
+    taskset -c 0 python bench/bound_speed.py --baseline /path/to/old      # and another one, same run
+    python bench/bound_speed.py --workers 2                               # the search on 2 processes too
+
+The baseline runs this script in a subprocess with PYTHONPATH at the other checkout (its
+`ccmcert`), the two alternating system by system, and the table gives after / before. The load
+average (1 minute) is printed beside every figure. Writes bench/out/bound_speed.json.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
-from ccmcert.claims.bounds import q_upper_bound
-from ccmcert.arith.interval import Interval
-from ccmcert.model.spec import load_system
-from ccmcert.train.train import build_loop
+from _common import ROOT, machine, table, write_json
 
-SYSTEMS = Path(__file__).resolve().parents[1] / "systems"
+SYSTEMS = ("cartpole", "quadrotor2d", "two_link_arm")
+BATCHES = (16, 64, 256, 1024, 4096)
+DEPTH = 30
+aten = torch.ops.aten
+MATMULS = {aten.mm.default: lambda a, b: 2 * a.shape[0] * a.shape[1] * b.shape[1],
+           aten.bmm.default: lambda a, b: 2 * a.shape[0] * a.shape[1] * a.shape[2] * b.shape[2],
+           aten.addmm.default: lambda c, a, b, *r: 2 * a.shape[0] * a.shape[1] * b.shape[1],
+           aten.baddbmm.default: lambda c, a, b, *r: 2 * a.shape[0] * a.shape[1] * a.shape[2] * b.shape[2]}
+
+
+def loadavg() -> float:
+    return os.getloadavg()[0]
+
+
+class Flops(TorchDispatchMode):
+    """Counts the flops of every aten call made inside it (module docstring)."""
+
+    def __init__(self):
+        super().__init__()
+        self.flops = 0
+        self.calls = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        self.calls += 1
+        if func in MATMULS:
+            self.flops += MATMULS[func](*args)
+        elif func.__name__.startswith("linalg_eigh") or func.__name__.startswith("_linalg_eigh"):
+            a = args[0]
+            n = a.shape[-1]
+            self.flops += a.numel() // (n * n) * (4 * n ** 3 // 3 + 9 * n * n)
+        else:
+            for t in out if isinstance(out, (tuple, list)) else (out,):
+                if isinstance(t, torch.Tensor):
+                    self.flops += t.numel()
+        return out
+
+
+def peak_gflops() -> float:
+    a = torch.randn(2048, 2048, dtype=torch.float64)
+    a @ a
+    best = min(_cpu(lambda: a @ a) for _ in range(3))
+    return 2 * 2048 ** 3 / best / 1e9
+
+
+def _cpu(fn) -> float:
+    t = time.process_time()
+    fn()
+    return time.process_time() - t
+
+
+def _loop(name: str):
+    from ccmcert.model.spec import load_system
+    from ccmcert.train.train import build_loop
+
+    spec = load_system(ROOT / "systems" / f"{name}.yaml")
+    loop, _ = build_loop(spec, 0)
+    return spec, loop
+
+
+def bound_rows(name: str) -> list[dict]:
+    from ccmcert.arith.interval import Interval
+    from ccmcert.claims.bounds import q_upper_bound
+
+    spec, loop = _loop(name)
+    gen = torch.Generator().manual_seed(0)
+    dom = torch.tensor(spec.domain, dtype=torch.float64)
+    rows = []
+    for B in BATCHES:
+        c = dom[:, 0] + torch.rand(B, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
+        w = 0.01 * (dom[:, 1] - dom[:, 0])
+        box = Interval(c - w, c + w)
+        with torch.no_grad():
+            q_upper_bound(loop, box)
+            reps = max(3, min(30, 8192 // B))
+            best = min(_cpu(lambda: q_upper_bound(loop, box)) for _ in range(reps))
+            with Flops() as fl:
+                q_upper_bound(loop, box)
+        rows.append({"system": name, "batch": B, "ms": 1e3 * best, "boxes/cpu s": B / best,
+                     "flops/box": fl.flops / B, "aten calls": fl.calls, "GFLOP/s": fl.flops / best / 1e9,
+                     "load": loadavg()})
+    return rows
+
+
+def _region_search():
+    try:
+        from ccmcert.claims.required import region_search
+    except ImportError:
+        from ccmcert.claims.search import region_search
+    return region_search
+
+
+def search_row(name: str, boxes: int, workers: int = 1) -> dict:
+    from ccmcert.design.prestabilize import linear_part
+
+    spec, loop = _loop(name)
+    lin = linear_part(loop)
+    kw = {}
+    backend = None
+    if workers > 1:
+        from ccmcert.parallel.parallel import Backend, Workers
+        backend = Backend(Workers(workers))
+        kw["backend"] = backend
+    go = lambda: _region_search()(lin, lin.plant.domain, spec.certificate.delta, boxes, DEPTH, **kw)  # noqa: E731
+    try:
+        with torch.no_grad():
+            t, w = time.process_time(), time.perf_counter()
+            rep = go()
+            cpu, wall = time.process_time() - t, time.perf_counter() - w
+            flops = None
+            if workers == 1:
+                with Flops() as fl:
+                    go()
+                flops = fl.flops
+    finally:
+        if backend is not None:
+            backend.close()
+    ev = rep.evidence
+    seconds = cpu if workers == 1 else wall
+    return {"system": name, "workers": workers, "verdict": str(rep.verdict), "boxes": ev.get("boxes"),
+            "leaves": ev.get("leaves"), "worst": ev.get("worst_leaf_bound", ev.get("worst_bound")),
+            "cpu s": cpu, "wall s": wall, "boxes/s": ev.get("boxes", 0) / seconds,
+            "GFLOP/s": None if flops is None else flops / cpu / 1e9, "load": loadavg()}
+
+
+def measure(name: str, boxes: int, workers: tuple) -> dict:
+    torch.set_num_threads(1)
+    return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name),
+            "search": [search_row(name, boxes, w) for w in workers]}
+
+
+def _baseline(path: str, name: str, boxes: int, workers: tuple) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(Path(path).resolve())}
+    cmd = [sys.executable, __file__, "--one", name, "--boxes", str(boxes), "--workers", *map(str, workers)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=Path(__file__).parent)
+    if p.returncode:
+        raise SystemExit(f"the baseline at {path} failed:\n{p.stderr[-2000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _shown(res: dict, label: str, peak: float) -> tuple[list, list]:
+    bound = [{"code": label, **r, "% peak": 100 * r["GFLOP/s"] / peak} for r in res["bound"]]
+    search = [{"code": label, **r, "% peak": None if r["GFLOP/s"] is None else 100 * r["GFLOP/s"] / peak}
+              for r in res["search"]]
+    return bound, search
+
+
+def _fmt(rows: list[dict]) -> list[dict]:
+    out = []
+    for r in rows:
+        out.append({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return out
 
 
 def main() -> None:
-    torch.set_num_threads(1)
-    gen = torch.Generator().manual_seed(0)
-    res = {}
-    for name in ("pendulum", "manchester3d", "quadrotor10"):
-        spec = load_system(SYSTEMS / f"{name}.yaml")
-        loop, _ = build_loop(spec)
-        dom = torch.tensor(spec.domain, dtype=torch.float64)
-        c = dom[:, 0] + torch.rand(1024, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
-        w = 0.005 * (dom[:, 1] - dom[:, 0])
-        box = Interval(c - w, c + w)
-        with torch.no_grad():
-            for _ in range(3):
-                q_upper_bound(loop, box)
-            ts = []
-            for _ in range(25):
-                t = time.perf_counter()
-                q_upper_bound(loop, box)
-                ts.append(time.perf_counter() - t)
-        ts.sort()
-        res[name] = [round(1e3 * ts[0], 1), round(1e3 * ts[len(ts) // 2], 1)]
-    print(json.dumps(res))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--baseline", help="another checkout to measure in the same run (its ccmcert package)")
+    ap.add_argument("--boxes", type=int, default=20_000, help="the search's box budget")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1], help="process counts of the search")
+    ap.add_argument("--systems", nargs="+", default=list(SYSTEMS))
+    ap.add_argument("--one", help=argparse.SUPPRESS)  # a baseline's subprocess: one system, JSON out
+    a = ap.parse_args()
+    if a.one:
+        print(json.dumps(measure(a.one, a.boxes, tuple(a.workers)), default=str))
+        return
+    t0, results = time.perf_counter(), {}
+    for name in a.systems:
+        results[name] = {"new": measure(name, a.boxes, tuple(a.workers))}
+        if a.baseline:
+            results[name]["old"] = _baseline(a.baseline, name, a.boxes, tuple(a.workers))
+        print(f"  {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    bound, search, ratios = [], [], []
+    for name, r in results.items():
+        peak = r["new"]["peak"]
+        for label in ("old", "new"):
+            if label in r:
+                b, s = _shown(r[label], label, r[label]["peak"])
+                bound += b
+                search += s
+        if "old" in r:
+            for o, n in zip(r["old"]["search"], r["new"]["search"]):
+                same = all(o[k] == n[k] for k in ("verdict", "boxes", "leaves", "worst"))
+                ratios.append({"system": name, "workers": n["workers"], "speed-up (boxes/s)": n["boxes/s"] / o["boxes/s"],
+                               "same verdict, boxes, leaves, worst": same})
+        print(f"{name}: one-core float64 matmul peak {peak:.1f} GFLOP/s (load {r['new']['load']:.2f})")
+    print(table(_fmt(bound), ["system", "code", "batch", "ms", "boxes/cpu s", "flops/box", "aten calls", "GFLOP/s",
+                              "% peak", "load"]))
+    print()
+    print(table(_fmt(search), ["system", "code", "workers", "verdict", "boxes", "leaves", "worst", "cpu s", "wall s",
+                               "boxes/s", "GFLOP/s", "% peak", "load"]))
+    if ratios:
+        print()
+        print(table(_fmt(ratios), list(ratios[0])))
+    print("machine:", machine(), "affinity:", sorted(os.sched_getaffinity(0)), f"total {time.perf_counter() - t0:.0f} s")
+    print("wrote", write_json("bound_speed", {"command": " ".join([sys.executable] + sys.argv), "results": results,
+                                              "machine": machine(), "affinity": sorted(os.sched_getaffinity(0))}))
 
 
 if __name__ == "__main__":

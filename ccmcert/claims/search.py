@@ -31,7 +31,7 @@ MAX_BATCH = 1024  # boxes per torch call: larger batches leave the cache (docs/p
 REFUTE_BATCH = 65536
 MAX_NODES = 50_000_000  # nodes a stored proof may have
 INTERPRETER_BYTES = 256 << 20  # the interpreter, torch and the model itself
-RECHECK_GROUP = 4096  # leaves the re-check hands an evaluator at once (levels kept apart: the same batches)
+RECHECK_GROUP = 16384  # leaves the re-check hands an evaluator in one call (several levels' leaves together)
 MAX_ASPECT = 16  # `best` cuts no side thinner than 1/16 of the box's widest side (shares of the domain)
 
 
@@ -84,13 +84,6 @@ def _passes(obligations: Sequence[Obligation], b: Tensor) -> Tensor:
     return ok
 
 
-def bounds_many(evaluator, obligations: Sequence[Obligation], sets: Sequence[Tensor]) -> list[Tensor]:
-    """[evaluator.bounds(obligations, s) for s in sets]; an evaluator with workers
-    (ccmcert.parallel.parallel) takes the batches of all sets at once."""
-    many = getattr(evaluator, "bounds_many", None)
-    return many(obligations, sets) if many is not None else [evaluator.bounds(obligations, s) for s in sets]
-
-
 def split_sides(obligations: Sequence[Obligation], n: int) -> Tensor:
     """(n,) bool: the sides the search may cut, those some obligation's bound depends on
     (`varies_along`); every side where an obligation does not say, or where none is named."""
@@ -127,8 +120,9 @@ def choose_splits(obligations, evaluator, boxes: Tensor, domain: Tensor, rule: s
         kids = split(boxes, widest)
         return widest, kids, evaluator.bounds(obligations, kids)
     scores, kid_bounds = [torch.full((N,), math.inf, dtype=DTYPE)] * n, [None] * n
-    cut = [split(boxes, torch.full((N,), k, dtype=torch.long)) for k in tried]
-    for k, b in zip(tried, bounds_many(evaluator, obligations, cut)):  # (2N, K) each
+    cut = torch.cat([split(boxes, torch.full((N,), k, dtype=torch.long)) for k in tried])
+    every = evaluator.bounds(obligations, cut)  # one call: full batches of every side's children
+    for k, b in zip(tried, every.split(2 * N)):  # (2N, K) each
         s = _scores(obligations, b).reshape(N, 2)
         # a side of zero width cannot be split; prefer the widest side on equal scores
         scores[k] = torch.where(boxes[:, k, 1] > boxes[:, k, 0], s.max(dim=1).values,
@@ -200,7 +194,7 @@ class _Search:
                                      "obligation": ob.name},
                            counterexample=x.tolist(), counterexample_lambda=value)
 
-    def out_of_budget(self, failing: Tensor, scores: Tensor, why: str) -> Report:
+    def out_of_budget(self, failing: Tensor, scores: Tensor, why: str, timed: bool = False) -> Report:
         order = torch.argsort(scores, descending=True)[:self.budget.keep_failed]
         open_boxes = failing[order]
         return self.report(UNKNOWN, f"{why} was reached with boxes still open: {_percent_down(self.certified)} of X "
@@ -210,7 +204,8 @@ class _Search:
                            "certificate.max_boxes.",
                            evidence={"boxes": self.examined, "depth": self.depth, "certified_fraction": self.certified,
                                      "worst_box": self.worst_box, "worst_bound": self.worst_bound,
-                                     "open_boxes": int(open_boxes.shape[0]), **_summary(self.obligations)},
+                                     "open_boxes": int(open_boxes.shape[0]), "out_of_time": timed,
+                                     **_summary(self.obligations)},
                            open_boxes=open_boxes)
 
     def stuck(self, failing: Tensor, b: Tensor) -> Report | None:
@@ -244,7 +239,7 @@ def _percent_down(fraction: float) -> str:
 
 RESERVED = frozenset({"boxes", "leaves", "depth", "nodes", "roots", "certified_fraction", "worst_box", "worst_bound",
                       "worst_leaf_bound", "open_boxes", "failed_leaves", "max_margin_disagreement", "lambda_lower",
-                      "obligation", "unbounded_failure", "unbounded_leaves"})  # the search's own evidence
+                      "obligation", "unbounded_failure", "unbounded_leaves", "out_of_time"})  # the search's own evidence
 
 
 def _summary(obligations) -> dict:
@@ -280,22 +275,23 @@ def _claims(obligations) -> str:
     return " and ".join(ob.claim() for ob in obligations)
 
 
-def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> str | None:
-    """Why the search stops before splitting `failing` boxes, or None. The time limit counts the
-    split choice ahead, at the last level's rate per box: a level of a wide system can take
-    minutes, and the clock is read only between levels."""
+def _why_stop(st: _Search, failing: int, should_stop: Callable[[], bool]) -> tuple[str | None, bool]:
+    """Why the search stops before splitting `failing` boxes (None: it goes on), and whether the
+    clock (or an interruption) stopped it. The time limit counts the split choice ahead, at the
+    last level's rate per box: a level of a wide system can take minutes, and the clock is read
+    only between levels."""
     b = st.budget
     used, ahead = time.time() - st.t0, st.split_rate * failing
     if (b.time_limit is not None and used > b.time_limit) or should_stop():
-        return "the time limit (or an interruption)"
+        return "the time limit (or an interruption)", True
     if b.time_limit is not None and used + ahead > b.time_limit:
         return (f"the time limit ({b.time_limit:g} s: the next split choice, about {ahead:.0f} s at the last "
-                f"level's rate, would end past it)")
+                f"level's rate, would end past it)"), True
     if st.examined + 2 * failing > b.max_boxes:
-        return f"the box budget ({b.max_boxes})"
+        return f"the box budget ({b.max_boxes})", False
     if st.depth >= b.max_depth:
-        return f"the depth limit ({b.max_depth})"
-    return None
+        return f"the depth limit ({b.max_depth})", False
+    return None, False
 
 
 def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rho: float = math.nan, evaluator=None,
@@ -328,9 +324,9 @@ def search(obligations: Sequence[Obligation], domain: Tensor, budget: Budget, rh
                 if stuck is not None:
                     return stuck
             progress.update(st.certified, boxes=st.examined, depth=st.depth, pending=int(failing.shape[0]))
-            why = _why_stop(st, failing.shape[0], should_stop) if failing.shape[0] else None
+            why, timed = _why_stop(st, failing.shape[0], should_stop) if failing.shape[0] else (None, False)
             if why is not None:
-                return st.out_of_budget(failing, scores, why)
+                return st.out_of_budget(failing, scores, why, timed)
             st.bits.append((~ok).to(torch.uint8).numpy())
             if failing.shape[0]:
                 t_split = time.time()
@@ -382,7 +378,8 @@ def recheck(obligations: Sequence[Obligation], domain: Tensor, proof: Proof, rho
     progress.start(float(proof.n_leaves), "re-checking leaves")
     try:
         for group in _groups(leaves(proof, domain, max_nodes), RECHECK_GROUP):
-            for boxes, b in zip(group, bounds_many(evaluator, obligations, group)):
+            every = evaluator.bounds(obligations, torch.cat(group))  # one call: full batches across levels
+            for boxes, b in zip(group, every.split([g.shape[0] for g in group])):
                 got.append(b)
                 open_ += int(unbounded(boxes).sum())
                 failed += int((~_passes(obligations, b)).sum())

@@ -15,7 +15,7 @@ its `should_stop`, checked between steps (ccmcert.run).
 from __future__ import annotations
 
 import copy
-
+import dataclasses
 import time
 from dataclasses import dataclass, field
 import torch
@@ -42,6 +42,8 @@ from ccmcert.model.metric_kinds import metric_for
 from ccmcert.model.nets import Controller
 
 DTYPE = torch.float64
+RESERVE_SHARE = 0.1   # the final verifier run keeps at least this share of the time limit
+RESERVE_GROWTH = 2.0  # and twice the longest run before it (round runs have a smaller box budget)
 
 
 @dataclass(frozen=True)
@@ -136,12 +138,25 @@ class _Session:
     history: list = field(default_factory=list)
     hard: torch.Tensor | None = None
     baseline: Report | None = None  # the verifier on the linear part alone, before any training
+    searches: list = field(default_factory=list)  # wall seconds of each verifier run so far
 
     def elapsed(self) -> float:
         return time.time() - self.t0
 
+    def reserve(self) -> float:
+        """Seconds of the limit kept for the final verifier run: RESERVE_GROWTH times the longest
+        verifier run so far (measured on this machine, under its load), at least RESERVE_SHARE and
+        at most half of the limit (docs/performance.md, "The final search")."""
+        longest = max(self.searches, default=0.0)
+        return min(0.5 * self.time_limit, max(RESERVE_SHARE * self.time_limit, RESERVE_GROWTH * longest))
+
     def out_of_time(self) -> bool:
-        return self.elapsed() > self.time_limit
+        """Whether training's share of the limit is spent (the rest is the final search's reserve)."""
+        return self.elapsed() > self.time_limit - self.reserve()
+
+    def final_seconds(self) -> float:
+        """The final verifier run's time limit: what is left of the run's, never less than the reserve."""
+        return max(self.reserve(), self.time_limit - self.elapsed())
 
     def state(self, rnd: int) -> dict:
         return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
@@ -151,8 +166,10 @@ class _Session:
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
         cert, domain = self.spec.certificate, self.loop.plant.domain
-        return region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.run.max_memory,
-                             should_stop=self.run.should_stop, time_limit=time_limit, backend=self.backend)
+        report = region_search(self.loop, domain, cert.delta, budget, cert.max_depth, max_memory=self.run.max_memory,
+                               should_stop=self.run.should_stop, time_limit=time_limit, backend=self.backend)
+        self.searches.append(report.seconds)
+        return report
 
     def result(self, report, falsifier, rounds: int, interrupted: bool) -> "TrainResult":
         return TrainResult(self.loop, report, falsifier, self.history, self.elapsed(), rounds, interrupted, self.pre)
@@ -270,15 +287,17 @@ class _BoxMethod:
         """A verifier run when the samples all contract, in the last round, or out of time: early
         rounds get a small budget (their job is to find the boxes to train on)."""
         cert, domain = s.spec.certificate, s.loop.plant.domain
-        elapsed = entry["elapsed"]
-        if not (stats["sampled_max"] < 0 or rnd == rounds - 1 or elapsed > s.time_limit):
+        late = s.out_of_time()
+        if not (stats["sampled_max"] < 0 or rnd == rounds - 1 or late):
             entry["certified_fraction"] = 0.0
             return None
-        remaining = max(5.0, s.time_limit - elapsed)
-        final = rnd >= rounds - 1 or elapsed > s.time_limit
+        final = rnd >= rounds - 1 or late
         self.final_done = final
         budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
-        report = s.search(budget, remaining if final else min(remaining, max(10.0, 0.25 * s.time_limit)))
+        round_limit = max(10.0, min(s.time_limit - s.reserve() - s.elapsed(), 0.25 * s.time_limit))
+        report = s.search(budget, s.final_seconds() if final else round_limit)
+        if final:
+            report = _timed_out(s, report)
         entry["certified_fraction"] = report.evidence.get("certified_fraction", 0.0)
         entry["boxes"] = report.evidence.get("boxes")
         if report.verdict == FALSIFIED:
@@ -297,8 +316,24 @@ class _BoxMethod:
         """The full-budget search if none ran yet (None if interrupted during it)."""
         if report is not None and (report.certified or self.final_done or report.unbounded_failure):
             return report
-        report = s.search(s.spec.certificate.max_boxes, max(10.0, s.time_limit - s.elapsed()))
+        report = _timed_out(s, s.search(s.spec.certificate.max_boxes, s.final_seconds()))
         return None if s.run.should_stop() else report
+
+
+def _timed_out(s: _Session, report: Report) -> Report:
+    """A final search the clock stopped says how long the whole search would take, at the rate it
+    certified X (an estimate: the open boxes may be harder than the finished ones)."""
+    ev = report.evidence
+    if report.verdict is not UNKNOWN or not ev.get("out_of_time") or s.run.should_stop():
+        return report
+    done, t = ev.get("certified_fraction", 0.0), report.seconds
+    rate = (f"it certified {100 * done:.3g}% of X in {t:.0f} s, so the whole search needs about {t / done:.0f} s "
+            "at that rate" if done > 0 else f"it certified none of X in {t:.0f} s")
+    need = max(t / done, 2 * t) if done > 0 else 4 * t
+    return dataclasses.replace(report, reason=f"{report.reason} The final verifier run had {t:.0f} s of the "
+                               f"run's {s.time_limit:g} s; {rate}: run `ccmcert verify --search` on the file, or "
+                               f"train with --time-limit {s.time_limit + need:.0f} or more.",
+                               evidence={**ev, "final_search_seconds": t, "seconds_needed_estimate": need})
 
 
 class _Theorem2Method:
