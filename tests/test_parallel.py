@@ -29,6 +29,7 @@ from ccmcert.claims.contraction import Contraction
 from ccmcert.claims.obligations import InProcess
 from ccmcert.run import Run
 from ccmcert.claims.required import region_search
+from ccmcert.claims import search as search_mod
 from ccmcert.claims.search import plan_batch, recheck
 from ccmcert.model.spec import load_system, loads_system
 from ccmcert.train.train import TrainResult, build_loop, record_from_training
@@ -87,7 +88,11 @@ class _Shared:
 
 @pytest.fixture
 def lent_pool(pool, monkeypatch):
+    """The module's pool for any Backend, with batches of 8 boxes: a search makes one call per
+    level, and a call of one batch is computed here, so the small proofs need small batches to
+    reach the workers."""
     monkeypatch.setattr(parallel, "_Local", lambda processes, wanted: _Shared(pool))
+    monkeypatch.setattr(search_mod, "MAX_BATCH", 8)
     pool.calls = 0
     return pool
 
@@ -311,12 +316,12 @@ def test_dask_local_cluster_is_the_single_process_run(pendulum_cert):
         two = verify_certificate(cert, Options(search=True), Run(workers=workers)).report
         with parallel.Backend(workers) as be:
             ev = be.evaluator([Contraction(loop, 1e-6)], 3, 600)
-            ev = ev.with_batch(8)
+            ev = ev.with_batch(2)  # a level is one call: batches of 2 boxes make even the first levels several
             dask_search = region_search(loop, loop.plant.domain, 1e-6, 600, 30, evaluator=ev)
             assert isinstance(ev, parallel.Dask) and ev.stats["remote_batches"] > 0
     one = verify_certificate(cert, Options(search=True)).report
     same_report(dataclass_without_time(one), dataclass_without_time(two))
-    same_report(region_search(loop, loop.plant.domain, 1e-6, 600, 30, evaluator=InProcess(8)), dask_search)
+    same_report(region_search(loop, loop.plant.domain, 1e-6, 600, 30, evaluator=InProcess(2)), dask_search)
 
 
 def test_a_short_run_does_not_wait_for_starting_workers():

@@ -98,3 +98,37 @@ def test_a_final_search_the_clock_stopped_says_what_it_needs():
     assert "about 48 s" in said.reason and "--time-limit 148" in said.reason and "verify --search" in said.reason
     boxed = Report(UNKNOWN, "box", 0.1, "the box budget", evidence={"out_of_time": False, "certified_fraction": 0.5})
     assert train_mod._timed_out(s, boxed) is boxed
+
+
+def test_training_reuses_the_plants_enclosures_over_the_open_boxes(monkeypatch):
+    from pathlib import Path
+
+    from ccmcert.arith.interval import Interval
+    from ccmcert.claims.bounds import q_upper_bound
+    from ccmcert.model.spec import load_system
+
+    spec = load_system(Path(__file__).resolve().parents[1] / "systems" / "two_link_arm.yaml")
+    loop, _ = train_mod.build_loop(spec, 0)
+    dom = loop.plant.domain
+    gen = torch.Generator().manual_seed(1)
+    c = dom[:, 0] + torch.rand(40, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
+    hard = torch.stack([c - 0.02, c + 0.02], -1)
+    calls = []
+    plant_type = type(loop.plant)
+    original = plant_type.jacobian_box
+    monkeypatch.setattr(plant_type, "jacobian_box", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
+    cache = train_mod.PlantCache()
+    rows = torch.tensor([3, 1, 3, 0, 39])
+    box = Interval(hard[rows][:, :, 0], hard[rows][:, :, 1])
+    params = list(loop.controller.parameters())
+    got = q_upper_bound(loop, box, cache.rows(loop, hard, rows), train=True)
+    g_got = torch.autograd.grad(got.sum(), params)
+    first = len(calls)
+    want = q_upper_bound(loop, box, train=True)
+    g_want = torch.autograd.grad(want.sum(), params)
+    assert torch.equal(got, want) and all(torch.equal(a, b) for a, b in zip(g_got, g_want))
+    calls.clear()
+    cache.rows(loop, hard, torch.tensor([5, 6]))  # the same open boxes: nothing recomputed
+    assert not calls
+    cache.rows(loop, hard.clone(), torch.tensor([5, 6]))  # new open boxes (a new round): recomputed
+    assert calls and first >= 1

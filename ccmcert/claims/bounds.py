@@ -146,14 +146,53 @@ class _Rotated:
     bad: Tensor
 
 
-def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool) -> _Enclosures:
+@dataclass(frozen=True)
+class PlantBoxes:
+    """What the bound uses of the plant alone over some boxes: df/dx enclosed as an interval and as
+    an affine form (None where f is not smooth or the affine forms are off). No weight changes
+    them, so training computes them once for a round's boxes and takes rows at every step."""
+
+    df: Interval
+    df_aff: af.Affine | None
+
+    def rows(self, idx: Tensor) -> "PlantBoxes":
+        """The enclosures of the boxes idx (a long tensor of row indices)."""
+        a = self.df_aff
+        return PlantBoxes(Interval(self.df.lo[idx], self.df.hi[idx]),
+                          None if a is None else af.Affine(a.c[idx], a.G[idx], a.e[idx],
+                                                           None if a.g1 is None else a.g1[idx]))
+
+
+def plant_boxes(loop: ClosedLoop, box: Interval, affine: bool = True) -> PlantBoxes:
+    """The plant's enclosures over the boxes, exactly as q_upper_bound computes them."""
+    df = loop.plant.jacobian_box(box)  # (B, n, n)
+    return PlantBoxes(df, _df_affine(loop, box) if affine else None)
+
+
+def _df_affine(loop: ClosedLoop, box: Interval) -> af.Affine | None:
+    """df/dx's affine form over the boxes (unbounded boxes: that of [0, 0], marked unusable)."""
+    bounded = iv.bounded_rows(box)
+    df_aff = loop.plant.jacobian_affine(_bounded_or_zero(box, bounded))
+    return None if df_aff is None else _unusable(df_aff, bounded)
+
+
+def _bounded_or_zero(box: Interval, bounded: Tensor) -> Interval:
+    if bool(bounded.all()):
+        return box
+    b2 = bounded[:, None]
+    return Interval(torch.where(b2, box.lo, torch.zeros_like(box.lo)), torch.where(b2, box.hi, torch.zeros_like(box.hi)))
+
+
+def _enclose(loop: ClosedLoop, box: Interval, plant_enc: PlantBoxes | None, affine: bool) -> _Enclosures:
     plant, ctrl = loop.plant, loop.controller
-    if df is None:
-        df = plant.jacobian_box(box)  # (B, n, n)
+    if plant_enc is None:
+        plant_enc = plant_boxes(loop, box, affine)
+    df = plant_enc.df
     du, pres = jacobian_natural(ctrl, box)  # (B, m, n)
     du_aff = df_aff = None
     if affine:
-        du_aff, df_aff, bounded = _affine_forms(loop, box, pres)
+        du_aff, bounded = _du_affine(loop, box, pres)
+        df_aff = plant_enc.df_aff
         du = _where_box(bounded, intersect(du, du_aff.interval()), du)
     t = _input_terms(loop, box)
     if t is None:
@@ -164,21 +203,19 @@ def _enclose(loop: ClosedLoop, box: Interval, df: Interval | None, affine: bool)
     return _Enclosures(iv.add(df, rest), du, _plus_interval(df_aff, rest), du_aff, g_c, t)
 
 
-def _affine_forms(loop: ClosedLoop, box: Interval, pres: list[Interval]) -> tuple:
-    """The affine forms of du/dx and df/dx over the boxes, and which boxes are bounded. An affine
-    form is a Taylor model about a finite centre: on an unbounded box it says nothing, so such a
-    box gets the forms of the degenerate box [0, 0] in its place, with an infinite error (never
-    used: its interval is the whole line and its centre is marked unusable). The infinite ends
-    never enter the arithmetic, so no gradient meets inf - inf or 0 * inf."""
+def _du_affine(loop: ClosedLoop, box: Interval, pres: list[Interval]) -> tuple:
+    """The affine form of du/dx over the boxes, and which boxes are bounded. An affine form is a
+    Taylor model about a finite centre: on an unbounded box it says nothing, so such a box gets
+    the form of the degenerate box [0, 0] in its place, with an infinite error (never used: its
+    interval is the whole line and its centre is marked unusable). The infinite ends never enter
+    the arithmetic, so no gradient meets inf - inf or 0 * inf."""
     bounded = iv.bounded_rows(box)
     if not bool(bounded.all()):
         b2 = bounded[:, None]
-        box = Interval(torch.where(b2, box.lo, torch.zeros_like(box.lo)), torch.where(b2, box.hi, torch.zeros_like(box.hi)))
+        box = _bounded_or_zero(box, bounded)
         pres = [Interval(torch.where(b2, p.lo, torch.full_like(p.lo, -INF)), torch.where(b2, p.hi, torch.full_like(p.hi, INF)))
                 for p in pres]
-    du_aff = _unusable(controller_jacobian_affine(loop.controller, box, pres), bounded)
-    df_aff = loop.plant.jacobian_affine(box)
-    return du_aff, None if df_aff is None else _unusable(df_aff, bounded), bounded
+    return _unusable(controller_jacobian_affine(loop.controller, box, pres), bounded), bounded
 
 
 def _unusable(a: af.Affine, bounded: Tensor) -> af.Affine:
@@ -233,7 +270,7 @@ def _affine_centre(e: _Enclosures) -> _Centre:
     return _Centre(df_c, du_c, _deviation(e.df, df_c), _deviation(e.du, du_c), (e.df_aff, e.du_aff, ok))
 
 
-def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, train: bool = False,
+def q_upper_bound(loop: ClosedLoop, box: Interval, plant: PlantBoxes | None = None, train: bool = False,
                   affine: bool = True, rohn_above: float = 0.0) -> Tensor:
     """Upper bound of lambda_max(Q(x)) over each box (B, n) -> (B,). Sound (docs/theory.md).
 
@@ -242,8 +279,9 @@ def q_upper_bound(loop: ClosedLoop, box: Interval, df: Interval | None = None, t
     `affine=True` adds the affine forms of df/dx and du/dx: the radius of V^T Q V about its
     centre is then the element-wise smaller of the interval radius and the affine one.
     Rohn's test runs on the boxes whose bound is above `rohn_above` (the search passes its
-    leaf threshold -delta; +inf never runs it)."""
-    e = _enclose(loop, box, df, affine)
+    leaf threshold -delta; +inf never runs it). `plant`: the plant's enclosures over these
+    boxes where the caller has them (`plant_boxes`, with the same `affine`)."""
+    e = _enclose(loop, box, plant, affine)
     g = e.g
     # The metric at the centre; for a state-dependent metric the enclosed remainder
     # Sym[(M - Mc) A] + Mdot + 2 rho (M - Mc) goes into the radius (centred form).

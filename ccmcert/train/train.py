@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ccmcert.arith import interval as iv
-from ccmcert.claims.bounds import q_upper_bound
+from ccmcert.claims.bounds import PlantBoxes, plant_boxes, q_upper_bound
 from ccmcert.model.enclosures import algorithm1
 from ccmcert.model.loop import ClosedLoop
 from ccmcert.claims.falsify import falsify, parameters_named, sample_boxes, sample_domain
@@ -81,13 +81,44 @@ def interval_boxes(plant, hard: torch.Tensor, gen: torch.Generator) -> torch.Ten
     """The boxes whose verifier bound enters the loss: up to 256 of the open ones, and on an
     unbounded X the domain itself, the global enclosure (a condition on the weights, docs/theory.md
     10.4); None where there are none."""
-    hb = hard[torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen)] if hard.shape[0] else None
+    rows = interval_rows(plant, hard, gen)
+    return None if rows is None else _with_domain(plant, hard)[rows]
+
+
+def interval_rows(plant, hard: torch.Tensor, gen: torch.Generator) -> torch.Tensor | None:
+    """The rows of `_with_domain(plant, hard)` that `interval_boxes` takes (the same draws)."""
+    rows = torch.randint(0, hard.shape[0], (min(256, hard.shape[0]),), generator=gen) if hard.shape[0] else None
     if not plant.spec.bounded:
-        hb = plant.domain[None] if hb is None else torch.cat([hb, plant.domain[None]])
-    return hb
+        last = torch.tensor([hard.shape[0]])
+        rows = last if rows is None else torch.cat([rows, last])
+    return rows
 
 
-def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch.Tensor | None) -> tuple[torch.Tensor, dict]:
+def _with_domain(plant, hard: torch.Tensor) -> torch.Tensor:
+    """The open boxes, and on an unbounded X the domain after them."""
+    return hard if plant.spec.bounded else torch.cat([hard, plant.domain[None]])
+
+
+class PlantCache:
+    """The plant's enclosures over a round's open boxes (ccmcert.claims.bounds.PlantBoxes),
+    computed when the boxes change and reused by every step of the round: no weight changes them."""
+
+    def __init__(self):
+        self._boxes, self._enc = None, None
+
+    def rows(self, loop: ClosedLoop, hard: torch.Tensor, rows: torch.Tensor) -> PlantBoxes:
+        if self._boxes is not hard:
+            every = _with_domain(loop.plant, hard)
+            with torch.no_grad():
+                self._enc = plant_boxes(loop, Interval(every[:, :, 0], every[:, :, 1]))
+            self._boxes = hard
+        return self._enc.rows(rows)
+
+
+def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch.Tensor | None,
+             plant: PlantBoxes | None = None) -> tuple[torch.Tensor, dict]:
+    """The box method's loss on the samples x and the open boxes (`plant`: the plant's enclosures
+    over those boxes, where the caller keeps them)."""
     scale = _m_scale(loop, x)
     lam = loop.lambda_max(x) / scale
     hinge = torch.relu(lam + margin)
@@ -99,7 +130,7 @@ def box_loss(loop: ClosedLoop, x: torch.Tensor, margin: float, hard_boxes: torch
         loss = loss + l1
         stats["equilibrium_residual"] = float(l1.detach())
     if hard_boxes is not None and hard_boxes.shape[0]:
-        ub = q_upper_bound(loop, Interval(hard_boxes[:, :, 0], hard_boxes[:, :, 1]), train=True) / scale
+        ub = q_upper_bound(loop, Interval(hard_boxes[:, :, 0], hard_boxes[:, :, 1]), plant, train=True) / scale
         ub = torch.where(torch.isfinite(ub), ub, torch.zeros_like(ub))
         loss = loss + 0.1 * torch.relu(ub + margin).mean()
         stats["open_bound_max"] = float(ub.detach().max())
@@ -270,6 +301,7 @@ class _BoxMethod:
         cert = s.spec.certificate
         plan_batch(obligations_for(s.spec, s.loop), s.spec.n, cert.max_boxes, s.run.max_memory)  # refuse up front
         self.final_done = False  # whether a full-budget search already ran
+        self.plant_cache = PlantCache()
 
     def rounds(self, s: _Session) -> int:
         return s.spec.train.rounds
@@ -280,7 +312,10 @@ class _BoxMethod:
         x = sample_domain(plant.domain, plant.x_star, cfg.batch - k_hard, s.gen)
         if k_hard:
             x = torch.cat([x, sample_boxes(hard, k_hard, s.gen)])
-        loss, stats = box_loss(s.loop, x, cfg.margin, interval_boxes(plant, hard, s.gen))
+        rows = interval_rows(plant, hard, s.gen)
+        boxes = None if rows is None else _with_domain(plant, hard)[rows]
+        enc = None if rows is None else self.plant_cache.rows(s.loop, hard, rows)
+        loss, stats = box_loss(s.loop, x, cfg.margin, boxes, enc)
         return cfg.nu * loss, stats
 
     def end_round(self, s: _Session, rnd: int, rounds: int, stats: dict, entry: dict) -> Report | None:
