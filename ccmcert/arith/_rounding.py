@@ -27,13 +27,13 @@ def gamma(k: int) -> float:
 def down(v: Tensor) -> Tensor:
     """v minus the round-off margin; an overflowed +inf bound becomes -inf (sound: the true
     value is only known to be large), NaN stays NaN for `interval.outward` to replace."""
-    w = v - (v.abs() * REL + TINY)
-    return torch.where(torch.isnan(w), torch.full_like(w, -math.inf), w)
+    w = v - v.abs().mul_(REL).add_(TINY)  # in place on a temporary: three passes instead of four
+    return torch.where(torch.isnan(w), -math.inf, w)
 
 
 def up(v: Tensor) -> Tensor:
-    w = v + (v.abs() * REL + TINY)
-    return torch.where(torch.isnan(w), torch.full_like(w, math.inf), w)
+    w = v + v.abs().mul_(REL).add_(TINY)
+    return torch.where(torch.isnan(w), math.inf, w)
 
 
 def up_sum(v: Tensor, terms: int) -> Tensor:

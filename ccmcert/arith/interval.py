@@ -64,10 +64,9 @@ def point(x: Tensor) -> Interval:
 
 
 def outward(lo: Tensor, hi: Tensor) -> Interval:
-    """Widen by the round-off margin; NaN (undefined) becomes the whole line."""
-    lo = torch.where(torch.isnan(lo), torch.full_like(lo, -math.inf), _down(lo))
-    hi = torch.where(torch.isnan(hi), torch.full_like(hi, math.inf), _up(hi))
-    return Interval(lo, hi)
+    """Widen by the round-off margin; NaN (undefined) becomes the whole line (`_down` and `_up`
+    send NaN to -inf and +inf)."""
+    return Interval(_down(lo), _up(hi))
 
 
 def bounded_rows(a: Interval) -> Tensor:
