@@ -8,10 +8,14 @@ LQR-prestabilised: what the verifier sees before training), one torch thread:
   bound   q_upper_bound on B boxes (centres uniform in the domain, half-width 1% of its extent)
           for B = 16 .. 4096: CPU ms per call (best of the repetitions), boxes per CPU second,
           flops per box and GFLOP/s;
-  search  the branch and bound on the loop's linear part over the file's domain, within
-          `--boxes` boxes (as bench/same_proofs.py): verdict, boxes, leaves, worst bound, CPU
-          seconds, boxes per CPU second, GFLOP/s; with `--workers 2` also on two processes
-          (wall seconds: the CPU time of the workers is not this process's).
+  search  the branch and bound within `--boxes` boxes on the trained certificates of a folder
+          (`--certificates DIR`: DIR/NAME.pt, made by `ccmcert train`; their loop, domain and
+          delta) or else on the untrained loop's linear part over the file's domain (as
+          bench/same_proofs.py): verdict, boxes, leaves, worst bound, CPU seconds, boxes per
+          CPU second (the boxes the search examined, its `boxes` evidence), bounds per CPU
+          second (the boxes whose bound was computed: the `best` rule bounds both children
+          of every tried side), GFLOP/s; with `--workers 2` also on two processes (wall seconds: the CPU
+          time of the workers is not this process's).
 
 Flops are counted by a dispatch mode over every aten call (`Flops`): a matrix product counts
 2 m n k, a symmetric eigenvalue problem 4 n^3 / 3 + 9 n^2 (tridiagonal reduction and QR steps),
@@ -21,6 +25,7 @@ thread, best of 3, measured at the start of each run.
 
     taskset -c 0 python bench/bound_speed.py                              # this checkout
     taskset -c 0 python bench/bound_speed.py --baseline /path/to/old      # and another one, same run
+    python bench/bound_speed.py --certificates certs/ --baseline /path/to/old   # trained loops' searches
     python bench/bound_speed.py --workers 2                               # the search on 2 processes too
 
 The baseline runs this script in a subprocess with PYTHONPATH at the other checkout (its
@@ -127,6 +132,43 @@ def bound_rows(name: str) -> list[dict]:
     return rows
 
 
+def _scalar_interval(ce, box):
+    """The plant program one interval instruction at a time (0.3.0's interpreter, kept in
+    CompiledExpr._run as the tests' reference)."""
+    from ccmcert.arith.interval import Interval
+
+    B = box.lo.shape[0]
+    cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(ce.n)]
+    const = lambda c: Interval(torch.full((B,), c, dtype=torch.float64), torch.full((B,), c, dtype=torch.float64))  # noqa: E731
+    return ce._run(cols, const, lambda r, a: r.interval(*a))
+
+
+def plant_rows(name: str, B: int = 1024) -> list[dict]:
+    """df/dx and d2f/dx2 over B boxes: the levelled schedule against the scalar interpreter."""
+    from ccmcert.arith.interval import Interval
+
+    spec, loop = _loop(name)
+    plant = loop.plant
+    if not hasattr(plant._jac, "schedule"):
+        return []
+    gen = torch.Generator().manual_seed(0)
+    dom = torch.tensor(spec.domain, dtype=torch.float64)
+    c = dom[:, 0] + torch.rand(B, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
+    w = 0.01 * (dom[:, 1] - dom[:, 0])
+    xp = torch.cat([c - w, plant.p_nominal.expand(B, -1)], 1), torch.cat([c + w, plant.p_nominal.expand(B, -1)], 1)
+    box = Interval(*xp)
+    rows = []
+    for what, ce in (("df/dx", plant._jac), ("d2f/dx2", plant._hess)):
+        ce.interval(box)
+        new = min(_cpu(lambda: ce.interval(box)) for _ in range(5))
+        old = min(_cpu(lambda: _scalar_interval(ce, box)) for _ in range(5))
+        sc = ce.schedule
+        rows.append({"system": name, "expression": what, "instructions": sum(1 for i in ce._program if i[0] == "op"),
+                     "groups": len(sc.groups), "scalar ms": 1e3 * old, "schedule ms": 1e3 * new,
+                     "speed-up": old / new, "load": loadavg()})
+    return rows
+
+
 def _region_search():
     try:
         from ccmcert.claims.required import region_search
@@ -135,48 +177,71 @@ def _region_search():
     return region_search
 
 
-def search_row(name: str, boxes: int, workers: int = 1) -> dict:
+def _searched(name: str, certificates: str | None):
+    """(loop, domain, delta, what): the trained certificate's loop where `certificates` holds
+    NAME.pt, else the untrained loop's linear part over the file's domain."""
+    path = Path(certificates or "") / f"{name}.pt"
+    if certificates and path.exists():
+        from ccmcert.artifact.artifact import load_certificate
+        cert = load_certificate(path)
+        return cert.loop(), cert.domain, cert.delta, f"trained ({path.name})"
     from ccmcert.design.prestabilize import linear_part
-
     spec, loop = _loop(name)
     lin = linear_part(loop)
+    return lin, lin.plant.domain, spec.certificate.delta, "linear part, untrained"
+
+
+def search_row(name: str, boxes: int, workers: int = 1, certificates: str | None = None) -> dict:
+    loop, domain, delta, what = _searched(name, certificates)
     kw = {}
     backend = None
     if workers > 1:
         from ccmcert.parallel.parallel import Backend, Workers
         backend = Backend(Workers(workers))
         kw["backend"] = backend
-    go = lambda: _region_search()(lin, lin.plant.domain, spec.certificate.delta, boxes, DEPTH, **kw)  # noqa: E731
+    go = lambda: _region_search()(loop, domain, delta, boxes, DEPTH, **kw)  # noqa: E731
+    from ccmcert.claims.obligations import InProcess
+    bounded, plain = [0], InProcess.bounds
+
+    def counted(self, obligations, b):  # the boxes whose bound is computed (every tried side's children)
+        bounded[0] += b.shape[0]
+        return plain(self, obligations, b)
     try:
         with torch.no_grad():
+            InProcess.bounds = counted
             t, w = time.process_time(), time.perf_counter()
             rep = go()
             cpu, wall = time.process_time() - t, time.perf_counter() - w
+            InProcess.bounds = plain
             flops = None
             if workers == 1:
                 with Flops() as fl:
                     go()
                 flops = fl.flops
     finally:
+        InProcess.bounds = plain
         if backend is not None:
             backend.close()
     ev = rep.evidence
     seconds = cpu if workers == 1 else wall
-    return {"system": name, "workers": workers, "verdict": str(rep.verdict), "boxes": ev.get("boxes"),
+    return {"system": name, "loop": what, "workers": workers, "verdict": str(rep.verdict), "boxes": ev.get("boxes"),
             "leaves": ev.get("leaves"), "worst": ev.get("worst_leaf_bound", ev.get("worst_bound")),
             "cpu s": cpu, "wall s": wall, "boxes/s": ev.get("boxes", 0) / seconds,
+            "bounds/s": bounded[0] / seconds if workers == 1 else None,
             "GFLOP/s": None if flops is None else flops / cpu / 1e9, "load": loadavg()}
 
 
-def measure(name: str, boxes: int, workers: tuple) -> dict:
+def measure(name: str, boxes: int, workers: tuple, certificates: str | None) -> dict:
     torch.set_num_threads(1)
     return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name),
-            "search": [search_row(name, boxes, w) for w in workers]}
+            "search": [search_row(name, boxes, w, certificates) for w in workers]}
 
 
-def _baseline(path: str, name: str, boxes: int, workers: tuple) -> dict:
+def _baseline(path: str, name: str, boxes: int, workers: tuple, certificates: str | None) -> dict:
     env = {**os.environ, "PYTHONPATH": str(Path(path).resolve())}
     cmd = [sys.executable, __file__, "--one", name, "--boxes", str(boxes), "--workers", *map(str, workers)]
+    if certificates:
+        cmd += ["--certificates", str(Path(certificates).resolve())]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=Path(__file__).parent)
     if p.returncode:
         raise SystemExit(f"the baseline at {path} failed:\n{p.stderr[-2000:]}")
@@ -203,16 +268,20 @@ def main() -> None:
     ap.add_argument("--boxes", type=int, default=20_000, help="the search's box budget")
     ap.add_argument("--workers", type=int, nargs="+", default=[1], help="process counts of the search")
     ap.add_argument("--systems", nargs="+", default=list(SYSTEMS))
+    ap.add_argument("--certificates", help="a folder of trained certificates NAME.pt: the search runs on their "
+                    "loops (else on the untrained loops' linear parts)")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # a baseline's subprocess: one system, JSON out
     a = ap.parse_args()
     if a.one:
-        print(json.dumps(measure(a.one, a.boxes, tuple(a.workers)), default=str))
+        print(json.dumps(measure(a.one, a.boxes, tuple(a.workers), a.certificates), default=str))
         return
     t0, results = time.perf_counter(), {}
+    torch.set_num_threads(1)
+    plant = [r for name in a.systems + ["quadrotor10", "pendulum"] for r in plant_rows(name)]
     for name in a.systems:
-        results[name] = {"new": measure(name, a.boxes, tuple(a.workers))}
+        results[name] = {"new": measure(name, a.boxes, tuple(a.workers), a.certificates)}
         if a.baseline:
-            results[name]["old"] = _baseline(a.baseline, name, a.boxes, tuple(a.workers))
+            results[name]["old"] = _baseline(a.baseline, name, a.boxes, tuple(a.workers), a.certificates)
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     bound, search, ratios = [], [], []
     for name, r in results.items():
@@ -231,13 +300,18 @@ def main() -> None:
     print(table(_fmt(bound), ["system", "code", "batch", "ms", "boxes/cpu s", "flops/box", "aten calls", "GFLOP/s",
                               "% peak", "load"]))
     print()
-    print(table(_fmt(search), ["system", "code", "workers", "verdict", "boxes", "leaves", "worst", "cpu s", "wall s",
-                               "boxes/s", "GFLOP/s", "% peak", "load"]))
+    print(table(_fmt(search), ["system", "loop", "code", "workers", "verdict", "boxes", "leaves", "worst", "cpu s", "wall s",
+                               "boxes/s", "bounds/s", "GFLOP/s", "% peak", "load"]))
+    print()
+    print("The plant's program over 1024 boxes, CPU ms (best of 5):")
+    print(table(_fmt(plant), ["system", "expression", "instructions", "groups", "scalar ms", "schedule ms", "speed-up",
+                              "load"]))
     if ratios:
         print()
         print(table(_fmt(ratios), list(ratios[0])))
     print("machine:", machine(), "affinity:", sorted(os.sched_getaffinity(0)), f"total {time.perf_counter() - t0:.0f} s")
     print("wrote", write_json("bound_speed", {"command": " ".join([sys.executable] + sys.argv), "results": results,
+                                              "plant": plant,
                                               "machine": machine(), "affinity": sorted(os.sched_getaffinity(0))}))
 
 
