@@ -8,6 +8,8 @@ LQR-prestabilised: what the verifier sees before training), one torch thread:
   bound   q_upper_bound on B boxes (centres uniform in the domain, half-width 1% of its extent)
           for B = 16 .. 4096: CPU ms per call (best of the repetitions), boxes per CPU second,
           flops per box and GFLOP/s;
+  step    a training step's CPU ms (the box loss and its backward pass), the plant's
+          enclosures over the open boxes recomputed at every step (0.3.0) or reused;
   search  the branch and bound within `--boxes` boxes on the trained certificates of a folder
           (`--certificates DIR`: DIR/NAME.pt, made by `ccmcert train`; their loop, domain and
           delta) or else on the untrained loop's linear part over the file's domain (as
@@ -169,6 +171,35 @@ def plant_rows(name: str, B: int = 1024) -> list[dict]:
     return rows
 
 
+def step_rows(name: str, open_boxes: int = 4096, steps: int = 10) -> list[dict]:
+    """A training step's CPU ms (the box loss on the file's batch and 256 of `open_boxes` open
+    boxes, and its backward pass), with the plant's enclosures recomputed at every step and, where
+    the code has train.PlantCache, reused."""
+    from ccmcert.train import train as T
+
+    spec, loop = _loop(name)
+    dom = loop.plant.domain
+    gen = torch.Generator().manual_seed(1)
+    c = dom[:, 0] + torch.rand(open_boxes, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
+    w = 0.005 * (dom[:, 1] - dom[:, 0])
+    hard = torch.stack([c - w, c + w], -1)
+    x = T.sample_domain(dom, loop.plant.x_star, spec.train.batch, gen)
+    cache = T.PlantCache() if hasattr(T, "PlantCache") else None
+
+    def step(cached: bool):
+        rows = torch.randint(0, open_boxes, (256,), generator=gen)
+        enc = (cache.rows(loop, hard, rows),) if cached else ()
+        T.box_loss(loop, x, 0.01, hard[rows], *enc)[0].backward()
+
+    out = []
+    for cached in ([False, True] if cache is not None else [False]):
+        step(cached)
+        ms = 1e3 * _cpu(lambda: [step(cached) for _ in range(steps)]) / steps
+        out.append({"system": name, "plant enclosures": "reused" if cached else "recomputed", "ms/step": ms,
+                    "load": loadavg()})
+    return out
+
+
 def _region_search():
     try:
         from ccmcert.claims.required import region_search
@@ -233,7 +264,7 @@ def search_row(name: str, boxes: int, workers: int = 1, certificates: str | None
 
 def measure(name: str, boxes: int, workers: tuple, certificates: str | None) -> dict:
     torch.set_num_threads(1)
-    return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name),
+    return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name), "step": step_rows(name),
             "search": [search_row(name, boxes, w, certificates) for w in workers]}
 
 
@@ -277,7 +308,7 @@ def main() -> None:
         return
     t0, results = time.perf_counter(), {}
     torch.set_num_threads(1)
-    plant = [r for name in a.systems + ["quadrotor10", "pendulum"] for r in plant_rows(name)]
+    plant = [r for name in dict.fromkeys(a.systems + ["quadrotor10", "pendulum"]) for r in plant_rows(name)]
     for name in a.systems:
         results[name] = {"new": measure(name, a.boxes, tuple(a.workers), a.certificates)}
         if a.baseline:
@@ -302,6 +333,11 @@ def main() -> None:
     print()
     print(table(_fmt(search), ["system", "loop", "code", "workers", "verdict", "boxes", "leaves", "worst", "cpu s", "wall s",
                                "boxes/s", "bounds/s", "GFLOP/s", "% peak", "load"]))
+    steps = [{"code": label, **row} for r in results.values() for label in ("old", "new") if label in r
+             for row in r[label].get("step", [])]
+    print()
+    print("A training step (box loss on the file's batch and 256 open boxes, and its backward pass), CPU ms:")
+    print(table(_fmt(steps), ["system", "code", "plant enclosures", "ms/step", "load"]))
     print()
     print("The plant's program over 1024 boxes, CPU ms (best of 5):")
     print(table(_fmt(plant), ["system", "expression", "instructions", "groups", "scalar ms", "schedule ms", "speed-up",

@@ -204,8 +204,9 @@ def train(
     rho: Optional[str] = typer.Option(None, "--rho", help="Contraction rate; overrides certificate.rho (its decimal "
                                       "read exactly, rounded up)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, samples)."),
-    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds of training before the final "
-                                               "verification [default: train.time_limit]."),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds for the run; training stops "
+                                               "where the final verification's reserve begins (twice the longest "
+                                               "verifier run so far, 10-50% of the limit) [default: train.time_limit]."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the checkpoint OUTPUT.ckpt.pt."),
     max_memory: int = typer.Option(4096, "--max-memory", help="MiB the verifier may use; it works in batches that "
                                    "fit, or refuses up front."),
