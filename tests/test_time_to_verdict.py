@@ -132,3 +132,30 @@ def test_training_reuses_the_plants_enclosures_over_the_open_boxes(monkeypatch):
     assert not calls
     cache.rows(loop, hard.clone(), torch.tensor([5, 6]))  # new open boxes (a new round): recomputed
     assert calls and first >= 1
+
+
+def test_the_plant_enclosures_of_other_boxes_are_refused():
+    """A PlantBoxes is the plant's enclosure of its own boxes only: given other boxes (a row out of
+    place, or fewer rows broadcast), q_upper_bound refuses it instead of bounding with it."""
+    from pathlib import Path
+
+    from ccmcert.arith.interval import Interval
+    from ccmcert.claims.bounds import plant_boxes, q_upper_bound
+    from ccmcert.model.spec import load_system
+
+    spec = load_system(Path(__file__).resolve().parents[1] / "systems" / "two_link_arm.yaml")
+    loop, _ = train_mod.build_loop(spec, 0)
+    c = loop.plant.x_star + 0.05 * torch.arange(6, dtype=torch.float64)[:, None]
+    box = Interval(c - 0.01, c + 0.01)
+    enc = plant_boxes(loop, box)
+    with torch.no_grad():
+        assert torch.equal(q_upper_bound(loop, box, enc), q_upper_bound(loop, box))
+        for other in (enc.rows(torch.tensor([1, 0, 2, 3, 4, 5])), enc.rows(torch.tensor([0]))):
+            with pytest.raises(ValueError, match="other boxes"):
+                q_upper_bound(loop, box, other)
+
+
+def test_theorem2_training_keeps_no_reserve():
+    s = _session(100.0, [])
+    s.reserve_share = 0.0
+    assert s.reserve() == 0.0 and s.out_of_time() is (s.elapsed() > 100.0)

@@ -25,8 +25,8 @@ def gamma(k: int) -> float:
 
 
 def down(v: Tensor) -> Tensor:
-    """v minus the round-off margin; an overflowed +inf bound becomes -inf (sound: the true
-    value is only known to be large), NaN stays NaN for `interval.outward` to replace."""
+    """v minus the round-off margin; NaN (undefined, or an overflowed inf - inf) becomes -inf,
+    the whole line's lower end (`interval.outward` relies on it)."""
     w = v - v.abs().mul_(REL).add_(TINY)  # in place on a temporary: three passes instead of four
     return torch.where(torch.isnan(w), -math.inf, w)
 

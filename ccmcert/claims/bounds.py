@@ -150,23 +150,30 @@ class _Rotated:
 class PlantBoxes:
     """What the bound uses of the plant alone over some boxes: df/dx enclosed as an interval and as
     an affine form (None where f is not smooth or the affine forms are off). No weight changes
-    them, so training computes them once for a round's boxes and takes rows at every step."""
+    them, so training computes them once for a round's boxes and takes rows at every step. They
+    keep the boxes they enclose: q_upper_bound refuses them for any other boxes."""
 
+    box: Interval
     df: Interval
     df_aff: af.Affine | None
 
     def rows(self, idx: Tensor) -> "PlantBoxes":
         """The enclosures of the boxes idx (a long tensor of row indices)."""
         a = self.df_aff
-        return PlantBoxes(Interval(self.df.lo[idx], self.df.hi[idx]),
+        return PlantBoxes(Interval(self.box.lo[idx], self.box.hi[idx]), Interval(self.df.lo[idx], self.df.hi[idx]),
                           None if a is None else af.Affine(a.c[idx], a.G[idx], a.e[idx],
                                                            None if a.g1 is None else a.g1[idx]))
+
+    def encloses(self, box: Interval) -> bool:
+        """Whether these are the enclosures of exactly these boxes (same order)."""
+        return torch.equal(self.box.lo, box.lo) and torch.equal(self.box.hi, box.hi)
 
 
 def plant_boxes(loop: ClosedLoop, box: Interval, affine: bool = True) -> PlantBoxes:
     """The plant's enclosures over the boxes, exactly as q_upper_bound computes them."""
     df = loop.plant.jacobian_box(box)  # (B, n, n)
-    return PlantBoxes(df, _df_affine(loop, box) if affine else None)
+    return PlantBoxes(Interval(box.lo.detach().clone(), box.hi.detach().clone()), df,
+                      _df_affine(loop, box) if affine else None)
 
 
 def _df_affine(loop: ClosedLoop, box: Interval) -> af.Affine | None:
@@ -187,6 +194,8 @@ def _enclose(loop: ClosedLoop, box: Interval, plant_enc: PlantBoxes | None, affi
     plant, ctrl = loop.plant, loop.controller
     if plant_enc is None:
         plant_enc = plant_boxes(loop, box, affine)
+    elif not plant_enc.encloses(box):
+        raise ValueError("q_upper_bound: the plant's enclosures were computed for other boxes")
     df = plant_enc.df
     du, pres = jacobian_natural(ctrl, box)  # (B, m, n)
     du_aff = df_aff = None

@@ -170,6 +170,7 @@ class _Session:
     hard: torch.Tensor | None = None
     baseline: Report | None = None  # the verifier on the linear part alone, before any training
     searches: list = field(default_factory=list)  # wall seconds of each verifier run so far
+    reserve_share: float = RESERVE_SHARE  # the reserve's floor (0 for a method with no final search)
 
     def elapsed(self) -> float:
         return time.time() - self.t0
@@ -179,7 +180,7 @@ class _Session:
         verifier run so far (measured on this machine, under its load), at least RESERVE_SHARE and
         at most half of the limit (docs/performance.md, "The final search")."""
         longest = max(self.searches, default=0.0)
-        return min(0.5 * self.time_limit, max(RESERVE_SHARE * self.time_limit, RESERVE_GROWTH * longest))
+        return min(0.5 * self.time_limit, max(self.reserve_share * self.time_limit, RESERVE_GROWTH * longest))
 
     def out_of_time(self) -> bool:
         """Whether training's share of the limit is spent (the rest is the final search's reserve)."""
@@ -192,7 +193,8 @@ class _Session:
     def state(self, rnd: int) -> dict:
         return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
                 "optimizer": self.opt.state_dict(), "round": rnd, "elapsed": self.elapsed(),
-                "hard_boxes": self.hard, "history": self.history, "seed": self.run.seed, "system_yaml": self.spec.source}
+                "hard_boxes": self.hard, "history": self.history, "seed": self.run.seed, "system_yaml": self.spec.source,
+                "searches": list(self.searches)}
 
     def search(self, budget: int, time_limit: float) -> Report:
         """The verifier's branch and bound on the loop as it is now, on the run's workers."""
@@ -289,6 +291,7 @@ def _session(spec, run: Run, resume, backend: Backend) -> _Session:
         s.start_round, elapsed0 = int(resume["round"]), float(resume["elapsed"])
         s.hard = resume.get("hard_boxes", s.hard)
         s.history = list(resume.get("history", []))
+        s.searches = [float(t) for t in resume.get("searches", [])]  # the reserve is measured again where absent
     s.t0 = time.time() - elapsed0
     s.baseline = baseline
     return s
@@ -376,6 +379,7 @@ class _Theorem2Method:
 
     def __init__(self, s: _Session):
         spec = s.spec
+        s.reserve_share = 0.0  # no final search to keep time for
         with torch.no_grad():
             gb = grid_bound(s.loop.plant, s.loop.metric, s.loop.rho, s.loop.plant.domain)
         self.c12 = gb.c1 + gb.c2
