@@ -2,11 +2,10 @@
 bound, alone and inside the branch and bound, against a one-core float64 matmul measured in the
 same run.
 
-On cartpole, quadrotor2d and two_link_arm (the untrained closed loops of `build_loop`, seed 0,
-LQR-prestabilised: what the verifier sees before training), one torch thread:
+On cartpole, quadrotor2d and two_link_arm, one torch thread:
 
   bound   q_upper_bound on B boxes (centres uniform in the domain, half-width 1% of its extent)
-          for B = 16 .. 4096: CPU ms per call (best of the repetitions), boxes per CPU second,
+          of the loop the search runs on (below) for B = 16 .. 4096: CPU ms per call (best of the repetitions), boxes per CPU second,
           flops per box and GFLOP/s;
   step    a training step's CPU ms (the box loss and its backward pass), the plant's
           enclosures over the open boxes recomputed at every step (0.3.0) or reused;
@@ -110,13 +109,14 @@ def _loop(name: str):
     return spec, loop
 
 
-def bound_rows(name: str) -> list[dict]:
+def bound_rows(name: str, certificates: str | None = None) -> list[dict]:
+    """q_upper_bound on random boxes of each batch size, on the loop the search runs on."""
     from ccmcert.arith.interval import Interval
     from ccmcert.claims.bounds import q_upper_bound
 
-    spec, loop = _loop(name)
+    loop, dom, _, _ = _searched(name, certificates)
+    spec = loop.plant.spec
     gen = torch.Generator().manual_seed(0)
-    dom = torch.tensor(spec.domain, dtype=torch.float64)
     rows = []
     for B in BATCHES:
         c = dom[:, 0] + torch.rand(B, spec.n, generator=gen, dtype=torch.float64) * (dom[:, 1] - dom[:, 0])
@@ -142,7 +142,10 @@ def _scalar_interval(ce, box):
     B = box.lo.shape[0]
     cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(ce.n)]
     const = lambda c: Interval(torch.full((B,), c, dtype=torch.float64), torch.full((B,), c, dtype=torch.float64))  # noqa: E731
-    return ce._run(cols, const, lambda r, a: r.interval(*a))
+    outs = ce._run(cols, const, lambda r, a: r.interval(*a))
+    lo = torch.stack([o.lo for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
+    hi = torch.stack([o.hi for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
+    return Interval(lo, hi)
 
 
 def plant_rows(name: str, B: int = 1024) -> list[dict]:
@@ -264,7 +267,7 @@ def search_row(name: str, boxes: int, workers: int = 1, certificates: str | None
 
 def measure(name: str, boxes: int, workers: tuple, certificates: str | None) -> dict:
     torch.set_num_threads(1)
-    return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name), "step": step_rows(name),
+    return {"peak": peak_gflops(), "load": loadavg(), "bound": bound_rows(name, certificates), "step": step_rows(name),
             "search": [search_row(name, boxes, w, certificates) for w in workers]}
 
 

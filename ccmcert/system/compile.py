@@ -286,7 +286,7 @@ class CompiledExpr:
     def __call__(self, x: Tensor) -> Tensor:
         parts = [self._values(x[s:s + self._chunk()]).index_select(0, self.schedule.outputs)
                  for s in range(0, max(1, x.shape[0]), self._chunk())]
-        return self._matrix(torch.cat(parts, 1))
+        return self._matrix(_joined(parts))
 
     def _enclosures(self, box: Interval) -> Interval:
         """Every row of the schedule enclosed over the boxes: (n_rows, B) each."""
@@ -312,4 +312,9 @@ class CompiledExpr:
             r = self._enclosures(Interval(box.lo[s:s + self._chunk()], box.hi[s:s + self._chunk()]))
             los.append(r.lo.index_select(0, out))
             his.append(r.hi.index_select(0, out))
-        return Interval(self._matrix(torch.cat(los, 1)), self._matrix(torch.cat(his, 1)))
+        return Interval(self._matrix(_joined(los)), self._matrix(_joined(his)))
+
+
+def _joined(parts: list) -> Tensor:
+    """The chunks' columns side by side (one chunk: itself, not a copy)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
