@@ -85,8 +85,9 @@ def test_training_keeps_a_measured_reserve_for_the_final_search(limit, searches,
     assert not s.out_of_time()
     s.t0 -= 2.0
     assert s.out_of_time() and s.final_seconds() >= reserve
-    s.t0 -= limit  # far past the limit: the final run still gets the reserve
-    assert s.final_seconds() == reserve
+    s.t0 -= limit  # far past the limit: the final run still gets the reserve (and at least FINAL_MIN)
+    assert s.final_seconds() == max(reserve, train_mod.FINAL_MIN)
+    assert _session(20.0, []).final_seconds() >= train_mod.FINAL_MIN  # a short limit keeps 0.3.0's floor
 
 
 def test_a_final_search_the_clock_stopped_says_what_it_needs():

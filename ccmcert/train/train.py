@@ -44,6 +44,7 @@ from ccmcert.model.nets import Controller
 DTYPE = torch.float64
 RESERVE_SHARE = 0.1   # the final verifier run keeps at least this share of the time limit
 RESERVE_GROWTH = 2.0  # and twice the longest run before it (round runs have a smaller box budget)
+FINAL_MIN = 10.0      # seconds the final run gets however short the limit
 
 
 @dataclass(frozen=True)
@@ -187,8 +188,9 @@ class _Session:
         return self.elapsed() > self.time_limit - self.reserve()
 
     def final_seconds(self) -> float:
-        """The final verifier run's time limit: what is left of the run's, never less than the reserve."""
-        return max(self.reserve(), self.time_limit - self.elapsed())
+        """The final verifier run's time limit: what is left of the run's, never less than the
+        reserve nor than FINAL_MIN seconds (0.3.0's floor, for short limits)."""
+        return max(FINAL_MIN, self.reserve(), self.time_limit - self.elapsed())
 
     def state(self, rnd: int) -> dict:
         return {"controller": self.loop.controller.state_dict(), "metric": self.loop.metric.state_dict(),
