@@ -334,7 +334,8 @@ class _BoxMethod:
         final = rnd >= rounds - 1 or late
         self.final_done = final
         budget = cert.max_boxes if final else min(cert.max_boxes, max(20_000, cert.max_boxes // 8))
-        round_limit = max(10.0, min(s.time_limit - s.reserve() - s.elapsed(), 0.25 * s.time_limit))
+        # a round's run: a quarter of the limit (at least 10 s), never past the reserve (at least 5 s)
+        round_limit = min(max(5.0, s.time_limit - s.reserve() - s.elapsed()), max(10.0, 0.25 * s.time_limit))
         report = s.search(budget, s.final_seconds() if final else round_limit)
         if final:
             report = _timed_out(s, report)
