@@ -134,27 +134,13 @@ def bound_rows(name: str, certificates: str | None = None) -> list[dict]:
     return rows
 
 
-def _scalar_interval(ce, box):
-    """The plant program one interval instruction at a time (0.3.0's interpreter, kept in
-    CompiledExpr._run as the tests' reference)."""
-    from ccmcert.arith.interval import Interval
-
-    B = box.lo.shape[0]
-    cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(ce.n)]
-    const = lambda c: Interval(torch.full((B,), c, dtype=torch.float64), torch.full((B,), c, dtype=torch.float64))  # noqa: E731
-    outs = ce._run(cols, const, lambda r, a: r.interval(*a))
-    lo = torch.stack([o.lo for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
-    hi = torch.stack([o.hi for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
-    return Interval(lo, hi)
-
-
 def plant_rows(name: str, B: int = 1024) -> list[dict]:
     """df/dx and d2f/dx2 over B boxes: the levelled schedule against the scalar interpreter."""
     from ccmcert.arith.interval import Interval
 
     spec, loop = _loop(name)
     plant = loop.plant
-    if not hasattr(plant._jac, "schedule"):
+    if not hasattr(plant._jac, "interval_by_levels"):
         return []
     gen = torch.Generator().manual_seed(0)
     dom = torch.tensor(spec.domain, dtype=torch.float64)
@@ -164,13 +150,14 @@ def plant_rows(name: str, B: int = 1024) -> list[dict]:
     box = Interval(*xp)
     rows = []
     for what, ce in (("df/dx", plant._jac), ("d2f/dx2", plant._hess)):
-        ce.interval(box)
-        new = min(_cpu(lambda: ce.interval(box)) for _ in range(5))
-        old = min(_cpu(lambda: _scalar_interval(ce, box)) for _ in range(5))
+        ce.interval_by_levels(box)
+        new = min(_cpu(lambda: ce.interval_by_levels(box)) for _ in range(5))
+        old = min(_cpu(lambda: ce.interval_by_instruction(box)) for _ in range(5))
         sc = ce.schedule
         rows.append({"system": name, "expression": what, "instructions": sum(1 for i in ce._program if i[0] == "op"),
                      "groups": len(sc.groups), "scalar ms": 1e3 * old, "schedule ms": 1e3 * new,
-                     "speed-up": old / new, "load": loadavg()})
+                     "speed-up": old / new, "runs by": "levels" if ce.levelled else "instruction",
+                     "load": loadavg()})
     return rows
 
 
@@ -344,7 +331,7 @@ def main() -> None:
     print()
     print("The plant's program over 1024 boxes, CPU ms (best of 5):")
     print(table(_fmt(plant), ["system", "expression", "instructions", "groups", "scalar ms", "schedule ms", "speed-up",
-                              "load"]))
+                              "runs by", "load"]))
     if ratios:
         print()
         print(table(_fmt(ratios), list(ratios[0])))

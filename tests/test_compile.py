@@ -361,24 +361,6 @@ def test_every_parser_function_compiles_with_derivatives():
 
 # --- the levelled schedule against the instructions one by one ---------------------------------
 
-def _reference_interval(ce: CompiledExpr, box: Interval) -> Interval:
-    """The scalar interpreter (`CompiledExpr._run`), one interval instruction at a time."""
-    B = box.lo.shape[0]
-    cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(ce.n)]
-    const = lambda c: Interval(torch.full((B,), c, dtype=F64), torch.full((B,), c, dtype=F64))  # noqa: E731
-    outs = ce._run(cols, const, lambda r, a: r.interval(*a))
-    lo = torch.stack([o.lo for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
-    hi = torch.stack([o.hi for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
-    return Interval(lo, hi)
-
-
-def _reference_points(ce: CompiledExpr, x: Tensor) -> Tensor:
-    B = x.shape[0]
-    outs = ce._run([x[:, i] for i in range(ce.n)], lambda c: torch.full((B,), c, dtype=F64),
-                   lambda r, a: r.torch(*a))
-    return torch.stack([o.expand(B) for o in outs], -1).reshape(B, ce.cols, ce.rows).transpose(1, 2)
-
-
 def _system_exprs(spec):
     x = spec.x
     f = ca.densify(spec.f)
@@ -387,18 +369,18 @@ def _system_exprs(spec):
 
 
 def test_schedule_equals_the_scalar_interpreter(system):
-    """Each stacked call applies the rule entry by entry, so the schedule gives the scalar
-    interpreter's values and enclosures bit for bit (NaN where it gives NaN)."""
+    """Each stacked call applies the rule entry by entry, so the levels give the values and the
+    enclosures of the instructions one by one, bit for bit (NaN where they give NaN)."""
     spec = system[0]
     rng = np.random.default_rng(3)
     blo, bhi = random_boxes(_spec_domain(spec), 40, rng, 0.2)
     box = Interval(torch.tensor(blo, dtype=F64), torch.tensor(bhi, dtype=F64))
     X = torch.tensor(sample_in(_spec_domain(spec), 40, rng), dtype=F64)
     for ce in _system_exprs(spec):
-        got, ref = ce.interval(box), _reference_interval(ce, box)
+        got, ref = ce.interval_by_levels(box), ce.interval_by_instruction(box)
         assert torch.equal(got.lo.nan_to_num(7.0), ref.lo.nan_to_num(7.0))
         assert torch.equal(got.hi.nan_to_num(7.0), ref.hi.nan_to_num(7.0))
-        assert torch.equal(ce(X).nan_to_num(7.0), _reference_points(ce, X).nan_to_num(7.0))
+        assert torch.equal(ce.points_by_levels(X).nan_to_num(7.0), ce.points_by_instruction(X).nan_to_num(7.0))
 
 
 def test_schedule_gradient_matches_the_scalar_interpreter():
@@ -407,8 +389,8 @@ def test_schedule_gradient_matches_the_scalar_interpreter():
     X = torch.tensor(sample_in(_spec_domain(spec), 16, np.random.default_rng(5)), dtype=F64)
     a, b = X.clone().requires_grad_(True), X.clone().requires_grad_(True)
     w = torch.linspace(-1, 1, ce.rows * ce.cols, dtype=F64).reshape(ce.rows, ce.cols)
-    (ce(a) * w).sum().backward()
-    (_reference_points(ce, b) * w).sum().backward()
+    (ce.points_by_levels(a) * w).sum().backward()
+    (ce.points_by_instruction(b) * w).sum().backward()
     torch.testing.assert_close(a.grad, b.grad, rtol=1e-13, atol=1e-13)
 
 
@@ -421,19 +403,24 @@ def test_schedule_chunks_and_empty_batches(monkeypatch):
     blo, bhi = random_boxes(_spec_domain(spec), 37, rng, 0.1)
     box = Interval(torch.tensor(blo, dtype=F64), torch.tensor(bhi, dtype=F64))
     X = torch.tensor(sample_in(_spec_domain(spec), 37, rng), dtype=F64)
-    whole, whole_x = ce.interval(box), ce(X)
+    whole, whole_x = ce.interval_by_levels(box), ce.points_by_levels(X)
     monkeypatch.setattr(compile_mod, "CHUNK_BYTES", 16 * ce.schedule.n_rows * 5)  # 5 boxes a chunk
     assert ce._chunk() == 5
-    parts = ce.interval(box)
+    parts = ce.interval_by_levels(box)
     assert torch.equal(parts.lo, whole.lo) and torch.equal(parts.hi, whole.hi)
-    assert torch.equal(ce(X), whole_x)
-    empty = ce.interval(Interval(box.lo[:0], box.hi[:0]))
-    assert empty.lo.shape == (0, ce.rows, ce.cols) and ce(X[:0]).shape == (0, ce.rows, ce.cols)
+    assert torch.equal(ce.points_by_levels(X), whole_x)
+    for way in (ce.interval_by_levels, ce.interval_by_instruction):
+        assert way(Interval(box.lo[:0], box.hi[:0])).lo.shape == (0, ce.rows, ce.cols)
+    for way in (ce.points_by_levels, ce.points_by_instruction):
+        assert way(X[:0]).shape == (0, ce.rows, ce.cols)
 
 
 def test_schedule_groups_share_calls():
-    """Same-rule operations of one level run as one call: a sum of sines has two levels."""
+    """Same-rule operations of one level run as one call: a sum of sines has two levels, and
+    runs by levels; a program that levels do not group runs one instruction at a time."""
     x = ca.SX.sym("x", 6)
     ce = CompiledExpr(ca.vertcat(*[ca.sin(x[i]) for i in range(6)]) + 1.5, x, "s")
     assert [g.rule.name for g in ce.schedule.groups] == ["sin", "add"]
-    assert [g.stop - g.start for g in ce.schedule.groups] == [6, 6]
+    assert [g.stop - g.start for g in ce.schedule.groups] == [6, 6] and ce.levelled
+    chain = CompiledExpr(ca.sin(ca.cos(x[0]) * x[1]), x, "chain")  # cos, mul, sin: one per level
+    assert len(chain.schedule.groups) == 3 and not chain.levelled

@@ -5,11 +5,12 @@ operations. `CompiledExpr` rewrites it once into levels (`Schedule`): an operati
 one more than its arguments' highest, and the operations of one level that apply the same rule
 run as one torch call on the stacked rows of all their arguments. A call then costs a few tensor
 operations per (level, rule) pair instead of several per scalar instruction (docs/performance.md,
-"The plant's program"). The rules of `OPS` are element-wise, so each entry of a stacked call is
-the value, or the enclosure, that the rule gives that entry alone. The mpmath evaluation
-(`exact`) walks the instructions one by one. An operation not in the table raises
-`UnsupportedOpError` when the expression is compiled, never when it is evaluated: there is no
-fallback that could be unsound.
+"The plant's program"); a program whose levels group little (a handful of instructions) runs
+one instruction at a time, where that takes fewer torch calls. The rules of `OPS` are
+element-wise, so each entry of a stacked call is the value, or the enclosure, that the rule
+gives that entry alone: both ways give the same numbers. The mpmath evaluation (`exact`) walks
+the instructions one by one. An operation not in the table raises `UnsupportedOpError` when the
+expression is compiled, never when it is evaluated: there is no fallback that could be unsound.
 """
 
 from __future__ import annotations
@@ -240,6 +241,12 @@ class CompiledExpr:
                     f"supported: {', '.join(sorted(r.name for r in OPS.values()))}"
                 )
         self.schedule = schedule(self._program, self.n, self.rows * self.cols, name)
+        # Levels pay where they group: a call by levels costs about arity + 2 torch calls per
+        # group and a few more per call, one by instruction about three per instruction (and a
+        # stack of every entry, which a constant matrix skips by levels).
+        n_ops = sum(1 for ins in self._program if ins[0] == "op")
+        self.levelled = n_ops == 0 or 4 * len(self.schedule.groups) + 8 < 3 * n_ops
+        self._constants = {}  # the schedule's constants in each dtype asked for
 
     @property
     def op_names(self) -> frozenset[str]:
@@ -247,8 +254,8 @@ class CompiledExpr:
         return frozenset(ins[2].name for ins in self._program if ins[0] == "op")
 
     def _run(self, inputs: list, make_const, apply) -> list:
-        """The instructions one by one (the mpmath evaluation, and the reference the tests
-        compare the schedule with)."""
+        """The instructions one by one (the mpmath evaluation, and the torch evaluation of a
+        program that levels do not group)."""
         work: dict[int, object] = {}
         outs: list = [_ZERO] * (self.rows * self.cols)  # entries no instruction writes are structural zeros
         for ins in self._program:
@@ -265,6 +272,12 @@ class CompiledExpr:
                 outs[ins[2]] = work[ins[1]]
         return [make_const(0.0) if o is _ZERO else o for o in outs]
 
+    def _consts(self, dtype) -> Tensor:
+        """The schedule's constants as a column in `dtype` (converted once per dtype)."""
+        if dtype not in self._constants:
+            self._constants[dtype] = self.schedule.constants.to(dtype)[:, None]
+        return self._constants[dtype]
+
     def _chunk(self) -> int:
         return max(1, CHUNK_BYTES // (16 * self.schedule.n_rows))
 
@@ -278,20 +291,31 @@ class CompiledExpr:
         sc = self.schedule
         v = torch.empty(sc.n_rows, x.shape[0], dtype=x.dtype)
         v[:sc.n_inputs] = x.T
-        v[sc.n_inputs:sc.n_inputs + sc.constants.numel()] = sc.constants.to(x.dtype)[:, None]
+        v[sc.n_inputs:sc.n_inputs + sc.constants.numel()] = self._consts(x.dtype)
         for g in sc.groups:
             v[g.start:g.stop] = g.rule.torch(*[v.index_select(0, a) for a in g.args])
         return v
 
     def __call__(self, x: Tensor) -> Tensor:
+        return self.points_by_levels(x) if self.levelled else self.points_by_instruction(x)
+
+    def points_by_levels(self, x: Tensor) -> Tensor:
         parts = [self._values(x[s:s + self._chunk()]).index_select(0, self.schedule.outputs)
                  for s in range(0, max(1, x.shape[0]), self._chunk())]
         return self._matrix(_joined(parts))
 
+    def points_by_instruction(self, x: Tensor) -> Tensor:
+        B = x.shape[0]
+        const = lambda c: torch.full((B,), c, dtype=x.dtype)  # noqa: E731
+        outs = self._run([x[:, i] for i in range(self.n)], const, lambda r, a: r.torch(*a))
+        outs = [o.expand(B) if o.dim() == 1 else o.reshape(1).expand(B) for o in outs]
+        # CasADi is column-major: nonzero k of a dense matrix is (k % rows, k // rows).
+        return torch.stack(outs, dim=-1).reshape(B, self.cols, self.rows).transpose(1, 2)
+
     def _enclosures(self, box: Interval) -> Interval:
         """Every row of the schedule enclosed over the boxes: (n_rows, B) each."""
         sc = self.schedule
-        B, c = box.lo.shape[0], sc.constants.to(box.lo.dtype)[:, None]
+        B, c = box.lo.shape[0], self._consts(box.lo.dtype)
         lo = torch.empty(sc.n_rows, B, dtype=box.lo.dtype)
         hi = torch.empty_like(lo)
         lo[:sc.n_inputs], hi[:sc.n_inputs] = box.lo.T, box.hi.T
@@ -307,6 +331,22 @@ class CompiledExpr:
         return self._run(list(x), mpmath.mpf, lambda r, a: r.exact(*a))
 
     def interval(self, box: Interval) -> Interval:
+        return self.interval_by_levels(box) if self.levelled else self.interval_by_instruction(box)
+
+    def interval_by_instruction(self, box: Interval) -> Interval:
+        B = box.lo.shape[0]
+        cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(self.n)]
+
+        def const(c: float) -> Interval:
+            t = torch.full((B,), c, dtype=box.lo.dtype)
+            return Interval(t, t)
+
+        outs = self._run(cols, const, lambda r, a: r.interval(*a))
+        lo = torch.stack([o.lo for o in outs], -1).reshape(B, self.cols, self.rows).transpose(1, 2)
+        hi = torch.stack([o.hi for o in outs], -1).reshape(B, self.cols, self.rows).transpose(1, 2)
+        return Interval(lo, hi)
+
+    def interval_by_levels(self, box: Interval) -> Interval:
         out, los, his = self.schedule.outputs, [], []
         for s in range(0, max(1, box.lo.shape[0]), self._chunk()):
             r = self._enclosures(Interval(box.lo[s:s + self._chunk()], box.hi[s:s + self._chunk()]))
