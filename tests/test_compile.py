@@ -15,7 +15,6 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
-from torch import Tensor
 
 from ccmcert.system.compile import OPS, CompiledExpr
 from ccmcert.errors import CcmcertError, UnsupportedOpError
