@@ -99,6 +99,10 @@ def test_a_final_search_the_clock_stopped_says_what_it_needs():
     assert "about 48 s" in said.reason and "--time-limit 148" in said.reason and "verify --search" in said.reason
     boxed = Report(UNKNOWN, "box", 0.1, "the box budget", evidence={"out_of_time": False, "certified_fraction": 0.5})
     assert train_mod._timed_out(s, boxed) is boxed
+    nothing = Report(UNKNOWN, "box", 0.1, "the time limit.", evidence={"out_of_time": True, "certified_fraction": 0.0},
+                     seconds=12.0)
+    said = train_mod._timed_out(s, nothing)
+    assert said.evidence["seconds_needed_estimate"] is None and "no rate" in said.reason
 
 
 def test_training_reuses_the_plants_enclosures_over_the_open_boxes(monkeypatch):

@@ -368,12 +368,14 @@ def _timed_out(s: _Session, report: Report) -> Report:
     if report.verdict is not UNKNOWN or not ev.get("out_of_time") or s.run.should_stop():
         return report
     done, t = ev.get("certified_fraction", 0.0), report.seconds
-    rate = (f"it certified {100 * done:.3g}% of X in {t:.0f} s, so the whole search needs about {t / done:.0f} s "
-            "at that rate" if done > 0 else f"it certified none of X in {t:.0f} s")
-    need = max(t / done, 2 * t) if done > 0 else 4 * t
+    need = t / done if done > 0 else None
+    rate = (f"it certified {100 * done:.3g}% of X in {t:.0f} s, so the whole search needs about {need:.0f} s at "
+            f"that rate: run `ccmcert verify --search` on the file, or train with --time-limit "
+            f"{s.time_limit + need:.0f} or more" if need is not None else
+            f"it certified none of X in {t:.0f} s, so there is no rate to estimate the whole search's time from: "
+            "run `ccmcert verify --search` on the file, or train longer")
     return dataclasses.replace(report, reason=f"{report.reason} The final verifier run had {t:.0f} s of the "
-                               f"run's {s.time_limit:g} s; {rate}: run `ccmcert verify --search` on the file, or "
-                               f"train with --time-limit {s.time_limit + need:.0f} or more.",
+                               f"run's {s.time_limit:g} s; {rate}.",
                                evidence={**ev, "final_search_seconds": t, "seconds_needed_estimate": need})
 
 
