@@ -172,8 +172,7 @@ class PlantBoxes:
 def plant_boxes(loop: ClosedLoop, box: Interval, affine: bool = True) -> PlantBoxes:
     """The plant's enclosures over the boxes, exactly as q_upper_bound computes them."""
     df = loop.plant.jacobian_box(box)  # (B, n, n)
-    return PlantBoxes(Interval(box.lo.detach().clone(), box.hi.detach().clone()), df,
-                      _df_affine(loop, box) if affine else None)
+    return PlantBoxes(box, df, _df_affine(loop, box) if affine else None)
 
 
 def _df_affine(loop: ClosedLoop, box: Interval) -> af.Affine | None:
