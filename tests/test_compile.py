@@ -49,6 +49,10 @@ BUILDERS = {
     ca.OP_SINH: (lambda x, y: ca.sinh(x), [(-5, 5), (-1, 1)]),
     ca.OP_COSH: (lambda x, y: ca.cosh(x), [(-5, 5), (-1, 1)]),
     ca.OP_ATAN: (lambda x, y: ca.atan(x), [(-20, 20), (-1, 1)]),
+    ca.OP_ASIN: (lambda x, y: ca.asin(x), [(-1, 1), (-1, 1)]),
+    ca.OP_ACOS: (lambda x, y: ca.acos(x), [(-1, 1), (-1, 1)]),
+    # atan2(y, x) on a box around the origin: its boxes meet the cut x <= 0, y = 0 and the quadrants' edges
+    ca.OP_ATAN2: (lambda x, y: ca.atan2(y, x), [(-3, 3), (-2, 2)]),
     ca.OP_FABS: (lambda x, y: ca.fabs(x - y), [(-5, 5), (-1, 1)]),
     # sign appears as the derivative of fabs
     ca.OP_SIGN: (lambda x, y: ca.jacobian(ca.fabs(x) * y, x), [(-5, 5), (-1, 1)]),
@@ -210,10 +214,10 @@ def test_division_by_box_containing_zero_fails_closed():
 
 @pytest.mark.parametrize("make,opname", [
     (lambda y: ca.erf(y), "ERF"),
-    (lambda y: ca.asin(y), "ASIN"),
-    (lambda y: ca.acos(y) + y, "ACOS"),
+    (lambda y: ca.asinh(y), "ASINH"),
+    (lambda y: ca.acosh(y) + y, "ACOSH"),
     (lambda y: ca.fmin(y, 1.0), "FMIN"),
-    (lambda y: ca.atan2(y, 2 * y), "ATAN2"),
+    (lambda y: ca.fmod(y, 2 * y), "FMOD"),
     (lambda y: ca.floor(y), "FLOOR"),
     (lambda y: ca.if_else(y > 0, y, -y), "LT"),
 ])
@@ -321,7 +325,7 @@ inputs: [u]
 parameters: {k: 0.5}
 f:
   - sin(a) * cos(b) + tan(k * a) + exp(-a**2) + log(2 + b) + sqrt(3 + a) - (sin(1) + tan(0.5) + exp(-1) + log(2) + sqrt(4))
-  - tanh(a) + sinh(k * b) - cosh(k * a) + atan(a * b) + a**b - a**2.5 / (1 + b**2) + 1 - 1
+  - tanh(a) + sinh(k * b) - cosh(k * a) + atan(a * b) + a**b - a**2.5 / (1 + b**2) + 1 - 1 + asin(k * b) - acos(b / 2) + atan2(b, a) * atan2(a, -b - 2)
 g:
   - [0]
   - [1]
@@ -423,3 +427,67 @@ def test_schedule_groups_share_calls():
     assert [g.stop - g.start for g in ce.schedule.groups] == [6, 6] and ce.levelled
     chain = CompiledExpr(ca.sin(ca.cos(x[0]) * x[1]), x, "chain")  # cos, mul, sin: one per level
     assert len(chain.schedule.groups) == 3 and not chain.levelled
+
+
+# ------------------------------------------------------------ atan2's cut
+
+
+def test_atan2_is_enclosed_within_pi_on_its_cut_and_fails_closed_at_the_origin():
+    x = ca.SX.sym("x", 2)  # atan2(x_1, x_0): x_0 the abscissa
+    ce = CompiledExpr(ca.atan2(x[1], x[0]), x)
+    lo = torch.tensor([[-2.0, 0.0], [-2.0, -1.0], [-1.0, -1.0], [1.0, -1.0], [-2.0, 1e-300]], dtype=F64)
+    hi = torch.tensor([[-1.0, 1.0], [-1.0, -0.0], [1.0, 1.0], [2.0, 1.0], [-1.0, 1.0]], dtype=F64)
+    r = ce.interval(Interval(lo, hi))
+    pi_up = math.nextafter(math.pi, math.inf)
+    assert r.lo[:2, 0, 0].tolist() == [-pi_up, -pi_up] and r.hi[:2, 0, 0].tolist() == [pi_up, pi_up]  # on the cut
+    assert r.lo[2, 0, 0] == -math.inf and r.hi[2, 0, 0] == math.inf  # around the origin: undefined there
+    assert -math.pi / 4 - 1e-12 < r.lo[3, 0, 0] < -math.pi / 4 and math.pi / 4 < r.hi[3, 0, 0] < math.pi / 4 + 1e-12
+    assert r.hi[4, 0, 0] == pi_up and r.lo[4, 0, 0] > 0  # just above the cut: up to pi, not beyond
+    assert ce.jumps(Interval(lo, hi)).tolist() == [True, True, True, False, False]
+
+
+ATAN2_SYSTEM = """
+name: bearing
+states: [a, b]
+inputs: [u]
+f:
+  - 1 - a + 0.5 * asin(b / 4)
+  - atan2(b, a) - acos(b / 4) + acos(0)
+g:
+  - [0]
+  - [1]
+equilibrium:
+  x: [1, 0]
+domain:
+  a: [-2, 2]
+  b: [-2, 2]
+"""
+
+
+def test_a_system_with_atan2_encloses_f_and_fails_its_derivatives_closed_on_the_cut():
+    from ccmcert.model.spec import loads_system
+
+    spec = loads_system(ATAN2_SYSTEM)
+    dyn = spec.plant
+    assert not dyn.smooth  # f jumps across the cut: no mean value form rests on d2f/dx2
+    x = spec.x
+    f_fn = ca.Function("f", [x], [ca.densify(spec.f)])
+    j_fn = ca.Function("J", [x], [ca.densify(ca.jacobian(spec.f, x))])
+    rng = np.random.default_rng(5)
+    dom = np.array(spec.domain)
+    X = sample_in(dom, 30, rng)
+    np.testing.assert_allclose(dyn.f(torch.tensor(X, dtype=F64)).numpy(), casadi_eval(f_fn, X)[:, :, 0], rtol=RTOL, atol=ATOL)
+    blo, bhi = random_boxes(dom, 40, rng, 0.3)
+    box = Interval(torch.tensor(blo, dtype=F64), torch.tensor(bhi, dtype=F64))
+    P = points_in_boxes(blo, bhi, 7, rng)
+    flat = P.reshape(-1, 2)
+    assert_encloses(dyn.f_box(box), casadi_eval(f_fn, flat)[:, :, 0].reshape(40, 7, 2), P, "f")
+    J = dyn.jacobian_box(box)
+    assert_encloses(J, casadi_eval(j_fn, flat).reshape(40, 7, 2, 2), P, "df/dx")
+    cut = (blo[:, 0] <= 0) & (blo[:, 1] <= 0) & (bhi[:, 1] >= 0)
+    assert cut.any() and (~cut).any()
+    whole = torch.isinf(J.lo).all(-1).all(-1) & torch.isinf(J.hi).all(-1).all(-1)
+    np.testing.assert_array_equal(whole.numpy(), cut)
+    H = dyn.hessian_box(box)
+    assert bool(torch.isinf(H.lo[torch.tensor(cut)]).all()) and bool(torch.isfinite(H.lo[torch.tensor(~cut)]).any())
+

@@ -62,6 +62,8 @@ UNARY = {
     "tanh": (iv.tanh, mpmath.tanh), "atan": (iv.atan, mpmath.atan), "sinh": (iv.sinh, mpmath.sinh),
     "cosh": (iv.cosh, mpmath.cosh), "fabs": (iv.fabs, abs), "sin": (iv.sin, mpmath.sin), "cos": (iv.cos, mpmath.cos),
     "tan": (iv.tan, mpmath.tan), "inv": (iv.inv, lambda x: 1 / x if x != 0 else None),
+    "asin": (iv.asin, lambda x: mpmath.asin(x) if abs(x) <= 1 else None),
+    "acos": (iv.acos, lambda x: mpmath.acos(x) if abs(x) <= 1 else None),
     "powi3": (lambda a: iv.powi(a, 3), lambda x: x**3), "powi4": (lambda a: iv.powi(a, 4), lambda x: x**4),
     "powi-2": (lambda a: iv.powi(a, -2), lambda x: x**-2 if x != 0 else None),
     "powc0.5": (lambda a: iv.powc(a, 0.5), lambda x: mpmath.sqrt(x) if x >= 0 else None),
@@ -95,7 +97,8 @@ def test_every_unary_rule_encloses_far_points_of_unbounded_inputs(name):
 
 @pytest.mark.parametrize("name,rule,fn", [("add", iv.add, lambda x, y: x + y), ("sub", iv.sub, lambda x, y: x - y),
                                           ("mul", iv.mul, lambda x, y: x * y),
-                                          ("div", iv.div, lambda x, y: x / y if y != 0 else None)])
+                                          ("div", iv.div, lambda x, y: x / y if y != 0 else None),
+                                          ("atan2", iv.atan2, lambda y, x: None if x == y == 0 else mpmath.atan2(y, x))])
 def test_every_binary_rule_encloses_far_points_of_unbounded_inputs(name, rule, fn):
     pairs = unbounded_intervals() + [(-2.0, 3.0), (0.0, 0.0), (1.0, 4.0)]
     A = [(a, b) for a in pairs for b in pairs]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from fractions import Fraction
 
+import mpmath
 import pytest
 import torch
 from hypothesis import HealthCheck, assume, given, settings
@@ -431,6 +432,115 @@ def test_tanh(pairs, ts):
 @given(scalar_intervals(-1e6, 1e6), fractions01())
 def test_atan(pairs, ts):
     check_unary(iv.atan, pairs, ts, lambda x: math.atan(x), "atan")
+
+
+# asin, acos and atan2 against mpmath at 40 digits: the ends of their ranges, pi/2 and pi, lie
+# between floats, and the C library's value (a float) would not show a clamp that cuts them.
+PI_UP, HALF_PI_UP = math.nextafter(PI, INF), math.nextafter(PI / 2, INF)
+
+
+def _mp(fn, *args):
+    with mpmath.workdps(40):
+        return fn(*[mpmath.mpf(a) for a in args])
+
+
+def _asin(x):
+    return UNDEF if abs(x) > 1 else _mp(mpmath.asin, x)
+
+
+def _acos(x):
+    return UNDEF if abs(x) > 1 else _mp(mpmath.acos, x)
+
+
+def _atan2(y, x):
+    return UNDEF if x == 0 and y == 0 else _mp(mpmath.atan2, y, x)
+
+
+OUTSIDE_ONE = (0.0, -0.0, 1.0, -1.0, math.nextafter(1.0, 2.0), math.nextafter(-1.0, -2.0), 0.5, -0.5)
+
+
+@SETTINGS
+@given(st.one_of(scalar_intervals(-1.0, 1.0), scalar_intervals(-3.0, 3.0, specials=OUTSIDE_ONE)), fractions01())
+def test_asin_acos(pairs, ts):
+    ra = check_unary(iv.asin, pairs, ts, _asin, "asin")
+    rc = check_unary(iv.acos, pairs, ts, _acos, "acos")
+    for i, (lo, hi) in enumerate(pairs):
+        if lo < -1 or hi > 1:  # undefined at some point of the interval: fails closed
+            for r in (ra, rc):
+                assert r.lo[i] == -INF and r.hi[i] == INF
+        else:
+            assert -HALF_PI_UP <= ra.lo[i] <= ra.hi[i] <= HALF_PI_UP
+            assert 0.0 <= rc.lo[i] <= rc.hi[i] <= PI_UP
+
+
+def test_asin_acos_at_the_ends_of_their_domain():
+    r = iv.asin(Interval(T([-1.0, 1.0, -1.0]), T([-1.0, 1.0, 1.0])))
+    c = iv.acos(Interval(T([-1.0, 1.0, -1.0]), T([-1.0, 1.0, 1.0])))
+    for i, v in enumerate([-1.0, 1.0]):  # -pi/2 and pi/2, pi and 0, at 40 digits
+        assert float(r.lo[i]) <= _asin(v) <= float(r.hi[i]) and float(c.lo[i]) <= _acos(v) <= float(c.hi[i])
+    assert float(r.lo[2]) == -HALF_PI_UP and float(r.hi[2]) == HALF_PI_UP  # clamped to the range, not cut
+    assert float(c.lo[2]) == 0.0 and float(c.hi[2]) == PI_UP
+    bad = iv.asin(Interval(T([math.nextafter(1.0, 2.0), -INF]), T([2.0, 0.0])))
+    assert bool((bad.lo == -INF).all() and (bad.hi == INF).all())
+
+
+def _check_atan2_range(r: Interval, py, px):
+    for i, ((yl, yh), (xl, xh)) in enumerate(zip(py, px)):
+        lo, hi = float(r.lo[i]), float(r.hi[i])
+        if xl <= 0 and yl <= 0 <= yh and xh >= 0:  # the origin, where atan2 is undefined
+            assert (lo, hi) == (-INF, INF)
+        elif xl <= 0 and yl <= 0 <= yh:  # the cut x <= 0, y = 0, across which it jumps
+            assert (lo, hi) == (-PI_UP, PI_UP)
+        else:
+            assert -PI_UP <= lo <= hi <= PI_UP
+
+
+@SETTINGS
+@given(st.data())
+def test_atan2(data):
+    """Random boxes: zeros and tiny numbers at the ends put them on the axes, on the cut and
+    just beside it."""
+    n = data.draw(st.integers(1, 5))
+    py = data.draw(scalar_intervals(-10.0, 10.0, size=n))
+    px = data.draw(scalar_intervals(-10.0, 10.0, size=n))
+    r = check_binary(iv.atan2, py, px, data.draw(fractions01(4)), data.draw(fractions01(4)), _atan2, "atan2")
+    _check_atan2_range(r, py, px)
+
+
+ATAN2_BOXES = [  # (y, x): beside the cut, on it, on the quadrants' edges, with an edge through pi/2
+    ((5e-324, 1.0), (-1e300, -1.0)), ((-1.0, -5e-324), (-1e300, -1.0)), ((0.0, 1.0), (-2.0, -1.0)),
+    ((-1.0, -0.0), (-2.0, -1.0)), ((0.0, 0.0), (-3.0, -3.0)), ((-0.0, -0.0), (-3.0, -3.0)),
+    ((-1.0, 1.0), (-2.0, 0.0)), ((-1.0, 1.0), (0.0, 2.0)), ((0.0, 1.0), (1.0, 2.0)), ((-1.0, 0.0), (1.0, 2.0)),
+    ((1.0, 2.0), (-1.0, 1.0)), ((-2.0, -1.0), (-1.0, 1.0)), ((1.0, 1.0), (0.0, 0.0)), ((-1.0, -1.0), (-0.0, -0.0)),
+    ((5e-324, 5e-324), (1.0, 2.0)), ((1e-300, 1e300), (-1e300, -1e-300)), ((-1e-300, -1e-300), (-1e300, -1e300)),
+    ((1.0, INF), (1.0, INF)), ((1.0, 2.0), (-INF, -1.0)), ((-INF, -1.0), (-INF, INF)), ((-INF, INF), (1.0, INF)),
+]
+
+
+def test_atan2_beside_and_on_the_cut_and_on_the_axes():
+    py, px = [b[0] for b in ATAN2_BOXES], [b[1] for b in ATAN2_BOXES]
+    r = iv.atan2(to_interval(py), to_interval(px))
+    ts = [0.0, 1.0, 0.5, 0.25, 0.999]
+    for i, ((yl, yh), (xl, xh)) in enumerate(ATAN2_BOXES):
+        ys = [min(max(v, -1e300), 1e300) for v in inside_points(max(yl, -1e300), min(yh, 1e300), ts)]
+        xs = [min(max(v, -1e300), 1e300) for v in inside_points(max(xl, -1e300), min(xh, 1e300), ts)]
+        for y in ys:
+            for x in xs:
+                assert_encloses(r, i, _atan2(y, x), f"atan2({y!r}, {x!r}) on [{yl}, {yh}] x [{xl}, {xh}]")
+    _check_atan2_range(r, py, px)
+    # the tight cases: beside the cut from above up to pi (its float above), never beyond
+    assert float(r.hi[0]) == PI_UP and float(r.lo[0]) > 0 and float(r.lo[1]) == -PI_UP and float(r.hi[1]) < 0
+    assert -1e-299 < float(r.lo[14]) <= 0 < float(r.hi[14]) < 1e-299  # atan2(5e-324, x) for x in [1, 2]: a subnormal
+
+
+def test_atan2_is_elementwise_on_any_shape():
+    gen = torch.Generator().manual_seed(0)
+    lo_y, lo_x = torch.randn(3, 4, 2, generator=gen, dtype=F64), torch.randn(3, 4, 2, generator=gen, dtype=F64)
+    y, x = Interval(lo_y, lo_y + 0.1), Interval(lo_x, lo_x + 0.1)
+    r = iv.atan2(y, x)
+    flat = iv.atan2(Interval(y.lo.flatten(), y.hi.flatten()), Interval(x.lo.flatten(), x.hi.flatten()))
+    assert r.lo.shape == (3, 4, 2)
+    assert torch.equal(r.lo.flatten(), flat.lo) and torch.equal(r.hi.flatten(), flat.hi)
 
 
 def _sinh(x):

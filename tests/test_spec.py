@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from pathlib import Path
 
 import casadi as ca
@@ -111,8 +112,9 @@ def value(expr: ca.SX, x: float) -> float:
 
 @pytest.mark.parametrize("src", [
     "__import__('os')", "__import__('os').system('true')", "x.real", "(lambda: 1)()", "lambda x: x",
-    "x[0]", "[x][0]", "x < 1", "x == x", "1 < x < 2", "x ^ 2", "exp2(x)", "erf(x)", "asin(x)", "y", "x + y",
-    "sin(x=1)", "sin(x, x)", "sin()", "'abc'", "b'x'", "x if x else 1", "(x := 1)", "[x]", "(x, x)", "{x}",
+    "x[0]", "[x][0]", "x < 1", "x == x", "1 < x < 2", "x ^ 2", "exp2(x)", "erf(x)", "asinh(x)", "y", "x + y",
+    "sin(x=1)", "sin(x, x)", "sin()", "atan2(x)", "atan2(x, x, x)", "atan2(y=x, x=x)", "asin(x, x)",
+    "asin(2)", "acos(-1 - k)", "atan2(0, 0)", "atan2(0 * x, k - 2)", "atan2(-0.0, 0)", "'abc'", "b'x'", "x if x else 1", "(x := 1)", "[x]", "(x, x)", "{x}",
     "x and x", "not x", "~x", "x // 2", "x % 2", "x @ x", "x << 1", "f'{x}'", "sin", "x.__class__",
     "getattr(x, 'real')", "True", "None", "...", "1j", "", "   ", "x +", "sin(x", "*x", "open('f')",
 ])
@@ -141,20 +143,38 @@ def test_parse_expr_rejects_non_expressions(bad):
 
 
 REFERENCE = {"sin": math.sin, "cos": math.cos, "tan": math.tan, "exp": math.exp, "log": math.log,
-             "sqrt": math.sqrt, "tanh": math.tanh, "sinh": math.sinh, "cosh": math.cosh, "atan": math.atan}
+             "sqrt": math.sqrt, "tanh": math.tanh, "sinh": math.sinh, "cosh": math.cosh, "atan": math.atan,
+             "asin": math.asin, "acos": math.acos}
+REFERENCE_2 = {"atan2": math.atan2}  # the functions of two arguments
+INSIDE = {"asin": (0.3, 0.7), "acos": (0.3, 0.7)}  # points of their domain [-1, 1]
 
 
 def test_whitelist_is_the_documented_one():
-    assert set(spec_mod.FUNCTIONS) == set(REFERENCE)
+    assert set(spec_mod.FUNCTIONS) == set(REFERENCE) | set(REFERENCE_2)
 
 
 @pytest.mark.parametrize("fname", sorted(REFERENCE))
 def test_parse_expr_accepts_whitelisted_function(fname):
-    for x in (0.3, 1.7):
+    for x in INSIDE.get(fname, (0.3, 1.7)):
         e = parse_expr(f"{fname}(x)", NAMES, "p", "k")
         assert value(e, x) == pytest.approx(REFERENCE[fname](x), rel=1e-14)
         e2 = parse_expr(f"2 * {fname}(k * x / 2) + 1", NAMES, "p", "k")
         assert value(e2, x) == pytest.approx(2 * REFERENCE[fname](x) + 1, rel=1e-14)
+
+
+def test_parse_expr_accepts_atan2_of_two_arguments():
+    for x in (0.3, -1.7):
+        for src, want in (("atan2(x, k)", math.atan2(x, 2)), ("atan2(-k, x)", math.atan2(-2, x)),
+                          ("2 * atan2(k * x / 2, -x) + 1", 2 * math.atan2(x, -x) + 1)):
+            assert value(parse_expr(src, NAMES, "p", "k"), x) == pytest.approx(want, rel=1e-14)
+
+
+@pytest.mark.parametrize("src,arity", [("atan2(x)", "two arguments"), ("atan2(x, x, k)", "two arguments"),
+                                       ("asin(x, k)", "one argument"), ("acos()", "one argument")])
+def test_a_call_with_the_wrong_number_of_arguments_names_the_arity(src, arity):
+    fname = src.split("(")[0]
+    with pytest.raises(SpecError, match=re.escape(f"{fname}() takes exactly {arity}")):
+        parse_expr(src, NAMES, "p", "k")
 
 
 @pytest.mark.parametrize("src,fn", [
@@ -237,6 +257,9 @@ def test_other_validation_errors():
     raises_key(variant(lambda d: d.update(g=[[0, 1], [1, 0]])), "g[0]")
     raises_key(variant(lambda d: d.update(states=["theta", "theta"])), "states[1]", "duplicate")
     raises_key(variant(lambda d: d.update(states=["sin", "omega"])), "states[0]")
+    for name in ("asin", "acos", "atan2"):
+        raises_key(variant(lambda d: d.update(states=["theta", name])), "states[1]", "not a usable name")
+        raises_key(variant(lambda d: d["parameters"].update({name: 1.0})), f"parameters.{name}")
     raises_key(variant(lambda d: d.update(inputs=["omega"])), "inputs")
     raises_key(variant(lambda d: d["parameters"].update(sin=1.0)), "parameters.sin")
     raises_key(variant(lambda d: d.update(f=["omega", "theta + q"])), "f[1]", "unknown symbol")

@@ -331,7 +331,7 @@ def test_rounded_brackets_every_rational(q):
     assert near in (down, up)
 
 
-FUNCTIONS = ["sin", "cos", "tan", "atan", "tanh", "sinh", "cosh", "exp", "log", "sqrt"]
+FUNCTIONS = ["sin", "cos", "tan", "atan", "tanh", "sinh", "cosh", "exp", "log", "sqrt", "asin", "acos"]
 
 
 @settings(max_examples=120, deadline=None)
@@ -348,6 +348,10 @@ def test_every_function_is_enclosed_at_exact_and_at_dyadic_arguments(arg, fn, ca
         x = _mp_eval(arg)
         if fn == "tan" and abs(mpmath.cos(x)) < mpmath.mpf(10) ** -30:
             return
+        if fn in ("asin", "acos") and abs(x) > 1:  # no real value: refused
+            with pytest.raises(SpecError):
+                exact_value(f"{fn}({arg})", {}, "t.yaml", "k")
+            return
         want = getattr(mpmath, fn)(x)
         text = f"{fn}({arg})"
         if cancel and abs(want) < 1e300:  # the literal is the decimal repr(float(want)), exactly
@@ -360,6 +364,48 @@ def test_every_function_is_enclosed_at_exact_and_at_dyadic_arguments(arg, fn, ca
         lo, hi = (v, v) if isinstance(v, Fraction) else endpoints(v)
         assert mpmath.mpf(lo.numerator) / lo.denominator <= want <= mpmath.mpf(hi.numerator) / hi.denominator, text
         assert mpmath.mpf(rounded(v, Toward.DOWN)) <= want <= mpmath.mpf(rounded(v, Toward.UP))
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.one_of(st.floats(min_value=1e-6, max_value=1e6).map(repr),
+                 st.tuples(st.integers(1, 2**20), st.integers(0, 140)).map(lambda t: f"{t[0]}/2**{t[1]}"), st.just("0")),
+       st.one_of(st.floats(min_value=1e-6, max_value=1e6).map(repr), st.just("0")),
+       st.sampled_from(["", "-"]), st.sampled_from(["", "-"]))
+def test_atan2_is_enclosed_on_every_side_of_its_cut(y, x, sy, sx):
+    """atan2(y, x) at the corners of its arguments' enclosures off the cut x <= 0, y = 0; pi where
+    y is exactly 0 and x < 0; refused at the origin."""
+    from ccmcert.system.exact import endpoints, exact_value
+
+    text = f"atan2({sy}{y}, {sx}{x})"
+    with mpmath.workdps(3000):
+        yv, xv = _mp_eval(f"{sy}{y}"), _mp_eval(f"{sx}{x}")
+        if yv == 0 and xv == 0:
+            with pytest.raises(SpecError):
+                exact_value(text, {}, "t.yaml", "k")
+            return
+        want = mpmath.atan2(yv, xv)
+        v = exact_value(text, {}, "t.yaml", "k")
+        lo, hi = (v, v) if isinstance(v, Fraction) else endpoints(v)
+        assert mpmath.mpf(lo.numerator) / lo.denominator <= want <= mpmath.mpf(hi.numerator) / hi.denominator, text
+        assert mpmath.mpf(rounded(v, Toward.DOWN)) <= want <= mpmath.mpf(rounded(v, Toward.UP))
+
+
+@pytest.mark.parametrize("text", ["atan2(1 - 1, -2)", "atan2(0, -1)", "acos(-1)", "2 * asin(1)"])
+def test_atan2_on_its_cut_and_the_ends_of_asin_and_acos_are_pi(text):
+    from ccmcert.system.exact import exact_value
+
+    v = exact_value(text, {}, "t.yaml", "k")
+    with mpmath.workdps(100):
+        assert rounded(v, Toward.DOWN) <= mpmath.pi <= rounded(v, Toward.UP)
+        assert rounded(v, Toward.DOWN) == math.pi and rounded(v, Toward.UP) == math.nextafter(math.pi, math.inf)
+
+
+@pytest.mark.parametrize("text", ["asin(1 + 2**-60)", "acos(-1 - 1e-300)", "atan2(0, 0)", "atan2(sin(pi), -1)"])
+def test_asin_acos_beyond_one_and_atan2_at_the_origin_or_unresolved_cut_are_refused(text):
+    from ccmcert.system.exact import exact_value
+
+    with pytest.raises(SpecError, match="no real value"):
+        exact_value(text, {}, "t.yaml", "k")
 
 
 @pytest.mark.parametrize("expr, want", [
@@ -400,7 +446,7 @@ def _mp_eval(expr: str):
         if isinstance(node, _ast.UnaryOp):
             return -ev(node.operand)
         if isinstance(node, _ast.Call):
-            return getattr(mpmath, node.func.id)(ev(node.args[0]))
+            return getattr(mpmath, node.func.id)(*[ev(a) for a in node.args])
         a, b = ev(node.left), ev(node.right)
         ops = {_ast.Add: lambda: a + b, _ast.Sub: lambda: a - b, _ast.Mult: lambda: a * b, _ast.Div: lambda: a / b,
                _ast.Pow: lambda: a ** b}

@@ -224,6 +224,58 @@ def atan(a: Interval) -> Interval:
     return _monotone_inc(torch.atan, a)
 
 
+# pi and pi/2 rounded up (math.pi is the float below pi): the ends of the ranges of asin, acos
+# and atan2, which a clamp may not cut.
+_PI_UP = math.nextafter(math.pi, math.inf)
+_HALF_PI_UP = math.nextafter(0.5 * math.pi, math.inf)
+
+
+def asin(a: Interval) -> Interval:
+    """Increasing on [-1, 1], its range [-pi/2, pi/2]; the whole line unless a lies in [-1, 1]
+    (undefined beyond: fails closed as sqrt and log do)."""
+    r = _monotone_inc(torch.asin, a)
+    r = Interval(torch.clamp(r.lo, min=-_HALF_PI_UP), torch.clamp(r.hi, max=_HALF_PI_UP))
+    return _fail_where((a.lo < -1.0) | (a.hi > 1.0), r)
+
+
+def acos(a: Interval) -> Interval:
+    """Decreasing on [-1, 1], its range [0, pi]; the whole line unless a lies in [-1, 1]."""
+    r = outward(torch.acos(a.hi), torch.acos(a.lo))
+    r = Interval(torch.clamp(r.lo, min=0.0), torch.clamp(r.hi, max=_PI_UP))
+    return _fail_where((a.lo < -1.0) | (a.hi > 1.0), r)
+
+
+def atan2_cut(y: Interval, x: Interval) -> Tensor:
+    """Where the box [x] x [y] meets atan2's cut {x <= 0, y = 0} (the origin included), across
+    which atan2(y, x) jumps between -pi and pi."""
+    return (x.lo <= 0) & (y.lo <= 0) & (y.hi >= 0)
+
+
+def atan2(y: Interval, x: Interval) -> Interval:
+    """atan2(y, x), the angle of the point (x, y) in (-pi, pi], over the box [x] x [y].
+
+    Off the cut {x <= 0, y = 0} (`atan2_cut`), which holds the origin, the angle is continuous
+    and its gradient (-y, x) / (x^2 + y^2) never vanishes, so its extrema over the box lie on the
+    box's edges. Along an edge, a segment p + t d that does not meet the cut, the angle is
+    continuous with d(angle)/dt = (p x d) / |p + t d|^2, of the one sign of the cross product
+    p x d (0 on a ray from the origin): monotone, extremal at the edge's ends. So the min and max
+    over the box are those over its four corners, evaluated in float64 and widened outward. An
+    infinite end is the limit of finite ones: the corners' angles tend to torch's atan2 at the
+    infinite corners (atan2(inf, inf) = pi/4 is the angle of (R, R) for every R), so the enclosure
+    holds for unbounded boxes too.
+
+    On a box meeting the cut, [-pi, pi] rounded up (the angle is defined but jumps there); on a
+    box containing the origin, where atan2(0, 0) is undefined, the whole line (fails closed)."""
+    corners = [torch.atan2(yv, xv) for yv in (y.lo, y.hi) for xv in (x.lo, x.hi)]
+    lo = torch.minimum(torch.minimum(corners[0], corners[1]), torch.minimum(corners[2], corners[3]))
+    hi = torch.maximum(torch.maximum(corners[0], corners[1]), torch.maximum(corners[2], corners[3]))
+    r = outward(lo, hi)
+    cut = atan2_cut(y, x)
+    lo = torch.where(cut, -_PI_UP, torch.clamp(r.lo, min=-_PI_UP))
+    hi = torch.where(cut, _PI_UP, torch.clamp(r.hi, max=_PI_UP))
+    return _fail_where(cut & (x.hi >= 0), Interval(lo, hi))
+
+
 def sinh(a: Interval) -> Interval:
     return _monotone_inc(torch.sinh, a)
 

@@ -36,6 +36,9 @@ class OpRule:
     torch: Callable
     interval: Callable
     exact: Callable  # on mpmath numbers at high precision; None where undefined (ccmcert.system.expressions)
+    # Where over the argument intervals the operation may jump (atan2 across its cut): (B,) bool. The
+    # derivative CasADi takes of it misses the jump (`CompiledExpr.jumps`). None: continuous where defined.
+    jump: Callable | None = None
 
 
 def _defined(fn):
@@ -69,6 +72,18 @@ def _mp_log(a):
 
 def _mp_sqrt(a):
     return None if a < 0 else mpmath.sqrt(a)
+
+
+def _mp_asin(a):
+    return None if abs(a) > 1 else mpmath.asin(a)
+
+
+def _mp_acos(a):
+    return None if abs(a) > 1 else mpmath.acos(a)
+
+
+def _mp_atan2(y, x):
+    return None if x == 0 and y == 0 else mpmath.atan2(y, x)
 
 
 def _mp_sign(a):
@@ -106,6 +121,9 @@ OPS: dict[int, OpRule] = {
     ca.OP_SINH: OpRule("sinh", 1, torch.sinh, iv.sinh, _defined(mpmath.sinh)),
     ca.OP_COSH: OpRule("cosh", 1, torch.cosh, iv.cosh, _defined(mpmath.cosh)),
     ca.OP_ATAN: OpRule("atan", 1, torch.atan, iv.atan, _defined(mpmath.atan)),
+    ca.OP_ASIN: OpRule("asin", 1, torch.asin, iv.asin, _defined(_mp_asin)),
+    ca.OP_ACOS: OpRule("acos", 1, torch.acos, iv.acos, _defined(_mp_acos)),
+    ca.OP_ATAN2: OpRule("atan2", 2, torch.atan2, iv.atan2, _defined(_mp_atan2), iv.atan2_cut),  # atan2(y, x): y first
     ca.OP_FABS: OpRule("fabs", 1, torch.abs, iv.fabs, _defined(abs)),
     ca.OP_SIGN: OpRule("sign", 1, torch.sign, iv.sign, _defined(_mp_sign)),
 }
@@ -247,11 +265,37 @@ class CompiledExpr:
         n_ops = sum(1 for ins in self._program if ins[0] == "op")
         self.levelled = n_ops == 0 or 4 * len(self.schedule.groups) + 8 < 3 * n_ops
         self._constants = {}  # the schedule's constants in each dtype asked for
+        # whether an operation may jump somewhere (OpRule.jump: atan2), so that `jumps` has work to do
+        self.may_jump = any(ins[2].jump is not None for ins in self._program if ins[0] == "op")
 
     @property
     def op_names(self) -> frozenset[str]:
         """The names of the operations the expression uses."""
         return frozenset(ins[2].name for ins in self._program if ins[0] == "op")
+
+    def jumps(self, box: Interval) -> Tensor:
+        """(B,) bool: where over the boxes (B, n) an operation of the expression may meet its jump
+        (OpRule.jump: atan2 on its cut), its arguments enclosed by the interval rules. CasADi's
+        derivative of such an operation is continuous across the jump (d atan2 = (x dy - y dx) /
+        (x^2 + y^2)): no enclosure of the expression's derivatives says how the expression varies
+        over such a box (ccmcert.system.plant fails them closed there)."""
+        B = box.lo.shape[0]
+        found = torch.zeros(B, dtype=torch.bool)
+        if not self.may_jump:
+            return found
+        cols = [Interval(box.lo[:, i], box.hi[:, i]) for i in range(self.n)]
+
+        def const(c: float) -> Interval:
+            t = torch.full((B,), c, dtype=box.lo.dtype)
+            return Interval(t, t)
+
+        def apply(rule: OpRule, args: list) -> Interval:
+            if rule.jump is not None:
+                found.logical_or_(rule.jump(*args))
+            return rule.interval(*args)
+
+        self._run(cols, const, apply)
+        return found
 
     def _run(self, inputs: list, make_const, apply) -> list:
         """The instructions one by one (the mpmath evaluation, and the torch evaluation of a

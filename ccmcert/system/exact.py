@@ -14,11 +14,14 @@ The arithmetic (+ - * /, integer powers) is mpmath.iv's, outward-rounded. Its el
 functions are not trusted: mpmath.iv.exp and iv.log round a point value computed with a few
 guard bits, which an independent review found to miss the true value by about 1e-70 at 60
 digits (cosh(2**-120) enclosed as [1, 1]). So every function is evaluated here: the monotone
-ones (exp, log, sqrt, sinh, tanh, atan; cosh on each side of 0) at their end points with
-mpmath at 30 more digits, and sin, cos and tan by mpmath.iv; every result is then widened by
-10^-(digits - 5) of its magnitude (mpmath's functions are accurate to a few units of the
-working precision: the slack is 10^35 of them), and, for the functions with a zero (log, sqrt,
-sinh, tanh, atan, sin, cos, tan), by 10^-(digits - 5) times (1 + |argument|) in absolute terms.
+ones (exp, log, sqrt, sinh, tanh, atan, asin; acos, decreasing; cosh on each side of 0) at
+their end points with mpmath at 30 more digits, atan2(y, x) at the corners of the box of its
+two arguments (off its cut x <= 0, y = 0), and sin, cos and tan by mpmath.iv; every result is
+then widened by 10^-(digits - 5) of its magnitude (mpmath's functions are accurate to a few
+units of the working precision: the slack is 10^35 of them), and, for the functions with a
+zero (log, sqrt, sinh, tanh, atan, asin, acos, atan2, sin, cos, tan), by 10^-(digits - 5)
+times (1 + |argument|) in absolute terms (for atan2, the largest end point of the two). asin
+and acos of an argument not within [-1, 1] are refused.
 """
 
 from __future__ import annotations
@@ -228,7 +231,8 @@ def _interval(node: ast.AST, values: dict, digits: int) -> Interval:
             return _interval_power(a, node.right, values, digits)
         b = _interval(node.right, values, digits)
         return _checked(_OPS[type(node.op)](a, b))
-    return _call(node.func.id, _interval(node.args[0], values, digits), digits)
+    args = [_interval(a, values, digits) for a in node.args]  # atan2 has two, the others one
+    return _atan2(*args, digits) if node.func.id == "atan2" else _call(node.func.id, args[0], digits)
 
 
 def _of(q: Fraction) -> Interval:
@@ -269,21 +273,44 @@ def _positive(v: Interval) -> bool:
 
 
 _INCREASING = {"exp": mpmath.exp, "log": mpmath.log, "sqrt": mpmath.sqrt, "sinh": mpmath.sinh,
-               "tanh": mpmath.tanh, "atan": mpmath.atan}
-_WITH_A_ZERO = {"log", "sqrt", "sinh", "tanh", "atan", "sin", "cos", "tan"}
+               "tanh": mpmath.tanh, "atan": mpmath.atan, "asin": mpmath.asin}
+_DECREASING = {"acos": mpmath.acos}
+_ON_UNIT_INTERVAL = {"asin", "acos"}  # defined on [-1, 1] only
+_WITH_A_ZERO = {"log", "sqrt", "sinh", "tanh", "atan", "asin", "acos", "atan2", "sin", "cos", "tan"}
+
+
+def _precision(*args: Interval, digits: int) -> int:
+    """Bits that hold the arguments' end points exactly (a parameter's may have more than this
+    evaluation's) and 30 digits more than the evaluation's."""
+    bits = max([e[3] for a in args for e in a._mpi_ if _is_finite(e)] + [0]) + 16
+    return max(bits, int((digits + 30) * 3.33))
+
+
+def _widened(name: str, f_lo, f_hi, magnitude, digits: int) -> Interval:
+    """[f_lo, f_hi] widened by 10^-(digits - 5) of its magnitude and, for a function with a zero,
+    by 10^-(digits - 5) (1 + magnitude of the arguments) (module docstring)."""
+    rel = mpmath.mpf(10) ** -(digits - 5)
+    slack = rel * (1 + magnitude) if name in _WITH_A_ZERO else 0
+    out_lo, out_hi = f_lo - abs(f_lo) * rel - slack, f_hi + abs(f_hi) * rel + slack
+    if name in ("exp", "cosh"):
+        out_lo = max(out_lo, mpmath.mpf(0))
+    if not (mpmath.isfinite(out_lo) and mpmath.isfinite(out_hi)):
+        raise _Unresolved
+    return iv.mpf([out_lo, out_hi])
 
 
 def _call(name: str, a: Interval, digits: int) -> Interval:
     """An enclosure of name(a) (module docstring: the functions are evaluated here, then widened)."""
     if name == "log" and not _positive(a) or name == "sqrt" and _sign(a._mpi_[0]) < 0:
         raise _Unresolved
-    # a precision that holds the end points' bits exactly (a parameter's may have more than this
-    # evaluation's) and 30 digits more than the evaluation's
-    bits = max([e[3] for e in a._mpi_ if _is_finite(e)] + [0]) + 16
-    with mpmath.workprec(max(bits, int((digits + 30) * 3.33))):
+    with mpmath.workprec(_precision(a, digits=digits)):
         lo, hi = (mpmath.mpf(e) for e in a._mpi_)  # exact: no end point is rounded
+        if name in _ON_UNIT_INTERVAL and not (-1 <= lo and hi <= 1):
+            raise _Unresolved  # no real value beyond [-1, 1]
         if name in _INCREASING:
             f_lo, f_hi = _INCREASING[name](lo), _INCREASING[name](hi)
+        elif name in _DECREASING:
+            f_lo, f_hi = _DECREASING[name](hi), _DECREASING[name](lo)
         elif name == "cosh":  # decreasing to 0, increasing after
             ends = (mpmath.cosh(lo), mpmath.cosh(hi))
             f_lo, f_hi = (mpmath.mpf(1) if lo <= 0 <= hi else min(ends)), max(ends)
@@ -292,11 +319,22 @@ def _call(name: str, a: Interval, digits: int) -> Interval:
             if not _finite(r):
                 raise _Unresolved
             f_lo, f_hi = (mpmath.mpf(e) for e in r._mpi_)
-        rel = mpmath.mpf(10) ** -(digits - 5)
-        slack = rel * (1 + max(abs(lo), abs(hi))) if name in _WITH_A_ZERO else 0
-        out_lo, out_hi = f_lo - abs(f_lo) * rel - slack, f_hi + abs(f_hi) * rel + slack
-        if name in ("exp", "cosh"):
-            out_lo = max(out_lo, mpmath.mpf(0))
-        if not (mpmath.isfinite(out_lo) and mpmath.isfinite(out_hi)):
-            raise _Unresolved
-        return iv.mpf([out_lo, out_hi])
+        return _widened(name, f_lo, f_hi, max(abs(lo), abs(hi)), digits)
+
+
+def _atan2(y: Interval, x: Interval, digits: int) -> Interval:
+    """An enclosure of atan2(y, x) over the box [x] x [y]. Off the cut {x <= 0, y = 0}, which
+    holds the origin, the extrema are at the box's corners (ccmcert.arith.interval.atan2 says
+    why): evaluated there, then widened. On the cut: pi where y is exactly 0 and x < 0 (the
+    value, atan2(0, x) for x < 0); _Unresolved elsewhere on it (the value may lie near -pi or
+    near pi, or at the origin not exist)."""
+    if not (_finite(y) and _finite(x)):
+        raise _Unresolved
+    (y_lo, y_hi), (x_lo, x_hi) = y._mpi_, x._mpi_
+    on_cut = _sign(x_lo) <= 0 and _contains_zero(y)
+    if on_cut and not (_sign(y_lo) == _sign(y_hi) == 0 and _sign(x_hi) < 0):
+        raise _Unresolved
+    with mpmath.workprec(_precision(y, x, digits=digits)):
+        ys, xs = [mpmath.mpf(e) for e in (y_lo, y_hi)], [mpmath.mpf(e) for e in (x_lo, x_hi)]  # exact
+        corners = [mpmath.pi] if on_cut else [mpmath.atan2(yv, xv) for yv in ys for xv in xs]
+        return _widened("atan2", min(corners), max(corners), max(abs(v) for v in ys + xs), digits)

@@ -2,7 +2,8 @@
 checked to be what the user wrote.
 
 Allowed: numbers, the names given (states and parameters), pi, e, + - * / **, unary minus,
-parentheses and the calls in FUNCTIONS; anything else is a SpecError naming the file and key.
+parentheses and the calls in FUNCTIONS (each with its ARITY of arguments); anything else is a
+SpecError naming the file and key.
 
 CasADi simplifies while it builds: `c1 * (c2 * x)` becomes `fl(c1 c2) * x`. That product can
 underflow to 0 or a subnormal, or lose digits, and then the expression every enclosure works
@@ -29,7 +30,10 @@ from ccmcert.errors import SpecError, shown
 FUNCTIONS = {
     "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp, "log": ca.log,
     "sqrt": ca.sqrt, "tanh": ca.tanh, "sinh": ca.sinh, "cosh": ca.cosh, "atan": ca.atan,
+    "asin": ca.asin, "acos": ca.acos, "atan2": ca.atan2,
 }
+ARITY = {"atan2": 2}  # the number of arguments of each function: 1 unless listed (atan2(y, x))
+_ARGUMENTS = {1: "one argument", 2: "two arguments"}
 CONSTANTS = {"pi": math.pi, "e": math.e}
 MAX_EXPR_CHARS = 20_000
 MAX_EXPONENT = 64  # |c| of a constant power x**c of a state-dependent base
@@ -144,9 +148,14 @@ class _Builder:
             fn_text = fname if fname else ast.unparse(node.func)
             raise self.error(f"function {shown(fn_text)} is not allowed in {shown(self.src)}; "
                              f"allowed: {', '.join(FUNCTIONS)}")
-        if node.keywords or len(node.args) != 1:
-            raise self.error(f"{fname}() takes exactly one argument in {shown(self.src)}")
-        return self.finite(FUNCTIONS[fname](self.build(node.args[0])), node)
+        arity = ARITY.get(fname, 1)
+        if node.keywords or len(node.args) != arity:
+            raise self.error(f"{fname}() takes exactly {_ARGUMENTS[arity]} in {shown(self.src)}")
+        args = [self.build(a) for a in node.args]
+        if fname == "atan2" and all(a.is_constant() and float(ca.evalf(a)) == 0 for a in args):
+            # CasADi folds it to 0; it has no value (no enclosure sees a folded constant)
+            raise self.error(f"{shown(ast.unparse(node))} in {shown(self.src)} is atan2(0, 0), which is undefined")
+        return self.finite(FUNCTIONS[fname](*args), node)
 
     def build(self, node: ast.AST) -> ca.SX:
         if isinstance(node, ast.Expression):
@@ -195,7 +204,7 @@ def parse_expr(text: Any, names: dict[str, Any], path: str, key: str) -> ca.SX:
 
 _MP_FUNCTIONS = {"sin": mpmath.sin, "cos": mpmath.cos, "tan": mpmath.tan, "exp": mpmath.exp, "log": mpmath.log,
                  "sqrt": mpmath.sqrt, "tanh": mpmath.tanh, "sinh": mpmath.sinh, "cosh": mpmath.cosh,
-                 "atan": mpmath.atan}
+                 "atan": mpmath.atan, "asin": mpmath.asin, "acos": mpmath.acos, "atan2": mpmath.atan2}
 
 
 class _Undefined(Exception):
@@ -224,11 +233,15 @@ def _exact(node: ast.AST, values: dict, states: frozenset, peak: list) -> tuple[
         if isinstance(node.op, ast.Pow) and ((a < 0 and not mpmath.isint(b)) or (a == 0 and b < 0)):
             raise _Undefined
         v, dep = _BINOPS[type(node.op)](a, b), da or db
-    else:  # a call: the builder admitted only FUNCTIONS
-        a, dep = _exact(node.args[0], values, states, peak)
-        if (node.func.id == "log" and a <= 0) or (node.func.id == "sqrt" and a < 0):
+    else:  # a call: the builder admitted only FUNCTIONS, each with its ARITY
+        args = [_exact(a, values, states, peak) for a in node.args]
+        a, dep = args[0][0], any(d for _, d in args)
+        name = node.func.id
+        if (name == "log" and a <= 0) or (name == "sqrt" and a < 0) or (name in ("asin", "acos") and abs(a) > 1):
             raise _Undefined
-        v = _MP_FUNCTIONS[node.func.id](a)
+        if name == "atan2" and a == 0 and args[1][0] == 0:  # atan2(0, 0)
+            raise _Undefined
+        v = _MP_FUNCTIONS[name](*[value for value, _ in args])
     if not isinstance(v, mpmath.mpf) or not mpmath.isfinite(v):
         raise _Undefined
     if dep:

@@ -28,7 +28,10 @@ from ccmcert.arith.interval import Interval
 # Operations whose derivative CasADi takes as zero across a jump (d|x|/dx = sign(x),
 # d sign(x)/dx = 0): where df/dx uses one, its second derivatives say nothing about how
 # df/dx varies, and no statement may rest on them (mean value forms, Lipschitz constants).
-NON_SMOOTH = frozenset({"fabs", "sign"})
+# atan2 jumps itself (by 2 pi across x <= 0, y = 0) while its derivative is continuous there:
+# f is then not smooth either, and over a box where it may jump (CompiledExpr.jumps) the
+# enclosures of its derivatives are the whole line (`_unless_jumps`).
+NON_SMOOTH = frozenset({"fabs", "sign", "atan2"})
 
 DTYPE = torch.float64
 Tensor = torch.Tensor
@@ -146,12 +149,16 @@ class Plant:
         return Interval(r.lo[..., 0], r.hi[..., 0])
 
     def jacobian_box(self, box: Interval, p: Interval | None = None) -> Interval:
-        """Enclosure of df/dx over each box (B, n) -> (B, n, n)."""
-        return self._jac.interval(self._boxes(box, p))
+        """Enclosure of df/dx over each box (B, n) -> (B, n, n); the whole line over a box where f
+        may jump (`_unless_jumps`)."""
+        boxes = self._boxes(box, p)
+        return _unless_jumps(self._f, boxes, self._jac.interval(boxes))
 
     def hessian_box(self, box: Interval, p: Interval | None = None) -> Interval:
-        """Enclosure of d(df/dx)_ij / dx_k as (B, n, n, n) indexed [b, i, j, k]."""
-        r = self._hess.interval(self._boxes(box, p))  # (B, n*n, n), row index j*n + i (column-major vec)
+        """Enclosure of d(df/dx)_ij / dx_k as (B, n, n, n) indexed [b, i, j, k]; the whole line
+        over a box where f may jump."""
+        boxes = self._boxes(box, p)
+        r = _unless_jumps(self._f, boxes, self._hess.interval(boxes))  # (B, n*n, n), row j*n + i (column-major vec)
         B, n = r.lo.shape[0], self.n
         shape = lambda t: t.reshape(B, n, n, n).transpose(1, 2)  # noqa: E731  -> [b, i, j, k]
         return Interval(shape(r.lo), shape(r.hi))
@@ -169,7 +176,8 @@ class Plant:
         if not self.g_varies:
             z = torch.zeros(B, n, n, dtype=DTYPE)
             return Interval(z, z)
-        dg = self._dg.interval(self._boxes(box, p))  # (B, n*m, n): row j*n + i, column k
+        boxes = self._boxes(box, p)
+        dg = _unless_jumps(self._g, boxes, self._dg.interval(boxes))  # (B, n*m, n): row j*n + i, column k
         # entry (i, k) = sum_j dg_ij/dx_k u_j: the rows regrouped as (B, n, n, m) [b, i, k, j]
         lo = dg.lo.reshape(B, m, n, n).permute(0, 2, 3, 1)
         hi = dg.hi.reshape(B, m, n, n).permute(0, 2, 3, 1)
@@ -225,3 +233,14 @@ class Plant:
         except UnsupportedOpError:
             return False
         return True
+
+
+def _unless_jumps(expr: CompiledExpr, boxes: Interval, r: Interval) -> Interval:
+    """r, an enclosure of a derivative of `expr` over each box (B, ...), or the whole line over
+    the boxes where `expr` may jump (CompiledExpr.jumps: atan2 across its cut): CasADi's derivative
+    is continuous there and misses the jump, so no mean value form or contraction condition
+    may rest on it (fails closed, as a pole does)."""
+    if not expr.may_jump:
+        return r
+    mask = expr.jumps(boxes).reshape(-1, *[1] * (r.lo.dim() - 1))
+    return Interval(torch.where(mask, -torch.inf, r.lo), torch.where(mask, torch.inf, r.hi))
