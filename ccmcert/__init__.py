@@ -16,8 +16,8 @@ from ccmcert._version import __version__
 # modules of its own subpackage or of one below (and the ground modules _version, errors, run,
 # _interrupt beside this file). tests/test_architecture.py checks it, and that docs/architecture.md
 # and the README list the same.
-LAYERS = ("arith", "system", "model", "claims", "region", "parallel", "design", "artifact", "sim", "export", "train",
-          "cli")
+LAYERS = ("arith", "system", "model", "claims", "region", "parallel", "design", "artifact", "track", "sim", "export",
+          "train", "cli")
 
 _EXPORTS = {"Certificate": "artifact.artifact", "load_certificate": "artifact.artifact", "ArtifactError": "errors",
             "CcmcertError": "errors", "ConfigError": "errors", "SpecError": "errors", "UnsupportedOpError": "errors",

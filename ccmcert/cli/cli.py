@@ -474,6 +474,10 @@ def simulate(
                                      "bound, pushing |x - x*|_M up as fast as it can, and check the certified tube."),
     parameters: str = typer.Option("nominal", "--parameters", help="nominal, or sampled: each start at its own "
                                    "value of the uncertain parameters (the box's corners first)."),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="Fly a reference (YAML or CSV, as `track` "
+                                            "takes) with the tracking law u_d + pi(x) - pi(x_d): --n starts "
+                                            "[default 50] in its certified tube, each checked against the tube's bound "
+                                            "and the input limits at every step."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Simulate the certified closed loop and check the certified bound along each trajectory.
@@ -489,6 +493,8 @@ def simulate(
             raise CcmcertError(f"-o {output}: the figure format comes from the suffix; allowed: "
                                f"{', '.join(sim.FIGURE_SUFFIXES)}")
         cert = artifact.load_certificate(certificate)
+        if reference is not None:
+            _simulate_reference(cert, certificate, reference, 50 if n is None else n, seed, dt, output, as_json)
         points = [sim.parse_point(p, cert.system.n) for p in (x0 or [])]
         res = sim.simulate(cert, x0=points, n=n, source=source, t_final=t_final, compare=compare, seed=seed,
                            dt=dt, progress=RichProgress(err if as_json else out), disturbance=disturbance,
@@ -508,6 +514,82 @@ def simulate(
 
     render.simulation(out, res, output, csv_path, rows, sim.REL_TOL)
     raise typer.Exit(code)
+
+
+@app.command()
+def track(
+    certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
+    reference: Path = typer.Argument(..., help="A reference: YAML (x_d(t), u_d(t) as expressions of t) or CSV "
+                                     "samples t, states, inputs (docs/tracking.md)."),
+    r0: Optional[float] = typer.Option(None, "--r0", help="The initial M-distance |x(t0) - x_d(t0)|_M to certify "
+                                       "[default: the largest the margins allow, which must be > 0]."),
+    segments: int = typer.Option(512, "--segments", help="Time segments to start from; the residual's are halved "
+                                 "where it is largest."),
+    max_segments: int = typer.Option(1 << 15, "--max-segments", help="The most time segments to refine to."),
+    max_memory: int = typer.Option(4096, "--max-memory", help="MiB the certificate's verification may use."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Certify that the certificate's controller tracks a reference.
+
+    The tracking law u = u_d(t) + pi(x) - pi(x_d(t)) keeps |x(t) - x_d(t)|_M within
+    exp(-rho s) r0 + (1 - exp(-rho s)) sup|e|_M / rho for every start within r0 of x_d(t0),
+    where e is the reference's residual, as long as the tube stays in X and the inputs within
+    their limits, which are checked. Verifies the certificate first. Needs a g that does not
+    depend on the state and a constant metric. Exit 0 TRACKING CERTIFIED, 1 NOT CERTIFIED,
+    2 bad input."""
+    from ccmcert.track.tracking import TrackOptions, load_reference, track as track_reference
+
+    try:
+        if r0 is not None and not (math.isfinite(r0) and r0 >= 0):
+            raise CcmcertError(f"--r0 {r0}: must be a finite number >= 0")
+        if not 1 <= segments <= max_segments:
+            raise CcmcertError(f"--segments {segments}, --max-segments {max_segments}: need 1 <= segments <= max")
+        cert = artifact.load_certificate(certificate)
+        ref = load_reference(reference, cert.system)
+        run = Run(max_memory=_mib(max_memory), progress=RichProgress(err if as_json else out))
+        res = track_reference(cert, ref, TrackOptions(r0=r0, segments=segments, max_segments=max_segments), run)
+    except CcmcertError as exc:
+        _fail(exc)
+    code = EXIT_OK if res.certified else EXIT_NOT_CERTIFIED
+    if as_json:
+        _print_json({"file": str(certificate), "reference_file": str(reference), "system": cert.system.name,
+                     **res.to_dict()})
+        raise typer.Exit(code)
+    out.print(render.tracking_panel(res, f"{reference} on {certificate} ({cert.system.name}), {res.seconds:.2f} s"))
+    table = render.tracking_table(res)
+    if table is not None:
+        out.print(table)
+    raise typer.Exit(code)
+
+
+def _simulate_reference(cert, certificate: Path, reference: Path, n: int, seed: int, dt: Optional[float],
+                        output: Optional[Path], as_json: bool) -> None:
+    """`simulate --reference`: the tube from `track`, rollouts from starts in it, the figure."""
+    from ccmcert.sim import figures
+    from ccmcert.sim.tracked import simulate_tracking
+    from ccmcert.track.tracking import load_reference, track as track_reference
+
+    ref = load_reference(reference, cert.system)
+    tube = track_reference(cert, ref, run=Run(progress=RichProgress(err if as_json else out)))
+    if not tube.certified:
+        if as_json:
+            _print_json({"file": str(certificate), "reference_file": str(reference), "tube": tube.to_dict(), "run": None})
+        else:
+            out.print(render.tracking_panel(tube, f"{reference}: no certified tube, nothing to check"))
+        raise typer.Exit(EXIT_NOT_CERTIFIED)
+    run = simulate_tracking(cert, ref, tube, n=n, seed=seed, dt=dt, progress=RichProgress(err if as_json else out))
+    if output is not None:
+        figures.plot_tracking(cert, run, tube, output)
+    if as_json:
+        _print_json({"file": str(certificate), "reference_file": str(reference), "figure": None if output is None
+                     else str(output), "tube": tube.to_dict(), "run": run.to_dict()})
+    else:
+        out.print(render.tracking_panel(tube, f"{reference} on {certificate} ({cert.system.name})"))
+        ok = "[green]every start stayed within the certified bound and the limits[/]" if run.ok else \
+            f"[red]CERTIFICATE VIOLATED: bound broken by {len(run.broke_bound)}, limits by {len(run.broke_limits)}[/]"
+        out.print(f"{n} starts in the tube, RK4 step {run.dt:.3g}: {ok}; largest |x - x_d|_M / r(t) = "
+                  f"{run.worst_ratio:.4f}" + ("" if output is None else f"; figure {escape(str(output))}"))
+    raise typer.Exit(EXIT_OK if run.ok else EXIT_NOT_CERTIFIED)
 
 
 EXIT_ABORTED = 130  # click's exit for a KeyboardInterrupt inside a command (its Abort)

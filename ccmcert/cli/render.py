@@ -265,3 +265,31 @@ def grow_steps(steps) -> str:
 def grown(scale: float, sub, domain) -> str:
     return (f"certificate.region grow: the claim is on x* + {scale:g} (X - x*) = {sub.tolist()}, "
             f"not on the file's X = {domain.tolist()}")
+
+
+def tracking_panel(res, title: str) -> Panel:
+    """`track`'s verdict, its reason and the tube."""
+    style = "bold green" if res.certified else "bold red"
+    body = f"[{style}]{res.verdict}[/]  (reference {escape(res.reference)} on [{res.t0:g}, {res.tf:g}], rho = {res.rho:g})"
+    body += f"\n{escape(res.reason)}"
+    return Panel(body, title=escape(title), expand=False)
+
+
+def tracking_table(res) -> Table | None:
+    """The tube's numbers: r0, the residual and its offset, the smallest margins and when."""
+    if res.residual is None:
+        return None
+    t = Table(title="tube |x(t) - x_d(t)|_M <= exp(-rho s) r0 + (1 - exp(-rho s)) offset", title_justify="left")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    t.add_column("where", overflow="fold")
+    t.add_row("initial error r0 (M-norm)", _fmt(res.r0, ".4g"), "largest certified" if res.certified else "")
+    t.add_row("residual sup |e|_M", _fmt(res.residual, ".3g"), f"{res.segments} time segments")
+    if res.disturbance:
+        t.add_row("disturbance sup |E w|_M", _fmt(res.disturbance, ".3g"), "")
+    t.add_row("offset (residual + disturbance) / rho", _fmt(res.offset, ".3g"), "")
+    for name, m in (("state margin (M-distance to X)", res.state_margin), ("input margin", res.input_margin)):
+        if m is not None:
+            colour = "green" if m.value >= 0 else "red"
+            t.add_row(name, f"[{colour}]{m.value:.4g}[/]", escape(f"t = {m.t:.4g}, {m.what}"))
+    return t

@@ -212,3 +212,74 @@ def _phase_portrait(ax, cert, result: SimulationResult, colour: list) -> None:
     ax.set_ylabel(result.states[1])
     ax.set_title("phase portrait: neural closed-loop vector field (grey)", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, frameon=False)
+
+
+# ------------------------------------------------------------ tracking figure
+
+
+def plot_tracking(cert, run, tube, path: str | Path) -> None:
+    """A tracked reference: each state against x_d(t) (X's sides dotted), each input against its
+    limits, the tracking error |x - x_d|_M of every start against the certified bound r(t), and
+    the path in space where the reference names position states (`path:`)."""
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ConfigError(f"-o {path}: the figure format comes from the suffix; allowed: {', '.join(FIGURE_SUFFIXES)}")
+    n, m = run.x.shape[2], run.u.shape[2]
+    rows = max(n, m + 2)
+    extra = 1 if run.path_states else 0
+    fig = Figure(figsize=(4.6 * (2 + extra), 1.5 * rows + 1.0), layout="constrained")
+    gs = fig.add_gridspec(rows, 2 + extra)
+    colour = [matplotlib.colormaps["viridis"](0.9 * i / max(1, run.x.shape[0] - 1)) for i in range(run.x.shape[0])]
+    verdict = "all within the bound" if run.ok else f"BOUND BROKEN by {len(run.broke_bound)}, limits by {len(run.broke_limits)}"
+    fig.suptitle(f"{cert.system.name}: tracking {tube.reference} ({tube.verdict}, r0 = {tube.r0:.3g}, rho = {cert.rho:g}); "
+                 f"{run.x.shape[0]} starts in the tube, {verdict}", fontsize=9, color="black" if run.ok else "red")
+    dom = cert.domain.numpy()
+    for i in range(n):
+        ax = fig.add_subplot(gs[i * rows // n:(i + 1) * rows // n, 0])
+        _against(ax, run.t, run.x[:, :, i], run.x_d[:, i], colour, dom[i], run.states[i])
+    for j in range(m):
+        ax = fig.add_subplot(gs[j, 1])
+        _against(ax, run.t, run.u[:, :, j], run.u_d[:, j], colour, None if run.limits is None else run.limits[j],
+                 run.inputs[j])
+    _error_panel(fig.add_subplot(gs[m:, 1]), run, colour)
+    if run.path_states:
+        _path_panel(fig, gs[:, 2], run, colour)
+    fig.savefig(path, dpi=130)
+
+
+def _against(ax, t, values, reference, colour, sides, label: str) -> None:
+    for k in range(values.shape[0]):
+        ax.plot(t, values[k], color=colour[k], lw=0.8)
+    ax.plot(t, reference, color="k", ls="--", lw=1.2)
+    for v in ([] if sides is None else sides):
+        if math.isfinite(v):
+            ax.axhline(v, color="r", ls=":", lw=0.9)
+    ax.set_ylabel(label, fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def _error_panel(ax, run, colour) -> None:
+    for k in range(run.error.shape[0]):
+        ax.plot(run.t, np.maximum(run.error[k], 1e-300), color=colour[k], lw=0.8)
+    ax.plot(run.t, run.bound, color="r", lw=1.6, label="certified bound r(t)")
+    ax.set_yscale("log")
+    ax.set_xlabel("t", fontsize=8)
+    ax.set_ylabel("|x - x_d|_M", fontsize=8)
+    ax.legend(fontsize=7)
+
+
+def _path_panel(fig, spec, run, colour) -> None:
+    idx = [run.states.index(s) for s in run.path_states]
+    three = len(idx) == 3
+    ax = fig.add_subplot(spec, projection="3d" if three else None)
+    for k in range(run.x.shape[0]):
+        ax.plot(*[run.x[k, :, i] for i in idx], color=colour[k], lw=0.7)
+    ax.plot(*[run.x_d[:, i] for i in idx], color="k", ls="--", lw=1.4, label="reference")
+    ax.set_xlabel(run.path_states[0])
+    ax.set_ylabel(run.path_states[1])
+    if three:
+        ax.set_zlabel(run.path_states[2])
+    ax.legend(fontsize=7)

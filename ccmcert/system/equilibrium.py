@@ -38,13 +38,18 @@ def residual_enclosure(f_star: Interval, g: Tensor | Interval, u: Interval) -> I
 
 def metric_norm_bound(r: Interval, M: Tensor) -> float:
     """An upper bound of |v|_M = sqrt(v' M v) over v in the enclosure r (n,), M SPD (n, n)."""
+    return float(metric_norm_bounds(Interval(r.lo[None], r.hi[None]), M)[0])
+
+
+def metric_norm_bounds(r: Interval, M: Tensor) -> Tensor:
+    """Upper bounds of |v|_M over v in each row of the enclosures r (B, n) (B,): inf where a
+    row is not finite."""
     v = Interval(r.lo.unsqueeze(-1), r.hi.unsqueeze(-1))
-    Mv = iv.matmul_point(M, v)  # (n, 1)
-    vMv = iv.mul(Interval(r.lo, r.hi), Interval(Mv.lo[:, 0], Mv.hi[:, 0]))
-    total = float(vMv.hi.sum()) + gamma(r.lo.numel() + 1) * float(vMv.hi.abs().sum()) + TINY
-    if not math.isfinite(total):
-        return math.inf
-    return math.sqrt(max(total, 0.0)) * (1.0 + 2 * gamma(1))
+    Mv = iv.matmul_point(M, v)  # (B, n, 1)
+    vMv = iv.mul(Interval(r.lo, r.hi), Interval(Mv.lo[..., 0], Mv.hi[..., 0]))
+    total = vMv.hi.sum(-1) + gamma(r.lo.shape[-1] + 1) * vMv.hi.abs().sum(-1) + TINY
+    out = total.clamp(min=0.0).sqrt() * (1.0 + 2 * gamma(1))
+    return torch.where(torch.isfinite(total), out, torch.full_like(out, math.inf))
 
 
 def residual_bound(f_star: Interval, g: Tensor | Interval, u: Interval) -> float:

@@ -1,0 +1,1 @@
+"""Certified tracking of references: the reference files and the tube a certificate gives them."""
