@@ -36,6 +36,7 @@ from ccmcert.export.export import (RANDOM_POINTS, TOLERANCE, check_against, chec
                             leaf_centres)
 from ccmcert.model.activation import leaky_softplus
 from ccmcert.model.nets import Controller
+from ccmcert.model.spec import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
@@ -459,3 +460,33 @@ def test_cli_unreadable_certificate_and_export(pendulum, tmp_path):
     (tmp_path / "u.casadi.json").write_text("{")
     v = runner.invoke(app, ["verify", str(pendulum[0]), "--against", str(bad)])
     assert v.exit_code == 2 and "not valid JSON" in v.stderr and "Traceback" not in v.output
+
+
+# ------------------------------------------------------------------ the tracking law
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_the_tracking_law_is_exported_and_checked(pendulum, tmp_path, fmt):
+    """--tracking: u(x, x_d, u_d) = u_d + u(x) - u(x_d) of the input (x, x_d, u_d), in every format,
+    checked at export and by verify --against; a plain export is not taken for it."""
+    needs(fmt)
+    from ccmcert.export.export import tracking_u
+    cert = load_certificate(pendulum[0])
+    res = export_controller(cert, fmt, out_path(tmp_path, fmt), tracking=True)
+    assert res.check.agrees and res.check.max_relative <= TOLERANCE and res.metadata["tracking"] is True
+    Z = np.random.default_rng(3).normal(size=(200, 2 * cert.system.n + cert.system.m))
+    got, _ = export_formats.FORMATS[fmt].evaluate(Path(res.files[0]), Z, Z.shape[1], cert.system.m)
+    assert np.allclose(got, tracking_u(cert.controller, Z), rtol=1e-12, atol=1e-12)
+    Z[:, 2:4] = Z[:, 0:2]  # at x = x_d the law gives u_d
+    assert np.allclose(export_formats.FORMATS[fmt].evaluate(Path(res.files[0]), Z, 5, 1)[0][:, 0], Z[:, 4], atol=1e-12)
+    back = check_against(cert, res.files[0])
+    assert back.agrees and back.problems == [], back.problems
+
+
+def test_a_tracking_law_is_refused_where_tracking_is(tmp_path):
+    """g(x): the tracking law is not certified (ccmcert.track.tracking.why_not_applicable)."""
+    from types import SimpleNamespace
+    spec = load_system(ROOT / "tests" / "systems" / "g_depends_on_x.yaml")
+    fake = SimpleNamespace(verdict="CERTIFIED", system=spec, metric=None, path="fake.pt")
+    with pytest.raises(NotCertifiedError, match="g depends on the state"):
+        export_controller(fake, "casadi", tmp_path / "u.casadi", tracking=True)

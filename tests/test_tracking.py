@@ -263,3 +263,46 @@ def test_cli_exit_codes_and_json(cert_path, tmp_path):
     assert r.exit_code == 2 and "no such file" in r.output
     r = runner.invoke(app, ["track", str(cert_path), str(good), "--r0", "-1"])
     assert r.exit_code == 2
+
+
+def test_simulate_reference_stays_in_the_tube_and_draws_it(cert_path, tmp_path):
+    ref = tmp_path / "swing.yaml"
+    ref.write_text(SWING + "path: [p, v]\n")
+    fig = tmp_path / "swing.png"
+    r = runner.invoke(app, ["simulate", str(cert_path), "--reference", str(ref), "--n", "20", "-o", str(fig), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["run"]["ok"] and d["run"]["starts"] == 20 and d["run"]["worst_ratio"] <= 1.0 + 1e-6
+    assert d["tube"]["verdict"] == CERTIFIED and fig.stat().st_size > 10_000
+
+
+def test_the_rollout_check_catches_a_tube_that_is_too_tight(cert):
+    """A claimed rate far above the true one: the starts on the tube's edge break it."""
+    import dataclasses
+    from ccmcert.sim.tracked import simulate_tracking
+    ref = _ref(cert, SWING)
+    tube = track(cert, ref, TrackOptions(verify=False))
+    wrong = dataclasses.replace(tube, rho=50.0)
+    run = simulate_tracking(cert, ref, wrong, n=10, seed=1)
+    assert not run.ok and len(run.broke_bound) >= 5
+    assert simulate_tracking(cert, ref, tube, n=10, seed=1).ok
+
+
+SHIPPED = {  # reference -> verdict on the shipped certificate of its system (docs/results.md)
+    "quadrotor_hcd/hover": CERTIFIED, "quadrotor_hcd/spiral": CERTIFIED, "quadrotor_hcd/figure8": CERTIFIED,
+    "quadrotor_hcd/trefoil": CERTIFIED, "quadrotor_hcd/figure8_heading": NOT_CERTIFIED,
+    "pendulum/swing": CERTIFIED, "pvtol/figure8": CERTIFIED,
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_references_on_the_shipped_certificates(name):
+    system = name.split("/")[0]
+    cert = artifact.load_certificate(ROOT / "certificates" / f"{system}.pt")
+    res = track(cert, load_reference(ROOT / "references" / f"{name}.yaml", cert.system))
+    assert res.verdict == SHIPPED[name], res.reason
+    if res.certified:
+        assert res.r0 > 0 and res.offset < 1e-3 * res.r0
+    else:
+        assert "leaves X at t = 3.7" in res.reason and "psi lower bound" in res.reason

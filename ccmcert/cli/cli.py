@@ -374,6 +374,9 @@ def export_cmd(
                                 "(.casadi, .c, .onnx)."),
     force: bool = typer.Option(False, "--force", help="Export a certificate whose verdict is not CERTIFIED; the "
                                "export is marked certified: false."),
+    tracking: bool = typer.Option(False, "--tracking", help="Export the tracking law u_d + u(x) - u(x_d) of the "
+                                  "input (x, x_d, u_d), of length 2n + m (docs/tracking.md); refused where `track` "
+                                  "would refuse the certificate (g(x), a state-dependent metric)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Export the certified controller u(x) as a CasADi function, C code or an ONNX model.
@@ -387,7 +390,7 @@ def export_cmd(
 
     try:
         cert = artifact.load_certificate(certificate)
-        res = export_controller(cert, fmt, output, force=force)
+        res = export_controller(cert, fmt, output, force=force, tracking=tracking)
     except (NotCertifiedError, ExportCheckError) as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
         if as_json:

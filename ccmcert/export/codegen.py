@@ -69,6 +69,12 @@ class Weights:
     anchor: bool
     n: int
     m: int
+    tracking: bool = False  # the function is the tracking law of (x, x_d, u_d), not u(x)
+
+    @property
+    def n_in(self) -> int:
+        """The length of the function's input: x, or (x, x_d, u_d) for the tracking law."""
+        return 2 * self.n + self.m if self.tracking else self.n
 
 
 def _array(t: torch.Tensor) -> np.ndarray:
@@ -99,6 +105,19 @@ def formula(ops, w: Weights, x):
     if w.anchor:
         return ops.add(ops.add(w.u_star, lin), ops.mul(ops.sub(net, w.n_star), w.scale))
     return ops.add(lin, ops.mul(net, w.scale))
+
+
+def tracking_formula(ops, w: Weights, z):
+    """The tracking law u_d + u(x) - u(x_d) of the input z = (x, x_d, u_d) (docs/tracking.md): the
+    parts picked by selection matrices, which both backends multiply exactly."""
+    eye = np.eye(w.n_in)
+    x, xd, ud = (ops.affine(eye[a:b], z) for a, b in ((0, w.n), (w.n, 2 * w.n), (2 * w.n, w.n_in)))
+    return ops.add(ud, ops.sub(formula(ops, w, x), formula(ops, w, xd)))
+
+
+def controller_formula(ops, w: Weights, z):
+    """What an export computes: u(x), or the tracking law (Weights.tracking)."""
+    return tracking_formula(ops, w, z) if w.tracking else formula(ops, w, z)
 
 
 class CasadiOps:
@@ -134,11 +153,11 @@ class CasadiOps:
 
 
 def casadi_function(w: Weights):
-    """u(x) as a CasADi Function of x (n) -> u (m), float64 MX."""
+    """u(x) as a CasADi Function of x (n) -> u (m), float64 MX (the tracking law: of (x, x_d, u_d))."""
     import casadi as ca
 
-    x = ca.MX.sym("x", w.n)
-    return ca.Function(CASADI_NAME, [x], [ca.densify(formula(CasadiOps(ca), w, x))], ["x"], ["u"])
+    x = ca.MX.sym("x", w.n_in)
+    return ca.Function(CASADI_NAME, [x], [ca.densify(controller_formula(CasadiOps(ca), w, x))], ["x"], ["u"])
 
 
 def first_line(exc: BaseException) -> str:

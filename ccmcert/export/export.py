@@ -11,6 +11,7 @@ listed in export_formats.py (docs/export.md).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import itertools
 import os
@@ -31,6 +32,7 @@ from ccmcert.claims.report import CERTIFIED
 from ccmcert.claims.search import MAX_NODES
 from ccmcert.export.codegen import EXPORT_FORMAT, Weights, controller_weights
 from ccmcert.export.export_formats import FORMATS
+from ccmcert.track.tracking import why_not_applicable
 from ccmcert.errors import ArtifactError, ConfigError, ExportCheckError, ExportError, NotCertifiedError, shown
 
 DTYPE = torch.float64
@@ -43,6 +45,7 @@ CHUNK = 1 << 16
 # Metadata fields that must equal what a fresh export of the same certificate file would hold.
 CHECKED_FIELDS = ("format", "version", "export_format", "certified", "verdict", "certificate_sha256", "system",
                   "states", "inputs", "rho", "domain", "input_bounds")
+TRACKING_FIELDS = ("tracking", "input")  # checked too in an export of the tracking law
 
 
 # ------------------------------------------------------------------ results
@@ -135,6 +138,30 @@ def check_points(cert: Certificate, n_random: int = RANDOM_POINTS, seed: int = 0
     return np.concatenate([centres, xs.numpy()[None], corners, rnd]), centres.shape[0]
 
 
+def tracking_points(cert: Certificate, X: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Inputs (x, x_d, u_d) of the tracking law to check it on: x the check points, x_d the
+    same points in another order, u_d the controller at a third order of them."""
+    rng = np.random.default_rng(seed + 1)
+    Xd = X[rng.permutation(X.shape[0])]
+    Ud = certified_u(cert.controller, X[rng.permutation(X.shape[0])])
+    return np.concatenate([X, Xd, Ud], 1)
+
+
+def tracking_u(ctrl, Z: np.ndarray) -> np.ndarray:
+    """The tracking law u_d + u(x) - u(x_d) at the points Z = (x, x_d, u_d)."""
+    n = ctrl.n
+    return Z[:, 2 * n:] + (certified_u(ctrl, Z[:, :n]) - certified_u(ctrl, Z[:, n:2 * n]))
+
+
+def _checked_points(cert: Certificate, tracking: bool, n_random: int, seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The points an export is checked on, the certified values there, and the leaf count."""
+    X, leaves = check_points(cert, n_random, seed)
+    if not tracking:
+        return X, certified_u(cert.controller, X), leaves
+    Z = tracking_points(cert, X, seed)
+    return Z, tracking_u(cert.controller, Z), leaves
+
+
 def certified_u(ctrl, X: np.ndarray) -> np.ndarray:
     """The certificate's controller itself (Controller.forward) at the points X."""
     with torch.no_grad():
@@ -181,9 +208,10 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def export_metadata(cert: Certificate, fmt: str) -> dict:
+def export_metadata(cert: Certificate, fmt: str, tracking: bool = False) -> dict:
     """What every export embeds (docs/export.md, Metadata)."""
-    return {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "export_format": fmt,
+    layout = {"tracking": True, "input": ["x", "x_d", "u_d"]} if tracking else {}  # the input: x, x_d, u_d in turn
+    return {**layout, "format": EXPORT_FORMAT, "version": EXPORT_VERSION, "export_format": fmt,
             "certified": cert.verdict == CERTIFIED, "verdict": cert.verdict,
             "certificate_file": Path(cert.path).name, "certificate_sha256": sha256_file(cert.path),
             "system": cert.system.name, "states": list(cert.system.states), "inputs": list(cert.system.inputs),
@@ -194,7 +222,7 @@ def export_metadata(cert: Certificate, fmt: str) -> dict:
 
 def metadata_problems(meta: dict, expected: dict, cert_path: str) -> list:
     problems = []
-    for key in CHECKED_FIELDS:
+    for key in CHECKED_FIELDS + (TRACKING_FIELDS if expected.get("tracking") else ()):
         if key not in meta:
             problems.append(f"the metadata has no {key!r} field")
         elif key == "certificate_sha256" and meta[key] != expected[key]:
@@ -253,32 +281,36 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 def _stage_and_check(cert: Certificate, fmt: str, files: dict, w: Weights, n_random: int, seed: int) -> Comparison:
     """Write the files into a temporary folder under their own names and evaluate them from there."""
-    X, leaves = check_points(cert, n_random, seed)
-    want = certified_u(cert.controller, X)
+    X, want, leaves = _checked_points(cert, w.tracking, n_random, seed)
     with tempfile.TemporaryDirectory(prefix="ccmcert-export-") as tmp:
         for p, data in files.items():
             (Path(tmp) / p.name).write_bytes(data)
         main = Path(tmp) / next(iter(files)).name
-        got, how = FORMATS[fmt].evaluate(main, X, w.n, w.m, fallback=w)
+        got, how = FORMATS[fmt].evaluate(main, X, w.n_in, w.m, fallback=w)
     return compare(got, want, X, leaves, how)
 
 
 def export_controller(cert: Certificate, fmt: str, output: str | Path, *, force: bool = False,
-                      n_random: int = RANDOM_POINTS, seed: int = 0) -> ExportResult:
-    """Export the certificate's controller u(x) as `fmt` (casadi, c, onnx) to `output`.
+                      n_random: int = RANDOM_POINTS, seed: int = 0, tracking: bool = False) -> ExportResult:
+    """Export the certificate's controller u(x) as `fmt` (casadi, c, onnx) to `output`; with
+    `tracking`, the tracking law u(x, x_d, u_d) = u_d + u(x) - u(x_d) of the input (x, x_d, u_d).
 
     Refuses (NotCertifiedError) a certificate whose recorded verdict is not CERTIFIED unless
-    `force`, which marks the export `certified: false`. Writes nothing unless the staged files
-    agree with the controller to TOLERANCE (else ExportCheckError)."""
+    `force`, which marks the export `certified: false`, and the tracking law of a certificate it
+    does not apply to (ccmcert.track.tracking.why_not_applicable). Writes nothing unless the
+    staged files agree with the controller to TOLERANCE (else ExportCheckError)."""
     t0 = time.perf_counter()
     output = output_paths(fmt, output)
     if cert.verdict != CERTIFIED and not force:
         raise NotCertifiedError(f"{cert.path}: the recorded verdict is {cert.verdict}, not CERTIFIED; refusing to "
                                 "export its controller (force=True, --force on the command line, exports it marked "
                                 "certified: false)")
+    why = why_not_applicable(cert) if tracking else None
+    if why is not None:
+        raise NotCertifiedError(f"{cert.path}: no tracking law is certified for it: {why}")
     FORMATS[fmt].available()
-    meta = export_metadata(cert, fmt)
-    w = controller_weights(cert.controller)
+    meta = export_metadata(cert, fmt, tracking)
+    w = dataclasses.replace(controller_weights(cert.controller), tracking=tracking)
     files = FORMATS[fmt].build(w, meta, output)
     check = _stage_and_check(cert, fmt, files, w, n_random, seed)
     if not check.agrees:
@@ -302,11 +334,12 @@ def check_against(cert: Certificate, export_path: str | Path, n_random: int = RA
     if not path.is_file():
         raise ExportError(str(path), "no such file")
     meta, problems = FORMATS[fmt].read_metadata(path)
-    problems += metadata_problems(meta, export_metadata(cert, fmt), cert.path)
-    X, leaves = check_points(cert, n_random, seed)
+    tracking = meta.get("tracking") is True
+    problems += metadata_problems(meta, export_metadata(cert, fmt, tracking), cert.path)
+    X, want, leaves = _checked_points(cert, tracking, n_random, seed)
     try:
-        got, how = FORMATS[fmt].evaluate(path, X, cert.system.n, cert.system.m)
-        check = compare(got, certified_u(cert.controller, X), X, leaves, how)
+        got, how = FORMATS[fmt].evaluate(path, X, X.shape[1], cert.system.m)
+        check = compare(got, want, X, leaves, how)
     except ExportCheckError as exc:
         check = _not_evaluated(X, leaves, str(exc))
     if not check.agrees:

@@ -106,8 +106,11 @@ def c_sources(w, meta: dict, header_name: str) -> tuple[str, str]:
     stack = 8 * (sizes["sz_arg"] + sizes["sz_res"] + sizes["sz_iw"] + sizes["sz_w"])
     comment = _comment(meta)
     source = comment + C_GUARD + code + C_ENTRY.format(header=header_name, name=CASADI_NAME, **sizes)
-    header = comment + C_HEADER.format(n=w.n, m=w.m, states=", ".join(meta["states"]),
-                                       inputs=", ".join(meta["inputs"]), stack=stack)
+    states = ", ".join(meta["states"])
+    if w.tracking:
+        states = f"{states}; then x_d = the same; then u_d = {', '.join(meta['inputs'])}: the tracking law"
+    header = comment + C_HEADER.format(n=w.n_in, m=w.m, states=states,
+                       inputs=", ".join(meta["inputs"]), stack=stack)
     return source, header
 
 

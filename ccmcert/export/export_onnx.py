@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ccmcert._version import __version__
-from ccmcert.export.codegen import EXPORT_FORMAT, EXTRA_HINT, first_line, formula
+from ccmcert.export.codegen import EXPORT_FORMAT, EXTRA_HINT, first_line, controller_formula
 from ccmcert.errors import ConfigError, ExportCheckError, ExportError
 
 ONNX_OPSET, ONNX_IR_VERSION = 17, 8
@@ -84,10 +84,10 @@ def onnx_model(w, meta: dict):
     onnx, _ = require_onnx()
     h = onnx.helper
     ops = OnnxOps(onnx)
-    u = formula(ops, w, "x")
+    u = controller_formula(ops, w, "x")
     ops.nodes.append(h.make_node("Identity", [u], ["u"]))
     graph = h.make_graph(ops.nodes, "ccmcert_controller",
-                         [h.make_tensor_value_info("x", onnx.TensorProto.DOUBLE, ["N", w.n])],
+                         [h.make_tensor_value_info("x", onnx.TensorProto.DOUBLE, ["N", w.n_in])],
                          [h.make_tensor_value_info("u", onnx.TensorProto.DOUBLE, ["N", w.m])], ops.inits)
     model = h.make_model(graph, opset_imports=[h.make_opsetid("", ONNX_OPSET)], producer_name="ccmcert",
                          producer_version=__version__, doc_string=f"the certified controller u(x) of {meta['system']}")
