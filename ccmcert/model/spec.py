@@ -365,6 +365,12 @@ def _is_constant(expr: ca.SX, symbols: ca.SX) -> bool:
 
 def _read_yaml(text: str, path: str) -> dict:
     """The YAML mapping, with only known top-level keys and every required one."""
+    return read_yaml_mapping(text, path, sorted(_TOP_KEYS), _REQUIRED)
+
+
+def read_yaml_mapping(text: str, path: str, allowed, required) -> dict:
+    """A YAML file's top-level mapping (numbers as `Stated`), with only the `allowed` keys and
+    every `required` one: a SpecError naming the file, the key (or the line) otherwise."""
     try:
         data = load_yaml(text)
     except yaml.YAMLError as exc:
@@ -375,9 +381,9 @@ def _read_yaml(text: str, path: str) -> dict:
     if not isinstance(data, dict):
         raise SpecError(path, "(top level)", f"expected a mapping of keys, got {type(data).__name__}")
     for k in data:
-        if k not in _TOP_KEYS:
-            raise SpecError(path, str(k), f"unknown key; allowed: {', '.join(sorted(_TOP_KEYS))}")
-    for k in _REQUIRED:
+        if k not in allowed:
+            raise SpecError(path, str(k), f"unknown key; allowed: {', '.join(allowed)}")
+    for k in required:
         if k not in data:
             raise SpecError(path, k, "missing required key")
     return data

@@ -36,7 +36,8 @@ from ccmcert.arith.interval import Interval
 from ccmcert.errors import CcmcertError, SpecError, shown
 from ccmcert.system.compile import CompiledExpr
 from ccmcert.system.expressions import CONSTANTS, FUNCTIONS, build, check_faithful, parse_tree
-from ccmcert.system.stated import Toward, load_yaml, rounded, value
+from ccmcert.model.spec import read_yaml_mapping
+from ccmcert.system.stated import Toward, rounded, value
 
 DTYPE = torch.float64
 KEYS = ("name", "system", "description", "t", "parameters", "let", "x", "u", "path")
@@ -142,15 +143,8 @@ def read_text(path: str | Path) -> str:
         raise SpecError(str(p), "(file)", f"cannot read: {exc}") from None
 
 
-def _mapping(data: Any, path: str) -> dict:
-    if not isinstance(data, dict):
-        raise SpecError(path, "(top level)", f"expected a mapping of keys, got {type(data).__name__}")
-    for k in data:
-        if k not in KEYS:
-            raise SpecError(path, str(k), f"unknown key; allowed: {', '.join(KEYS)}")
-    for k in REQUIRED:
-        if k not in data:
-            raise SpecError(path, k, "missing required key")
+def _mapping(text: str, path: str) -> dict:
+    data = read_yaml_mapping(text, path, KEYS, REQUIRED)
     if not isinstance(data["name"], str) or not data["name"].strip():
         raise SpecError(path, "name", f"expected a non-empty string, got {shown(data['name'])}")
     return data
@@ -158,12 +152,7 @@ def _mapping(data: Any, path: str) -> dict:
 
 def loads_reference(text: str, spec, path: str = "<string>") -> Reference:
     """Parse and compile a YAML reference's text for the system `spec` (module docstring)."""
-    try:
-        data = _mapping(load_yaml(text), path)
-    except Exception as exc:  # a YAML syntax error
-        if isinstance(exc, CcmcertError):
-            raise
-        raise SpecError(path, "(yaml)", f"not valid YAML: {str(exc).splitlines()[0]}") from None
+    data = _mapping(text, path)
     if data.get("system") is not None and data["system"] != spec.name:
         raise SpecError(path, "system", f"the reference is for system {shown(data['system'])}, the certificate's "
                         f"is {shown(spec.name)}")
