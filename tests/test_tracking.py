@@ -306,3 +306,29 @@ def test_shipped_references_on_the_shipped_certificates(name):
         assert res.r0 > 0 and res.offset < 1e-3 * res.r0
     else:
         assert "leaves X at t = 3.7" in res.reason and "psi lower bound" in res.reason
+
+
+@pytest.fixture(scope="module")
+def uncertain(tmp_path_factory):
+    """linear2 with c in [0.4, 0.6] (nominal 0.5) and a disturbance E = (0, 1), |w| <= 0.01."""
+    spec = load_system(ROOT / "tests" / "systems" / "linear2_uncertain.yaml")
+    result = train(spec)
+    assert result.report.certified, result.report.reason
+    path = tmp_path_factory.mktemp("cert") / "linear2_uncertain.pt"
+    artifact.save(record_from_training(spec, result)[0], path)
+    return artifact.load_certificate(path)
+
+
+def test_uncertain_parameters_and_disturbances_add_their_known_terms(uncertain):
+    """u: solve takes the nominal c = 0.5, so e = (0, (c - 0.5) v_d) over the box c in [0.4, 0.6]:
+    sup |e|_M = 0.1 a sqrt(M_22) (v_d = a cos t reaches a); the disturbance adds sqrt(M_22) 0.01."""
+    a = 0.5
+    ref = loads_reference(f"name: circle\nt: [0, 7]\nx: {{p: {a}*sin(t), v: {a}*cos(t)}}\nu: solve\n",
+                          uncertain.system, "circle.yaml")
+    res = track(uncertain, ref, TrackOptions(verify=False))
+    M = _M(uncertain)
+    want = 0.1 * a * math.sqrt(M[1, 1])
+    assert want <= res.residual <= want * (1 + 1e-3)
+    assert res.disturbance == pytest.approx(0.01 * math.sqrt(M[1, 1]), rel=1e-9) and res.disturbance >= 0.01 * math.sqrt(M[1, 1])
+    assert res.offset >= (res.residual + res.disturbance) / uncertain.rho
+    assert res.verdict == CERTIFIED, res.reason

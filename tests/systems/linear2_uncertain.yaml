@@ -1,0 +1,16 @@
+name: linear2_uncertain
+description: The damped double integrator of linear2.yaml with its damping known to [0.4, 0.6] and a disturbance on the velocity (tracking tests with known residuals).
+states: [p, v]
+inputs: [u]
+parameters: {c: {range: [0.4, 0.6], nominal: 0.5}}
+f: [v, -c*v]
+g: [[0], [1]]
+equilibrium:
+  x: [0, 0]
+domain:
+  p: [-2, 2]
+  v: [-2, 2]
+disturbance: {matrix: [[0], [1]], bound: 0.01}
+certificate: {method: box, rho: 0.5, metric: constant}
+controller: {hidden: [8], prestabilize: lqr}
+train: {region_rounds: 0, falsify: 2000}
