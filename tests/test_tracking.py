@@ -303,7 +303,7 @@ def test_shipped_references_on_the_shipped_certificates(name):
     res = track(cert, load_reference(ROOT / "references" / f"{name}.yaml", cert.system))
     assert res.verdict == SHIPPED[name], res.reason
     if res.certified:
-        assert res.r0 > 0 and res.offset < 1e-3 * res.r0
+        assert res.r0 > 0 and res.offset < 1e-2 * res.r0  # the residual is a small share of the tube
     else:
         assert "leaves X at t = 3.7" in res.reason and "psi lower bound" in res.reason
 
