@@ -332,3 +332,26 @@ def test_uncertain_parameters_and_disturbances_add_their_known_terms(uncertain):
     assert res.disturbance == pytest.approx(0.01 * math.sqrt(M[1, 1]), rel=1e-9) and res.disturbance >= 0.01 * math.sqrt(M[1, 1])
     assert res.offset >= (res.residual + res.disturbance) / uncertain.rho
     assert res.verdict == CERTIFIED, res.reason
+
+
+def test_a_jump_made_by_sign_is_refused_and_a_pulse_is_enclosed(cert):
+    """CasADi writes sqrt(y**2) as |y| and its derivative as sign(y), which it differentiates to 0
+    across the jump (an independent review's counterexamples): x_d with a step is refused, and a
+    residual pulse is enclosed by interval arithmetic, not by the mean-value form."""
+    step = ("name: step\nt: [0, 5.12]\nlet: {k0: sqrt((t-1.0037)**2), st: {derivative: k0}}\n"
+            "x: {p: 0.2*st, v: 0}\nu: solve\n")
+    with pytest.raises(SpecError, match="sign"):
+        _ref(cert, step)
+    a, b, c = 1.0001, 1.0049, 40.0  # p_d = c (|t - a| - |t - b| + (b - a)) / 2: a ramp of slope c on [a, b]
+    expr = f"{c}*(sqrt((t-{a})**2) - sqrt((t-{b})**2) + {b - a})/2"
+    pulse = f"name: pulse\nt: [0, 2]\nx: {{p: '{expr}', v: 0}}\nu: solve\n"
+    res = track(cert, _ref(cert, pulse), TrackOptions(verify=False))
+    assert res.residual >= c * math.sqrt(_M(cert)[0, 0]) * (1 - 1e-9)  # e_1 = p_d' - v_d = c on (a, b)
+    assert res.verdict == NOT_CERTIFIED
+
+
+def test_the_residual_keeps_an_allowance_for_casadis_folding(cert):
+    """A constant reference off the equilibrium: CasADi folds g pinv(g) and cancels, so the
+    program's residual is exactly 0; the enclosure keeps FOLD_REL of the terms' magnitudes."""
+    res = track(cert, _ref(cert, "name: still\nt: [0, 10]\nx: {p: 0.3, v: 0.1}\nu: solve\n"), TrackOptions(verify=False))
+    assert res.residual > 0 and res.verdict == CERTIFIED

@@ -16,7 +16,17 @@ language is smooth on the interior of its domain, and at the edge of its domain 
 or its derivative's is not finite; a segment where an atan2 may meet its cut (CompiledExpr.jumps)
 is failed closed too, since atan2 jumps there while CasADi's derivative of it does not. So a
 finite enclosure of x_d, of its derivative and of u_d over T means they are C^1 there
-(ccmcert.track.tracking refuses the others). A CSV reference (ccmcert.track.samples) offers the same `initial`, `halves`, `enclose`
+(ccmcert.track.tracking refuses the others). |.| and sign are the exceptions: CasADi writes
+sqrt(y**2) as |y| and differentiates |y| to sign(y), whose derivative it takes to be 0 across its
+jump; a program with either is enclosed by interval arithmetic alone (valid for any function),
+and x_d with a sign is refused (it may jump).
+
+The residual is one CasADi expression, which CasADi folds while it builds it: u_d = pinv(g) (...)
+times g becomes fl(g pinv(g)) (...), and a difference of equal terms becomes 0, so the program can
+differ from the exact xdot_d - f(x_d) - g u_d of the compiled parts by round-off of its terms. Each
+segment's enclosure is widened by FOLD_REL = 1e-12 of |xdot_d| + |f(x_d)| + |g| |u_d| there: a
+fold rounds once, to 2^-53 of the term it touches, and a residual has far fewer than the 10^4
+folds that would use up the allowance (the system files' faithfulness check uses the same 1e-12). A CSV reference (ccmcert.track.samples) offers the same `initial`, `halves`, `enclose`
 and `at`; ccmcert.track.tracking.load_reference reads either.
 """
 
@@ -45,6 +55,8 @@ REQUIRED = ("name", "t", "x", "u")
 MAX_ORDER = 4      # the highest derivative a `let` entry may take
 MAX_BYTES = 1 << 22
 CHECK_POINTS = 8   # times at which every entry is checked against CasADi's folding
+NOT_SMOOTH = frozenset({"fabs", "sign"})  # programs with these are enclosed by interval arithmetic alone
+FOLD_REL = 1e-12   # the residual's allowance for CasADi's folding of its composed terms (module docstring)
 
 
 @dataclass(frozen=True)
@@ -102,7 +114,21 @@ class Reference:
         x = _mean_value(self.programs["x"], self.programs["x_t"], T)
         u = _mean_value(self.programs["u"], self.programs["u_t"], T)
         e = _mean_value(self.programs["e"], self.programs["e_t"], T, pb)
-        return Segments(lo, hi, x, u, e)
+        return Segments(lo, hi, x, u, _with_folding(e, self._magnitude(T, pb, x, u)))
+
+    def _magnitude(self, T: Interval, pb: Interval, x: Interval, u: Interval) -> torch.Tensor:
+        """|xdot_d| + |f(x_d)| + |g| |u_d| over each segment (S, n): the scale of the residual's terms."""
+        tp = _joined(T, pb)
+        xt = self.programs["x_t"].interval(T).mag[..., 0]
+        f = self.programs["f"].interval(tp).mag[..., 0]
+        g = self.programs["g"].interval(tp).mag  # (S, n, m)
+        return xt + f + (g * u.mag[:, None, :]).sum(-1)
+
+
+def _with_folding(e: Interval, scale: torch.Tensor) -> Interval:
+    """The residual's enclosure widened by FOLD_REL of its terms' magnitudes (module docstring)."""
+    pad = FOLD_REL * torch.where(torch.isfinite(scale), scale, torch.full_like(scale, math.inf))
+    return Interval(e.lo - pad, e.hi + pad)
 
 
 def _joined(a: Interval, b: Interval | None) -> Interval:
@@ -114,6 +140,9 @@ def _joined(a: Interval, b: Interval | None) -> Interval:
 def _mean_value(v: CompiledExpr, v_t: CompiledExpr, T: Interval, p: Interval | None = None) -> Interval:
     """v over each (T_k, p_k), by interval arithmetic intersected with v(t_m) + v'(T) (T - t_m)."""
     natural = v.interval(_joined(T, p))
+    if NOT_SMOOTH & v.op_names:  # |.| and sign (CasADi makes them of sqrt(y**2) and its derivative)
+        bad = ~(torch.isfinite(natural.lo) & torch.isfinite(natural.hi))[..., 0]
+        return Interval(torch.where(bad, -math.inf, natural.lo[..., 0]), torch.where(bad, math.inf, natural.hi[..., 0]))
     mid = T.mid
     at_mid = v.interval(_joined(Interval(mid, mid), p))
     slope = v_t.interval(_joined(T, p))
@@ -180,10 +209,14 @@ def _programs(spec, t: ca.SX, xd: ca.SX, ud: ca.SX, path: str) -> dict:
     g = ca.substitute(spec.g_xp, spec.x, xd)  # g(x_d): a g that varies with x is refused by tracking
     e = ca.jacobian(xd, t) - ca.substitute(spec.f_xp, spec.x, xd) - ca.mtimes(g, ud)
     tp = ca.vertcat(t, spec.p)
+    if "sign" in CompiledExpr(xd, t, f"{path}: x").op_names:
+        raise SpecError(path, "x", "x_d uses sign() (CasADi writes the derivative of |y| = sqrt(y**2) so): it may "
+                        "jump, and a reference must be continuous")
     try:
         return {"x": CompiledExpr(xd, t, f"{path}: x"), "x_t": CompiledExpr(ca.jacobian(xd, t), t, f"{path}: x'"),
                 "u": CompiledExpr(ud, t, f"{path}: u"), "u_t": CompiledExpr(ca.jacobian(ud, t), t, f"{path}: u'"),
-                "e": CompiledExpr(e, tp, f"{path}: residual"),
+                "e": CompiledExpr(e, tp, f"{path}: residual"), "f": CompiledExpr(ca.substitute(spec.f_xp, spec.x, xd), tp, f"{path}: f(x_d)"),
+                "g": CompiledExpr(g, tp, f"{path}: g"),
                 "e_t": CompiledExpr(ca.jacobian(e, t), tp, f"{path}: residual'")}
     except CcmcertError as exc:
         raise SpecError(path, "x", str(exc)) from None

@@ -108,6 +108,8 @@ def load_reference(path, spec):
 
 
 def _radius(r0: float, offset: float, rho: float, s: torch.Tensor) -> torch.Tensor:
+    if math.isinf(r0):  # every start (a global certificate)
+        return torch.full_like(s, math.inf)
     decay = torch.exp(-rho * s)
     return (r0 * decay + offset * -torch.expm1(-rho * s)) * (1.0 + TUBE_SLACK) + 1e-300
 
@@ -169,15 +171,23 @@ def _scales(M: torch.Tensor) -> torch.Tensor:
     return iv.sqrt(iv.point(inverse_diagonal_upper(M))).hi
 
 
+def _distances(v: Interval, bounds: torch.Tensor) -> torch.Tensor:
+    """Lower bounds of v.lo - lo and hi - v.hi for each side [lo, hi] of `bounds` (k, 2), as
+    (S, 2k): +inf on an infinite side, -inf where anything is NaN (fail closed)."""
+    lo, hi = bounds[:, 0].expand_as(v.lo), bounds[:, 1].expand_as(v.hi)
+    below = torch.where(torch.isinf(lo) & (lo < 0), math.inf, iv.sub(Interval(v.lo, v.lo), iv.point(lo)).lo)
+    above = torch.where(torch.isinf(hi) & (hi > 0), math.inf, iv.sub(iv.point(hi), Interval(v.hi, v.hi)).lo)
+    sides = torch.stack([below, above], -1).reshape(below.shape[0], -1)
+    return torch.where(torch.isnan(sides), -math.inf, sides)
+
+
 def state_margins(seg: Segments, domain: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Lower bounds of x_d(T)'s M-distance to X's boundary (S,), and the side that binds (S,):
     2 i for state i's lower bound, 2 i + 1 for its upper."""
-    below = iv.sub(Interval(seg.x.lo, seg.x.lo), iv.point(domain[:, 0].expand_as(seg.x.lo))).lo
-    above = iv.sub(iv.point(domain[:, 1].expand_as(seg.x.hi)), Interval(seg.x.hi, seg.x.hi)).lo
-    sides = torch.stack([below, above], -1).reshape(below.shape[0], -1)  # (S, 2n)
-    sides = torch.where(torch.isnan(sides), math.inf, sides)  # an infinite side of X
+    sides = _distances(seg.x, domain)  # (S, 2n)
     scale = s.repeat_interleave(2)
     dist = iv.div(Interval(sides, sides), iv.point(scale.expand_as(sides))).lo
+    dist = torch.where(torch.isinf(sides), sides, dist)  # an infinite side stays infinitely far
     m, side = dist.min(-1)
     return m, side
 
@@ -186,16 +196,15 @@ def input_margins(cert, seg: Segments, r_seg: torch.Tensor, s: torch.Tensor,
                   U: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Lower bounds of u_d(T)'s distance to the limits less the bound of |pi(x) - pi(x_d)| over
     the tube (S,), and the side that binds (S,) (2 j lower, 2 j + 1 upper)."""
-    reach = r_seg[:, None] * s * (1.0 + TUBE_SLACK)
-    box = Interval(seg.x.lo - reach * (1.0 + TUBE_SLACK), seg.x.hi + reach * (1.0 + TUBE_SLACK))
+    reach = iv.point(r_seg[:, None] * s * (1.0 + TUBE_SLACK))
+    box = Interval(iv.sub(Interval(seg.x.lo, seg.x.lo), reach).lo, iv.add(Interval(seg.x.hi, seg.x.hi), reach).hi)
     with torch.no_grad():
         J = controller_jacobian_box(cert.controller, box)  # (S, m, n)
     dev = (J.mag * s).sum(-1) * r_seg[:, None] * (1.0 + 4 * TUBE_SLACK) + 1e-300  # (S, m)
-    below = iv.sub(Interval(seg.u.lo, seg.u.lo), iv.point(U[:, 0].expand_as(seg.u.lo))).lo - dev
-    above = iv.sub(iv.point(U[:, 1].expand_as(seg.u.hi)), Interval(seg.u.hi, seg.u.hi)).lo - dev
-    sides = torch.stack([below, above], -1).reshape(below.shape[0], -1)
-    sides = torch.where(torch.isnan(sides), math.inf, sides)
-    return sides.min(-1)
+    room = _distances(seg.u, U)  # (S, 2m)
+    sides = iv.sub(Interval(room, room), Interval(dev.repeat_interleave(2, -1), dev.repeat_interleave(2, -1))).lo
+    sides = torch.where(torch.isinf(room) & (room > 0), math.inf, sides)  # an unlimited side
+    return torch.where(torch.isnan(sides), -math.inf, sides).min(-1)
 
 
 def _largest_r0(seg: Segments, m: torch.Tensor, offset: float, rho: float, t0_box: tuple) -> float:
@@ -276,7 +285,7 @@ def _margins(pb: _Problem, r0: float) -> tuple[Margin, Margin | None]:
     """The smallest state and input margins at r0, with the time and the side of each."""
     spec, seg = pb.cert.system, pb.seg
     r = pb.r_seg(r0)
-    room = pb.state - r
+    room = torch.where(torch.isinf(pb.state) & (pb.state > 0), math.inf, pb.state - r)  # X unbounded: any r fits
     k = int(torch.argmin(room))
     state = Margin(float(room[k]), float(seg.lo[k]),
                    _side_name(spec.states, int(pb.state_side[k]), ("lower bound", "upper bound")))
