@@ -30,14 +30,18 @@ D = torch.float64
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def cert_path(tmp_path_factory) -> Path:
-    spec = load_system(LINEAR)
+def _trained(system: Path, folder: Path) -> Path:
+    """The certificate `ccmcert train` writes for a system file (which must certify)."""
+    spec = load_system(system)
     result = train(spec)
     assert result.report.certified, result.report.reason
-    path = tmp_path_factory.mktemp("cert") / "linear2.pt"
-    artifact.save(record_from_training(spec, result)[0], path)
-    return path
+    artifact.save(record_from_training(spec, result)[0], folder / f"{system.stem}.pt")
+    return folder / f"{system.stem}.pt"
+
+
+@pytest.fixture(scope="module")
+def cert_path(tmp_path_factory) -> Path:
+    return _trained(LINEAR, tmp_path_factory.mktemp("cert"))
 
 
 @pytest.fixture(scope="module")
@@ -311,12 +315,8 @@ def test_shipped_references_on_the_shipped_certificates(name):
 @pytest.fixture(scope="module")
 def uncertain(tmp_path_factory):
     """linear2 with c in [0.4, 0.6] (nominal 0.5) and a disturbance E = (0, 1), |w| <= 0.01."""
-    spec = load_system(ROOT / "tests" / "systems" / "linear2_uncertain.yaml")
-    result = train(spec)
-    assert result.report.certified, result.report.reason
-    path = tmp_path_factory.mktemp("cert") / "linear2_uncertain.pt"
-    artifact.save(record_from_training(spec, result)[0], path)
-    return artifact.load_certificate(path)
+    return artifact.load_certificate(_trained(ROOT / "tests" / "systems" / "linear2_uncertain.yaml",
+                                              tmp_path_factory.mktemp("cert")))
 
 
 def test_uncertain_parameters_and_disturbances_add_their_known_terms(uncertain):
