@@ -209,11 +209,15 @@ def _programs(spec, t: ca.SX, xd: ca.SX, ud: ca.SX, path: str) -> dict:
     g = ca.substitute(spec.g_xp, spec.x, xd)  # g(x_d): a g that varies with x is refused by tracking
     e = ca.jacobian(xd, t) - ca.substitute(spec.f_xp, spec.x, xd) - ca.mtimes(g, ud)
     tp = ca.vertcat(t, spec.p)
-    if "sign" in CompiledExpr(xd, t, f"{path}: x").op_names:
+    try:
+        x = CompiledExpr(xd, t, f"{path}: x")
+    except CcmcertError as exc:
+        raise SpecError(path, "x", str(exc)) from None
+    if "sign" in x.op_names:
         raise SpecError(path, "x", "x_d uses sign() (CasADi writes the derivative of |y| = sqrt(y**2) so): it may "
                         "jump, and a reference must be continuous")
     try:
-        return {"x": CompiledExpr(xd, t, f"{path}: x"), "x_t": CompiledExpr(ca.jacobian(xd, t), t, f"{path}: x'"),
+        return {"x": x, "x_t": CompiledExpr(ca.jacobian(xd, t), t, f"{path}: x'"),
                 "u": CompiledExpr(ud, t, f"{path}: u"), "u_t": CompiledExpr(ca.jacobian(ud, t), t, f"{path}: u'"),
                 "e": CompiledExpr(e, tp, f"{path}: residual"), "f": CompiledExpr(ca.substitute(spec.f_xp, spec.x, xd), tp, f"{path}: f(x_d)"),
                 "g": CompiledExpr(g, tp, f"{path}: g"),
