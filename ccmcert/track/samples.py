@@ -78,10 +78,6 @@ class SampledReference:
         mid = 0.5 * (seg[:, 1] + seg[:, 2])
         return torch.stack([seg[:, 0], seg[:, 1], mid], -1), torch.stack([seg[:, 0], mid, seg[:, 2]], -1)
 
-    def enclose_start(self, seg: torch.Tensor) -> torch.Tensor:
-        """A sort key: the segment's start in (piece, fraction)."""
-        return seg[:, 0] + 0.5 * seg[:, 1]
-
     def enclose(self, seg: torch.Tensor) -> Segments:
         k = seg[:, 0].long()
         lam = Interval(seg[:, 1:2], seg[:, 2:3])  # exact: dyadic fractions of a piece

@@ -161,8 +161,7 @@ def refine(ref, M: torch.Tensor, options: TrackOptions, enough) -> tuple[Segment
             return seg, res
         best = min(best, worst)
         left, right = ref.halves(desc[split])
-        desc = torch.cat([desc[~split], left, right])
-        desc = desc[torch.argsort(ref.enclose_start(desc) if hasattr(ref, "enclose_start") else desc[:, 0])]
+        desc = torch.cat([desc[~split], left, right])  # in no order: every report takes the earliest (_first)
     return seg, res
 
 
@@ -311,7 +310,7 @@ def _problem(cert, ref, options: TrackOptions) -> tuple[_Problem | None, dict]:
     bad = ~(_finite(seg) & torch.isfinite(res))
     facts = {"segments": int(seg.lo.numel()), "metric": M.tolist()}
     if bool(bad.any()):
-        k = int(torch.nonzero(bad)[0])
+        k = _first(bad, seg)
         return None, {**facts, "reason": f"the reference is not finite near t = {float(seg.lo[k]):.6g}: x_d, its "
                       "derivative, u_d or the residual has no finite enclosure there (a function leaves its smooth "
                       "domain, or the expression is undefined)"}
