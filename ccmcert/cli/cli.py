@@ -565,6 +565,54 @@ def track(
     raise typer.Exit(code)
 
 
+@app.command("roa")
+def roa_cmd(
+    certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
+    max_leaves: int = typer.Option(40_000, "--max-leaves", help="Leaves of the partition searched, per frame."),
+    rounds: int = typer.Option(4, "--rounds", help="Refinement rounds: each splits the members peeled for a face."),
+    frame: str = typer.Option("auto", "--frame", help="The frame the leaves are boxes in: modal (the closed loop's "
+                              "eigenvectors at x*), state (x itself) or auto (both, the larger region)."),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds for the search (the best region "
+                                               "found by then is checked and reported)."),
+    figure: Optional[Path] = typer.Option(None, "--figure", help="Draw the region and the ellipsoid (PNG, PDF or SVG)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Certify a region of attraction that is a union of boxes, not an ellipsoid.
+
+    Searches X for boxes (in a linear frame) on which the certificate's loop contracts and the
+    controller stays inside the input limits, keeps those joined to x*, and peels the ones
+    through whose outer faces the flow may leave, until the union is forward invariant
+    (docs/theory.md, section 12). Every trajectory from it stays in it without saturating and
+    converges to x* at the certificate's rate. Verifies the certificate first. Exit 0 REGION
+    CERTIFIED, 1 none found (or the certificate does not verify), 2 bad input."""
+    from ccmcert.artifact.roa import roa
+    from ccmcert.region.invariant import InvariantOptions
+
+    frames = {"auto": ("modal", "state"), "modal": ("modal",), "state": ("state",)}
+    try:
+        if frame not in frames:
+            raise CcmcertError(f"--frame {frame!r}: use modal, state or auto")
+        if max_leaves < 1 or rounds < 0:
+            raise CcmcertError(f"--max-leaves {max_leaves}, --rounds {rounds}: need at least 1 leaf and 0 rounds")
+        if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
+            raise CcmcertError(f"--time-limit {time_limit}: must be a positive number of seconds")
+        cert = artifact.load_certificate(certificate)
+        run = Run(progress=RichProgress(err if as_json else out, enabled=not as_json))
+        res = roa(cert, InvariantOptions(max_leaves=max_leaves, rounds=rounds, time_limit=time_limit,
+                                         frames=frames[frame]), run)
+        if figure is not None:
+            from ccmcert.sim.figures import plot_region
+            plot_region(res, cert, figure)
+    except CcmcertError as exc:
+        _fail(exc)
+    code = EXIT_OK if res.certified else EXIT_NOT_CERTIFIED
+    if as_json:
+        _print_json({"file": str(certificate), **res.to_dict()})
+        raise typer.Exit(code)
+    out.print(render.roa_panel(res, f"{certificate} ({cert.system.name}), {res.seconds:.1f} s"))
+    raise typer.Exit(code)
+
+
 def _simulate_reference(cert, certificate: Path, reference: Path, n: int, seed: int, dt: Optional[float],
                         output: Optional[Path], as_json: bool) -> None:
     """`simulate --reference`: the tube from `track`, rollouts from starts in it, the figure."""

@@ -293,3 +293,19 @@ def tracking_table(res) -> Table | None:
             colour = "green" if m.value >= 0 else "red"
             t.add_row(name, f"[{colour}]{m.value:.4g}[/]", escape(f"t = {m.t:.4g}, {m.what}"))
     return t
+
+
+def roa_panel(res, title: str) -> Panel:
+    """`roa`'s verdict: the invariant region's volume and share of X beside the ellipsoid's, its
+    leaves and faces, and the convergence bound; or why there is none."""
+    if res.region is None:
+        return Panel(f"[bold red]NO REGION CERTIFIED[/]\n{escape(res.reason)}", title=escape(title), expand=False)
+    r = res.region
+    gain = f"{res.gain:.3g}x the ellipsoid's" if res.ellipsoid_volume > 0 else "the certificate records no ellipsoid"
+    body = (f"[bold green]REGION CERTIFIED[/]  (invariant union of leaves, {r.frame.name} frame, rho = {r.rho:g})\n"
+            f"volume {r.volume:.6g} = {100 * r.share:.2f}% of X ({res.domain_volume:.6g}); ellipsoid "
+            f"{res.ellipsoid_volume:.6g}: {gain}\n"
+            f"{r.n_members} member leaves of {r.leaves.shape[0]}, {r.faces_checked} exposed faces with the flow "
+            f"pointing in\nevery trajectory from it stays in it with u inside the limits, and "
+            f"|x(t) - x*(t)|_M <= exp(-{r.rho:g} t) * {r.length_bound:.4g}")
+    return Panel(body, title=escape(title), expand=False)

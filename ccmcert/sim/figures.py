@@ -283,3 +283,44 @@ def _path_panel(fig, spec, run, colour) -> None:
     if three:
         ax.set_zlabel(run.path_states[2])
     ax.legend(fontsize=7)
+
+
+def plot_region(result, cert, path: str | Path, resolution: int = 400) -> None:
+    """An invariant region (ccmcert.artifact.roa.RoaResult) against the certificate's ellipsoid:
+    for two states the plane of X, for more the planes through x* of states (1, 2), (3, 4), ...
+    (at most three), each rasterised from `contains` at resolution^2 points, with X's sides."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ConfigError(f"--figure {path}: the figure format comes from the suffix; allowed: {', '.join(FIGURE_SUFFIXES)}")
+    region, ell = result.region, cert.region_of_attraction
+    dom = torch.as_tensor(cert.system.domain, dtype=DTYPE)
+    n, names = dom.shape[0], cert.system.states
+    pairs = [(i, i + 1) for i in range(0, n - 1, 2)][:3] if n > 2 else [(0, 1)]
+    fig = Figure(figsize=(4.8 * len(pairs), 4.6), layout="constrained")
+    share = "none" if region is None else f"{region.volume:.4g} ({100 * region.share:.1f}% of X, {region.frame.name} frame)"
+    fig.suptitle(f"{cert.system.name}: invariant region {share}; ellipsoid {result.ellipsoid_volume:.4g} "
+                 f"(rho = {cert.rho:g})", fontsize=9)
+    for k, (i, j) in enumerate(pairs):
+        ax = fig.add_subplot(1, len(pairs), k + 1)
+        a = torch.linspace(float(dom[i, 0]), float(dom[i, 1]), resolution, dtype=DTYPE)
+        b = torch.linspace(float(dom[j, 0]), float(dom[j, 1]), resolution, dtype=DTYPE)
+        A, B = torch.meshgrid(a, b, indexing="xy")
+        x = cert.x_star.expand(A.numel(), n).clone()
+        x[:, i], x[:, j] = A.flatten(), B.flatten()
+        img = np.zeros(A.numel())
+        if ell is not None:
+            img[ell.contains(x).numpy()] = 1
+        if region is not None:
+            img[region.contains(x).numpy()] += 2
+        cmap = ListedColormap(["white", "#9ecae1", "#a1d99b", "#31a354"])
+        ax.imshow(img.reshape(A.shape), origin="lower", extent=(float(a[0]), float(a[-1]), float(b[0]), float(b[-1])),
+                  cmap=cmap, vmin=0, vmax=3, aspect="auto", interpolation="nearest")
+        ax.plot(*cert.x_star[[i, j]].tolist(), "k+", ms=8)
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        ax.set_title("X" if n == 2 else f"slice through x* ({names[i]}, {names[j]})", fontsize=8)
+    fig.text(0.01, 0.01, "blue: ellipsoid only; light green: invariant region only; dark green: both", fontsize=7)
+    fig.savefig(path, dpi=130)
