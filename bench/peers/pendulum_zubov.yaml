@@ -1,0 +1,18 @@
+name: pendulum_zubov
+description: Inverted pendulum of Yang et al. (ICML 2024, Verified-Intelligence/Lyapunov_Stable_NN_Controllers, pendulum.py), continuous time, upright at theta = 0, |u| <= 6, box [-20, 20] x [-100, 100] (the two-stage Zubov training of arXiv 2506.01356, Verified-Intelligence/Two-Stage_Neural_Controller_Training, same plant).
+states: [theta, omega]
+inputs: [u]
+parameters: {grav: 9.81, m: 0.15, l: 0.5, b: 0.1}
+f:
+  - omega
+  - grav/l*sin(theta) - b/(m*l**2)*omega
+g:
+  - [0]
+  - [1/(m*l**2)]
+equilibrium:
+  x: [0, 0]
+domain:
+  theta: [-20, 20]
+  omega: [-100, 100]
+input_bounds:
+  u: [-6, 6]
