@@ -347,7 +347,9 @@ def _verdict(loop, domain, frame, bits, dims, facts: _Facts, mem: Tensor) -> Inv
         raise ConfigError(f"member leaf {k} {facts.leaves[k].tolist()} has an exposed face (side {f // 2}, "
                           f"{'upper' if f % 2 else 'lower'}) where the flow may point out of the region")
     M = loop.metric.fixed().detach().to(DTYPE)
-    L = lv.chain_lengths(N, facts.pairs, mem, facts.seeds, diameters(frame, M, facts.leaves))
+    xb = loop.plant.x_star_box  # x* may lie anywhere in its enclosure: the path starts inside it
+    start = float(diameters(fr.identity(xb[:, 0]), M, xb[None])[0])
+    L = lv.chain_lengths(N, facts.pairs, mem, facts.seeds, diameters(frame, M, facts.leaves), start)
     volume = lv.volume_lower(facts.leaves[mem]) * frame.det_inverse_lower()
     return InvariantRegion(domain.clone(), frame, float(loop.rho), bits, dims, facts.leaves, mem, L, volume,
                            int(out.sum()))

@@ -117,14 +117,15 @@ def reachable(n_leaves: int, pairs, member: Tensor, seeds: Tensor) -> Tensor:
     return member & torch.isin(label, label[seeds])
 
 
-def chain_lengths(n_leaves: int, pairs, member: Tensor, seeds: Tensor, diameter: Tensor) -> Tensor:
+def chain_lengths(n_leaves: int, pairs, member: Tensor, seeds: Tensor, diameter: Tensor, start: float = 0.0) -> Tensor:
     """(N,) float64: for each member leaf B an upper bound of the length of a path in the union
-    from x* (in a seed leaf) to any point of B: the least sum of diameters over a chain of
+    from x* to any point of B: `start` (a bound of the path from x* to a point of any seed leaf,
+    inside x*'s enclosure, which the seeds cover) plus the least sum of diameters over a chain of
     adjacent member leaves from a seed to B, both ends included (inf where none; the sums are
     rounded up by the relative error of N additions)."""
     graph = _graph(n_leaves, pairs, member, diameter.numpy())
     d = dijkstra(graph, directed=True, indices=seeds.numpy(), min_only=True)
-    total = torch.from_numpy(np.asarray(d, dtype=np.float64)) + float(diameter[seeds].max())
+    total = torch.from_numpy(np.asarray(d, dtype=np.float64)) + float(diameter[seeds].max()) + start
     total = torch.where(member, total, torch.full_like(total, float("inf")))
     return total * (1.0 + (n_leaves + 2) * 2.0**-52)
 
