@@ -1,7 +1,7 @@
 """Certified regions of attraction on the Lyapunov peers' own benchmarks (issue 29): for each row,
 `ccmcert train` with the file's defaults, then `ccmcert roa` (the invariant union of leaves,
-docs/theory.md section 12) beside the certificate's ellipsoid, against the peer's certified
-volume; then an independent check: saturated RK4 rollouts (dt 0.01) from points sampled in the
+docs/theory.md section 12) beside the certificate's ellipsoid; the certified region is their
+union (a lower bound of its volume), against the peer's certified volume; then an independent check: saturated RK4 rollouts (dt 0.01) from points sampled in the
 region must stay in it, keep u inside the limits unsaturated, and meet the convergence bound.
 
     python bench/peers.py                 # the pendulum rows (about 10 minutes on 2 cores)
@@ -94,7 +94,8 @@ def row(name: str, peer: float, source: str, max_leaves: int) -> dict:
     if res.region is None:
         return {**out, "region": 0.0, "ratio": 0.0}
     r = res.region
-    out.update({"region": r.volume, "share": r.share, "ratio": r.volume / peer, "frame": r.frame.name,
+    out.update({"region": r.volume, "union": res.union_volume, "share": res.union_volume / vol_x,
+                "ratio": res.union_volume / peer, "frame": r.frame.name,
                 "members": r.n_members, "leaves": int(r.leaves.shape[0]), "L": r.length_bound})
     t0 = time.perf_counter()
     out["rollouts"] = rollouts(cert, r)
@@ -114,11 +115,11 @@ def main(argv: list[str]) -> None:
     for name, peer, source in names:
         rows.append(row(name, peer, source, max_leaves))
         r = rows[-1]
-        print(f"{name}: region {r.get('region', 0):.4g} vs peer {peer:.4g} (ratio {r.get('ratio', 0):.3f}), "
+        print(f"{name}: union {r.get('union', 0):.4g} (leaves {r.get('region', 0):.4g}) vs peer {peer:.4g} (ratio {r.get('ratio', 0):.3f}), "
               f"ellipsoid {r.get('ellipsoid', 0):.4g}; rollouts {r.get('rollouts')}", flush=True)
     shown = [{"row": r["row"], "peer": f"{r['peer']:.4g}", "ellipsoid": f"{r.get('ellipsoid', 0):.4g}",
-              "region": f"{r.get('region', 0):.4g}", "share of X": f"{100 * r.get('share', 0):.1f}%",
-              "region / peer": f"{r.get('ratio', 0):.3f}", "rho": r.get("rho", ""), "train s": r["train_s"],
+              "leaves": f"{r.get('region', 0):.4g}", "union": f"{r.get('union', 0):.4g}",
+              "share of X": f"{100 * r.get('share', 0):.1f}%", "union / peer": f"{r.get('ratio', 0):.3f}", "rho": r.get("rho", ""), "train s": r["train_s"],
               "roa s": r.get("roa_s", ""),
               "rollouts": "" if "rollouts" not in r else
               f"{r['rollouts']['starts']} starts, {r['rollouts']['left_region']} left R, bound ratio "

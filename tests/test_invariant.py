@@ -262,3 +262,12 @@ def test_cli_prints_the_region_writes_the_figure_and_gives_exit_codes(cert_path,
     bad = tmp_path / "bad.pt"
     bad.write_bytes(cert_path.read_bytes()[:-100])
     assert runner.invoke(app, ["roa", str(bad)]).exit_code == 2
+
+
+def test_the_union_with_the_ellipsoid_counts_only_leaves_that_miss_it(cert, region):
+    ell = cert.region_of_attraction
+    extra = inv.outside_ellipsoid(region, ell.center, cert.metric.fixed().detach(), ell.level)
+    x = cert.domain[:, 0] + torch.rand(200_000, 2, dtype=D, generator=torch.Generator().manual_seed(2)) * 4.0
+    in_r, in_e = region.contains(x), ell.contains(x)
+    assert 0.0 < extra <= float((in_r & ~in_e).double().mean()) * 16.0 + 0.05
+    assert ell.volume + extra <= float((in_r | in_e).double().mean()) * 16.0 + 0.05

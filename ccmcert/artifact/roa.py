@@ -1,5 +1,6 @@
 """`ccmcert roa`: the invariant region of a certificate's closed loop on its system's X, beside
-the ellipsoid the certificate records (docs/theory.md, section 12).
+the ellipsoid the certificate records, and their union (docs/theory.md, section 12): both are
+forward invariant sets on which the loop contracts, so the union is one too.
 
 The certificate is verified first; the region is then searched and checked from the loop alone
 (ccmcert.region.invariant), so nothing about it is read from the file. The region's claim holds
@@ -30,6 +31,7 @@ class RoaResult:
     certificate_verdict: str
     region: inv.InvariantRegion | None
     ellipsoid_volume: float
+    union_volume: float            # a lower bound of the volume of the union of the region and the ellipsoid
     domain_volume: float
     reason: str
     seconds: float
@@ -49,7 +51,8 @@ class RoaResult:
         return {"verdict": "CERTIFIED" if self.certified else "NOT CERTIFIED", "system": self.system,
                 "certificate_verdict": self.certificate_verdict, "reason": self.reason,
                 "region": None if self.region is None else self.region.summary(),
-                "ellipsoid_volume": self.ellipsoid_volume, "domain_volume": self.domain_volume,
+                "ellipsoid_volume": self.ellipsoid_volume, "union_volume": self.union_volume,
+                "domain_volume": self.domain_volume,
                 "gain_over_ellipsoid": self.gain if math.isfinite(self.gain) else None, "seconds": self.seconds}
 
 
@@ -64,7 +67,12 @@ def roa(cert: Certificate, options: inv.InvariantOptions | None = None, run: Run
     vol_x = float((domain[:, 1] - domain[:, 0]).prod())
 
     def result(region, reason: str, verdict: str) -> RoaResult:
-        return RoaResult(cert.system.name, verdict, region, ell_volume, vol_x, reason, time.monotonic() - start)
+        union = ell_volume
+        if region is not None:
+            M = cert.metric.fixed()
+            extra = 0.0 if ell is None or ell.matrix is None else inv.outside_ellipsoid(region, ell.center, M.detach(), ell.level)
+            union = max(region.volume, ell_volume + extra)
+        return RoaResult(cert.system.name, verdict, region, ell_volume, union, vol_x, reason, time.monotonic() - start)
 
     checked = verify_certificate(cert, Options(), run)
     if not checked.report.certified:

@@ -569,7 +569,8 @@ def track(
 def roa_cmd(
     certificate: Path = typer.Argument(..., help="A certificate file written by `ccmcert train`."),
     max_leaves: int = typer.Option(40_000, "--max-leaves", help="Leaves of the partition searched, per frame."),
-    rounds: int = typer.Option(4, "--rounds", help="Refinement rounds: each splits the members peeled for a face."),
+    rounds: int = typer.Option(30, "--rounds", help="The most refinement rounds: each splits the frontier of the "
+                               "last region (it ends earlier after 4 rounds running that grow it by under 0.5%)."),
     frame: str = typer.Option("auto", "--frame", help="The frame the leaves are boxes in: modal (the closed loop's "
                               "eigenvectors at x*), state (x itself) or auto (both, the larger region)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds for the search (the best region "

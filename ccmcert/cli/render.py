@@ -305,6 +305,8 @@ def roa_panel(res, title: str) -> Panel:
     body = (f"[bold green]REGION CERTIFIED[/]  (invariant union of leaves, {r.frame.name} frame, rho = {r.rho:g})\n"
             f"volume {r.volume:.6g} = {100 * r.share:.2f}% of X ({res.domain_volume:.6g}); ellipsoid "
             f"{res.ellipsoid_volume:.6g}: {gain}\n"
+            f"their union (both are invariant): at least {res.union_volume:.6g} = "
+            f"{100 * res.union_volume / res.domain_volume:.2f}% of X\n"
             f"{r.n_members} member leaves of {r.leaves.shape[0]}, {r.faces_checked} exposed faces with the flow "
             f"pointing in\nevery trajectory from it stays in it with u inside the limits, and "
             f"|x(t) - x*(t)|_M <= exp(-{r.rho:g} t) * {r.length_bound:.4g}")

@@ -40,11 +40,14 @@ from ccmcert.model.loop import ClosedLoop
 from ccmcert.region import frame as fr
 from ccmcert.region import leaves as lv
 from ccmcert.region.frame import Frame
+from ccmcert.region.limits import v_lower
 
 Tensor = torch.Tensor
 DTYPE = torch.float64
 
 BATCH = 2048   # boxes per enclosure call
+GROWTH = 0.005  # a round grows the region when it adds more than this share of its volume
+STALL = 4       # rounds running without growth that end the search
 
 
 class NotApplicable(ConfigError):
@@ -53,17 +56,22 @@ class NotApplicable(ConfigError):
 
 @dataclass(frozen=True)
 class InvariantOptions:
-    """The search's budget: leaves in a partition, depth of the split tree, refinement rounds
-    (each splits the members peeled for an outward face), wall time, and the frames tried."""
+    """The search's budget: leaves in a partition, depth of the split tree, the most refinement
+    rounds (each splits the frontier of the last region; the search ends earlier after STALL
+    rounds running that grow it by under GROWTH), wall time, and the frames tried."""
 
     max_leaves: int = 40_000
     max_depth: int = 0            # 0: 9 levels per state
-    rounds: int = 4
+    coarse_depth: int = 0         # 0: the full depth; failing boxes are split past it only near the region
+    rounds: int = 30
     time_limit: float | None = None
     frames: tuple = ("modal", "state")
 
     def depth(self, n: int) -> int:
         return self.max_depth if self.max_depth > 0 else 9 * n
+
+    def coarse(self, n: int) -> int:
+        return self.coarse_depth if self.coarse_depth > 0 else self.depth(n)
 
 
 @dataclass(frozen=True)
@@ -116,6 +124,18 @@ class InvariantRegion:
                 "leaves": int(self.leaves.shape[0]), "members": self.n_members,
                 "exposed_faces_checked": self.faces_checked, "length_bound": self.length_bound, "rho": self.rho,
                 "claim": "every trajectory from R stays in R with u in U, and |x(t) - x*(t)|_M <= exp(-rho t) L"}
+
+
+def outside_ellipsoid(region: InvariantRegion, centre: Tensor, M: Tensor, level: float) -> float:
+    """A lower bound of the volume of R outside the ellipsoid (x - c)' M (x - c) <= level: the
+    member leaves on whose enclosure a sound lower bound of that quadratic exceeds the level.
+    Both sets are forward invariant, so their union is, and vol(E) plus this bounds its volume."""
+    mem = region.leaves[region.member]
+    if mem.shape[0] == 0 or not math.isfinite(level):
+        return 0.0
+    hull = _x_boxes(region.frame, mem)
+    apart = v_lower(M.to(DTYPE), centre.to(DTYPE), hull) > level
+    return lv.volume_lower(mem[apart]) * region.frame.det_inverse_lower()
 
 
 # ------------------------------------------------------------------ what the leaves must show
@@ -293,7 +313,7 @@ def _facts(loop: ClosedLoop, delta: float, frame: Frame, domain: Tensor, leaves:
         for k, key in enumerate(keys):
             leaf_ok[k], face_ok[k] = cache[key]
     boundary = lv.on_boundary(leaves, fr.root_box(frame, domain))
-    return _Facts(leaves, lv.across(leaves), boundary, leaf_ok, face_ok, _seeds(loop, frame, leaves))
+    return _Facts(leaves, lv.across(leaves, leaf_ok), boundary, leaf_ok, face_ok, _seeds(loop, frame, leaves))
 
 
 def _members(facts: _Facts) -> tuple[Tensor, Tensor]:
@@ -367,12 +387,15 @@ class _Tree:
 
 def explore(loop: ClosedLoop, delta: float, domain: Tensor, frame: Frame, options: InvariantOptions,
             refine: set, cache: dict, deadline: float | None = None) -> tuple[np.ndarray, np.ndarray, Tensor]:
-    """A split tree of the frame's root box, breadth first: a box is split along its widest side
-    where it fails `leaf_passes` or is in `refine` (keys of boxes), while the depth and the
-    leaf budget allow; (bits, dims, leaves)."""
+    """A split tree of the frame's root box, breadth first, along each box's widest side: a box
+    that fails `leaf_passes` is split down to the coarse depth, and further where it lies in a
+    box of `refine` (keys of boxes: the frontier of the last round's region); a box of `refine`
+    itself is split; all while the depth and the leaf budget allow. (bits, dims, leaves)."""
     root = fr.root_box(frame, domain)
     tree, level, depth = _Tree(), root[None].clone(), 0
+    hot = torch.zeros(1, dtype=torch.bool)
     total, max_depth, width = 0, options.depth(domain.shape[0]), root[:, 1] - root[:, 0]
+    coarse = options.coarse(domain.shape[0])
     while level.shape[0]:
         todo = [k for k in range(level.shape[0]) if _key(level[k]) not in cache]
         if todo:
@@ -381,30 +404,31 @@ def explore(loop: ClosedLoop, delta: float, domain: Tensor, frame: Frame, option
             for t, k in enumerate(todo):
                 cache[_key(level[k])] = bool(ok[t])
         good = torch.tensor([cache[_key(b)] for b in level], dtype=torch.bool)
-        want = ~good | torch.tensor([_key(b) in refine for b in level], dtype=torch.bool)
+        named = torch.tensor([_key(b) in refine for b in level], dtype=torch.bool)
+        want = (~good & (hot | (depth < coarse))) | named
         want &= torch.tensor(depth < max_depth and not (deadline is not None and time.monotonic() > deadline))
-        split = _within_budget(level, want, refine, width, options.max_leaves - total - level.shape[0])
+        split = _within_budget(level, want, named | hot, width, options.max_leaves - total - level.shape[0])
         tree.bits.append(split.numpy().astype(np.uint8))
         tree.leaves.append(level[~split])
         total += int((~split).sum())
         d = ((level[split][..., 1] - level[split][..., 0]) / width).argmax(-1)
         tree.dims.append(d.numpy().astype(np.uint8))
+        hot = (hot | named)[split].repeat_interleave(2)
         level = pf.split(level[split], d) if bool(split.any()) else level[:0]
         depth += 1
     return np.concatenate(tree.bits), np.concatenate(tree.dims), torch.cat(tree.leaves)
 
 
-def _within_budget(level: Tensor, want: Tensor, refine: set, width: Tensor, room: int) -> Tensor:
-    """The boxes of `want` to split, at most `room` of them (each split adds one leaf): the ones
-    in `refine` first (members peeled for a face), then the nearest to x* (z = 0) in units of the
-    root's widths."""
+def _within_budget(level: Tensor, want: Tensor, first: Tensor, width: Tensor, room: int) -> Tensor:
+    """The boxes of `want` to split, at most `room` of them (each split adds one leaf): those of
+    `first` (the frontier) first, then the nearest to x* (z = 0) in units of the root's widths."""
     if int(want.sum()) <= room:
         return want
     idx = torch.nonzero(want).flatten()
     if room <= 0:
         return torch.zeros_like(want)
     centre = 0.5 * (level[idx, :, 0] + level[idx, :, 1]) / width
-    rank = centre.abs().max(-1).values - torch.tensor([_key(level[k]) in refine for k in idx.tolist()], dtype=DTYPE)
+    rank = centre.abs().max(-1).values - first[idx].to(DTYPE)
     chosen = idx[torch.argsort(rank)[:room]]
     out = torch.zeros_like(want)
     out[chosen] = True
@@ -446,8 +470,20 @@ def find(loop: ClosedLoop, delta: float, domain: Tensor, options: InvariantOptio
     return best
 
 
+def _frontier(facts: _Facts, member: Tensor) -> Tensor:
+    """(N,) bool: the leaves that fail `leaf_passes` across a face of a member (parts of them may
+    pass), or, with no member yet, the leaves that meet x*."""
+    out = torch.zeros_like(member)
+    if not bool(member.any()):
+        out[facts.seeds] = True
+        return out
+    i, _, j = facts.pairs
+    out[j[member[i] & ~facts.leaf_ok[j]]] = True
+    return out
+
+
 def _find_in(loop, delta, domain, frame, options, progress, deadline) -> InvariantRegion | None:
-    cache_leaf, cache_face, refine, best = {}, {}, set(), None
+    cache_leaf, cache_face, refine, best, stalled = {}, {}, set(), None, 0
     for r in range(options.rounds + 1):
         bits, dims, leaves = explore(loop, delta, domain, frame, options, refine, cache_leaf, deadline)
         facts = _facts(loop, delta, frame, domain, leaves, cache_face)
@@ -455,11 +491,12 @@ def _find_in(loop, delta, domain, frame, options, progress, deadline) -> Invaria
         region = _verdict(loop, domain, frame, bits, dims, facts, member) if bool(member.any()) else None
         progress(round=f"{frame.name} {r}", boxes=leaves.shape[0], members=int(member.sum()),
                  volume=0.0 if region is None else region.volume)
+        grown = region is not None and (best is None or region.volume > (1.0 + GROWTH) * best.volume)
+        stalled = 0 if grown or best is None and region is None and r == 0 else stalled + 1
         if region is not None and (best is None or region.volume > best.volume):
             best = region
-        grow = {_key(b) for b in leaves[peeled]} - refine
-        empty = best is None and r >= 1  # two rounds without a region: this frame does not fit the flow
-        if not grow or empty or (deadline is not None and time.monotonic() > deadline):
+        grow = {_key(b) for b in leaves[peeled | _frontier(facts, member)]} - refine
+        if not grow or stalled >= STALL or (deadline is not None and time.monotonic() > deadline):
             break
         refine |= grow
     return best

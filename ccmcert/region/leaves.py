@@ -50,35 +50,49 @@ def on_boundary(leaves: Tensor, domain: Tensor) -> Tensor:
     return torch.stack([lower, upper], -1).flatten(1)
 
 
-def across(leaves: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def across(leaves: Tensor, relevant: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Every (i, f, j) with leaf j across face f of leaf i on a piece of positive measure, for
-    both orientations: three (P,) int64 tensors."""
-    out = [_across_side(leaves, k) for k in range(leaves.shape[1])]
+    both orientations, among the pairs with at least one `relevant` leaf (default: all): three
+    (P,) int64 tensors. Every face of a relevant leaf gets all its neighbours."""
+    N = leaves.shape[0]
+    rel = torch.ones(N, dtype=torch.bool) if relevant is None else relevant
+    out = [_across_side(leaves, k, rel) for k in range(leaves.shape[1])]
     i = torch.cat([torch.cat([a, b]) for a, b, _ in out])
     j = torch.cat([torch.cat([b, a]) for a, b, _ in out])
     f = torch.cat([torch.cat([2 * k + 1 + 0 * a, 2 * k + 0 * b]) for k, (a, b, _) in enumerate(out)])
     return i, f, j
 
 
-def _across_side(leaves: Tensor, k: int) -> tuple[Tensor, Tensor, int]:
+def _across_side(leaves: Tensor, k: int, relevant: Tensor) -> tuple[Tensor, Tensor, int]:
     """The pairs (a, b) with leaf a's upper face in side k on leaf b's lower face, overlapping on
-    a piece of positive measure."""
-    lo_k, hi_k = leaves[:, k, 0], leaves[:, k, 1]
+    a piece of positive measure, a or b relevant."""
+    everyone = torch.arange(leaves.shape[0])
+    rel, other = everyone[relevant], everyone[~relevant]
+    parts = [_candidates(leaves, k, rel, everyone), _candidates(leaves, k, other, rel)]
+    a = torch.cat([p[0] for p in parts])
+    b = torch.cat([p[1] for p in parts])
+    total = a.shape[0]
+    keep = torch.cat([_overlap(leaves, a[s:s + CHUNK], b[s:s + CHUNK], k) for s in range(0, total, CHUNK)]) \
+        if total else torch.zeros(0, dtype=torch.bool)
+    return a[keep], b[keep], k
+
+
+def _candidates(leaves: Tensor, k: int, uppers: Tensor, lowers: Tensor) -> tuple[Tensor, Tensor]:
+    """The pairs (a in uppers, b in lowers) with a's upper end in side k equal to b's lower end."""
+    lo_k = leaves[lowers, k, 0]
     order = torch.argsort(lo_k)
     sorted_lo = lo_k[order].contiguous()
-    first = torch.searchsorted(sorted_lo, hi_k.contiguous(), right=False)
-    last = torch.searchsorted(sorted_lo, hi_k.contiguous(), right=True)
-    counts = last - first
+    hi_k = leaves[uppers, k, 1].contiguous()
+    first = torch.searchsorted(sorted_lo, hi_k, right=False)
+    counts = torch.searchsorted(sorted_lo, hi_k, right=True) - first
     total = int(counts.sum())
     if total > MAX_PAIRS:
         raise TooManyLeaves(f"the partition's {leaves.shape[0]} leaves give {total} candidate face pairs in side {k} "
                             f"(over {MAX_PAIRS}): lower --max-leaves")
-    a = torch.repeat_interleave(torch.arange(leaves.shape[0]), counts)
+    a = torch.repeat_interleave(uppers, counts)
     offset = torch.arange(total) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
-    b = order[torch.repeat_interleave(first, counts) + offset]
-    keep = torch.cat([_overlap(leaves, a[s:s + CHUNK], b[s:s + CHUNK], k) for s in range(0, total, CHUNK)]) \
-        if total else torch.zeros(0, dtype=torch.bool)
-    return a[keep], b[keep], k
+    b = lowers[order[torch.repeat_interleave(first, counts) + offset]]
+    return a, b
 
 
 def _overlap(leaves: Tensor, a: Tensor, b: Tensor, k: int) -> Tensor:
