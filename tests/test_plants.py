@@ -265,7 +265,9 @@ def test_uncertain_trajectories_from_the_region_converge_near_x_star(uncertain_c
         def F(t, y, p=p):
             with torch.no_grad():
                 return loop.xdot(torch.tensor(y, dtype=D)[None], p[None])[0].numpy()
-        sol = solve_ivp(F, (0.0, 20.0), x0.numpy(), rtol=1e-9, atol=1e-11)
+        # 8 s: every run is at its equilibrium to ~1e-7 by then (the same end as at 20 s); DOP853
+        # keeps the tolerances with about half of RK45's evaluations
+        sol = solve_ivp(F, (0.0, 8.0), x0.numpy(), rtol=1e-9, atol=1e-11, method="DOP853")
         d = sol.y.T - R.center.numpy()
         V = np.sqrt(np.einsum("bi,ij,bj->b", d, R.matrix.numpy(), d))
         assert V.max() <= math.sqrt(R.level) * (1 + 1e-6)  # never leaves the region
@@ -361,7 +363,7 @@ def test_disturbed_rollouts_stay_in_the_region_and_end_in_the_tube(disturbed_cer
     from ccmcert.sim.simulate import simulate
 
     cert = load_certificate(disturbed_cert)
-    res = simulate(cert, n=12, disturbance=True, t_final=12.0)
+    res = simulate(cert, n=12, disturbance=True, t_final=6.0)  # every run is at its end state by t = 4
     assert res.ok and res.disturbance is not None
     R, r = cert.region_of_attraction, res.disturbance["tube_radius_M"]
     for tr in res.trajectories:
@@ -404,7 +406,8 @@ def test_simulate_disturbance_on_the_command_line(disturbed_cert, uncertain_cert
 
     runner = CliRunner(mix_stderr=False) if "mix_stderr" in inspect.signature(CliRunner.__init__).parameters \
         else CliRunner()
-    r = runner.invoke(app, ["simulate", str(disturbed_cert), "--disturbance", "--n", "3", "-o", str(tmp_path / "t.png")])
+    r = runner.invoke(app, ["simulate", str(disturbed_cert), "--disturbance", "--n", "3", "--t-final", "2",
+                            "-o", str(tmp_path / "t.png")])  # the command's output, not the rollouts (above)
     assert r.exit_code == 0, r.output[-2000:]
     flat = " ".join(r.output.split())
     assert "pushing |x - x*|_M up" in flat and "tube" in flat and (tmp_path / "t.png").stat().st_size > 0
@@ -417,7 +420,7 @@ def test_simulate_at_sampled_parameters_holds_the_claim(uncertain_cert):
     from ccmcert.sim.simulate import simulate
 
     cert = load_certificate(uncertain_cert)
-    res = simulate(cert, n=8, parameters="sampled", t_final=20.0)
+    res = simulate(cert, n=8, parameters="sampled", t_final=8.0)  # at its equilibrium to ~1e-7 by then
     assert res.ok
     m = res.parameter_values["m"]
     lo, hi = cert.parameters["m"]
