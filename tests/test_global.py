@@ -317,7 +317,9 @@ def test_the_pendulum_is_certified_on_all_of_r2_and_says_global(global_pendulum)
 def test_trajectories_from_far_away_converge_at_the_certified_rate(global_pendulum):
     from ccmcert.sim.simulate import simulate
 
-    res = simulate(load_certificate(global_pendulum), n=4, seed=1)
+    # 6 s rather than the default 14 (a certified 100-fold decrease): every run from up to |x - x*| = 100
+    # is within 1e-3 of its start's distance by t = 5, so `converged` (1 %) is the runs', not the horizon's
+    res = simulate(load_certificate(global_pendulum), n=4, seed=1, t_final=6.0)
     assert max(t.initial_distance for t in res.trajectories) >= 99.0
     assert all(t.started_in_region and t.bound_held and t.converged for t in res.trajectories)
     assert not res.violations
