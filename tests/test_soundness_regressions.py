@@ -251,7 +251,9 @@ FAST_SHIPPED = {"pendulum", "pendulum_global", "vanderpol"}  # the others train 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=() if p.stem in FAST_SHIPPED else pytest.mark.slow)
                                   for p in sorted((ROOT / "systems").glob("*.yaml"))], ids=lambda p: p.stem)
 def test_train_and_verify_agree_on_every_shipped_system(tmp_path, path):
-    t_code, tj, v_code, vj = _cli_pair(tmp_path, path.read_text(), path.stem, "--time-limit", 10)
+    # a 4 s budget (was 10): what is compared is train's verdict with verify's, whatever it is; at 4 s the
+    # shipped systems still end both CERTIFIED (most) and FALSIFIED (two_link_arm, manchester3d here)
+    t_code, tj, v_code, vj = _cli_pair(tmp_path, path.read_text(), path.stem, "--time-limit", 4)
     assert tj["verdict"] == vj["verdict"], (tj["report"]["reason"], vj["report"]["reason"])
     assert t_code == v_code
 
