@@ -287,7 +287,9 @@ def test_the_rollout_check_catches_a_tube_that_is_too_tight(cert):
     ref = _ref(cert, SWING)
     tube = track(cert, ref, TrackOptions(verify=False))
     wrong = dataclasses.replace(tube, rho=50.0)
-    run = simulate_tracking(cert, ref, wrong, n=10, seed=1)
+    # the too-tight tube breaks within 0.02 s (the same starts break on [0, 6]): its rollouts need 1 s
+    first_second = _ref(cert, SWING.replace("t: [0, 6]", "t: [0, 1]"))
+    run = simulate_tracking(cert, first_second, wrong, n=10, seed=1)
     assert not run.ok and len(run.broke_bound) >= 5
     assert simulate_tracking(cert, ref, tube, n=10, seed=1).ok
 
