@@ -301,12 +301,30 @@ SHIPPED = {  # reference -> verdict on the shipped certificate of its system (do
 }
 
 
+@pytest.fixture(scope="module")
+def shipped_certificate():
+    """system -> its shipped certificate, verified once (track's own `verify` would re-check the same
+    file for each of its references: five times for quadrotor_hcd)."""
+    from ccmcert.artifact.verify import verify_certificate
+
+    done = {}
+
+    def get(system: str):
+        if system not in done:
+            cert = artifact.load_certificate(ROOT / "certificates" / f"{system}.pt")
+            checked = verify_certificate(cert)
+            assert checked.report.certified, checked.report.reason
+            done[system] = cert
+        return done[system]
+    return get
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SHIPPED))
-def test_shipped_references_on_the_shipped_certificates(name):
+def test_shipped_references_on_the_shipped_certificates(name, shipped_certificate):
     system = name.split("/")[0]
-    cert = artifact.load_certificate(ROOT / "certificates" / f"{system}.pt")
-    res = track(cert, load_reference(ROOT / "references" / f"{name}.yaml", cert.system))
+    cert = shipped_certificate(system)  # verified: track need not re-check it
+    res = track(cert, load_reference(ROOT / "references" / f"{name}.yaml", cert.system), TrackOptions(verify=False))
     assert res.verdict == SHIPPED[name], res.reason
     if res.certified:
         assert res.r0 > 0 and res.offset < 1e-2 * res.r0  # the residual is a small share of the tube
