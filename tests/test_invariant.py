@@ -271,3 +271,26 @@ def test_the_union_with_the_ellipsoid_counts_only_leaves_that_miss_it(cert, regi
     in_r, in_e = region.contains(x), ell.contains(x)
     assert 0.0 < extra <= float((in_r & ~in_e).double().mean()) * 16.0 + 0.05
     assert ell.volume + extra <= float((in_r | in_e).double().mean()) * 16.0 + 0.05
+
+
+def test_the_determinant_bound_is_above_the_exact_determinant():
+    g = torch.Generator().manual_seed(5)
+    mpmath.mp.dps = 50
+    for n in (1, 2, 3, 6):
+        for _ in range(20):
+            T = torch.randn(n, n, generator=g, dtype=D)
+            exact = abs(mpmath.det(mpmath.matrix(T.tolist())))
+            assert fr.det_abs_upper(T) >= exact
+            assert fr.det_abs_upper(T) <= exact * (1 + 1e-9) + 1e-300 or exact < 1e-8
+    assert fr.det_abs_upper(torch.tensor([[1.0, 2.0], [2.0, 4.0]], dtype=D)) == math.inf
+
+
+def test_the_modal_frame_pairs_each_eigenvalue_with_its_conjugate():
+    A = torch.block_diag(torch.tensor([[-1.0, 2.0], [-2.0, -1.0]]), torch.tensor([[-1.0, 3.0], [-3.0, -1.0]])).to(D)
+    f = fr.modal(A, torch.zeros(4, dtype=D))
+    assert f is not None
+    rotated = f.T @ A @ torch.linalg.inv(f.T)
+    for i in (0, 2):  # two [[a, b], [-b, a]] blocks, nothing between them
+        block = rotated[i:i + 2, i:i + 2]
+        assert abs(float(block[0, 0] - block[1, 1])) < 1e-9 and abs(float(block[0, 1] + block[1, 0])) < 1e-9
+    assert float(rotated[:2, 2:].abs().max()) < 1e-9 and float(rotated[2:, :2].abs().max()) < 1e-9

@@ -35,6 +35,7 @@ class RoaResult:
     domain_volume: float
     reason: str
     seconds: float
+    limited: bool = False          # whether the system has input limits
 
     @property
     def certified(self) -> bool:
@@ -72,7 +73,8 @@ def roa(cert: Certificate, options: inv.InvariantOptions | None = None, run: Run
             M = cert.metric.fixed()
             extra = 0.0 if ell is None or ell.matrix is None else inv.outside_ellipsoid(region, ell.center, M.detach(), ell.level)
             union = max(region.volume, ell_volume + extra)
-        return RoaResult(cert.system.name, verdict, region, ell_volume, union, vol_x, reason, time.monotonic() - start)
+        return RoaResult(cert.system.name, verdict, region, ell_volume, union, vol_x, reason, time.monotonic() - start,
+                         cert.system.input_bounds is not None)
 
     checked = verify_certificate(cert, Options(), run)
     if not checked.report.certified:

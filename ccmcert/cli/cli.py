@@ -584,7 +584,7 @@ def roa_cmd(
     controller stays inside the input limits, keeps those joined to x*, and peels the ones
     through whose outer faces the flow may leave, until the union is forward invariant
     (docs/theory.md, section 12). Every trajectory from it stays in it without saturating and
-    converges to x* at the certificate's rate. Verifies the certificate first. Exit 0 REGION
+    converges, at the certificate's rate, to the trajectory from x*. Verifies the certificate first. Exit 0 REGION
     CERTIFIED, 1 none found (or the certificate does not verify), 2 bad input."""
     from ccmcert.artifact.roa import roa
     from ccmcert.region.invariant import InvariantOptions

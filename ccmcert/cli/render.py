@@ -301,6 +301,7 @@ def roa_panel(res, title: str) -> Panel:
     if res.region is None:
         return Panel(f"[bold red]NO REGION CERTIFIED[/]\n{escape(res.reason)}", title=escape(title), expand=False)
     r = res.region
+    limits = " with u inside the limits, never saturating" if res.limited else ""
     gain = f"{res.gain:.3g}x the ellipsoid's" if res.ellipsoid_volume > 0 else "the certificate records no ellipsoid"
     body = (f"[bold green]REGION CERTIFIED[/]  (invariant union of leaves, {r.frame.name} frame, rho = {r.rho:g})\n"
             f"volume {r.volume:.6g} = {100 * r.share:.2f}% of X ({res.domain_volume:.6g}); ellipsoid "
@@ -308,6 +309,6 @@ def roa_panel(res, title: str) -> Panel:
             f"their union (both are invariant): at least {res.union_volume:.6g} = "
             f"{100 * res.union_volume / res.domain_volume:.2f}% of X\n"
             f"{r.n_members} member leaves of {r.leaves.shape[0]}, {r.faces_checked} exposed faces with the flow "
-            f"pointing in\nevery trajectory from it stays in it with u inside the limits, and "
+            f"pointing in\nevery trajectory from it stays in it{limits}, and "
             f"|x(t) - x*(t)|_M <= exp(-{r.rho:g} t) * {r.length_bound:.4g}")
     return Panel(body, title=escape(title), expand=False)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import torch
 
+import math
+
 from ccmcert.arith import interval as iv
 from ccmcert.arith._rounding import gamma
 from ccmcert.arith.interval import Interval
@@ -85,10 +87,31 @@ class Frame:
 
     def det_inverse_lower(self) -> float:
         """A lower bound of |det S| = 1 / |det T| (volumes of x are |det S| times those of z)."""
-        n = self.n
-        d = abs(float(torch.linalg.det(self.T)))
-        slack = (1.0 + n * float(self.S.mag.abs().sum(-1).max()) * float(self.T.abs().sum(-1).max()) * gamma(n)) ** n
-        return 1.0 / (d * slack * (1.0 + 4 * gamma(n)))
+        if self.exact:
+            return 1.0
+        d = det_abs_upper(self.T)
+        return 0.0 if not math.isfinite(d) or d <= 0 else 1.0 / d * (1.0 - 4 * gamma(1))
+
+
+def det_abs_upper(T: Tensor) -> float:
+    """An upper bound of |det T|: Gaussian elimination in interval arithmetic (rows swapped by the
+    float pivot, which leaves |det| unchanged), the product of the pivots' magnitudes rounded up;
+    inf where a pivot's interval holds 0."""
+    n = T.shape[0]
+    A = [[iv.point(T[i, j].reshape(1)) for j in range(n)] for i in range(n)]
+    out = 1.0
+    for k in range(n):
+        p = max(range(k, n), key=lambda i: float(A[i][k].mid.abs()))
+        A[k], A[p] = A[p], A[k]
+        piv = A[k][k]
+        if float(piv.lo) <= 0.0 <= float(piv.hi):
+            return math.inf
+        out *= float(piv.mag) * (1.0 + 4 * gamma(1))
+        for i in range(k + 1, n):
+            factor = iv.div(A[i][k], piv)
+            for j in range(k + 1, n):
+                A[i][j] = iv.sub(A[i][j], iv.mul(factor, A[k][j]))
+    return out
 
 
 def inverse_enclosure(T: Tensor) -> Interval:
@@ -120,17 +143,16 @@ def modal(A: Tensor, x_star: Tensor) -> Frame | None:
     imaginary parts of one eigenvector, scaled so that its real part has unit length); None
     where the basis is worse conditioned than MAX_CONDITION."""
     w, V = torch.linalg.eig(A.to(DTYPE))
-    cols, k, n = [], 0, A.shape[0]
-    order = torch.argsort(w.real)
-    w, V = w[order], V[:, order]
-    while k < n:
+    n = A.shape[0]
+    cols = []
+    for k in torch.argsort(w.real).tolist():  # a complex pair by its member with imag > 0 alone
         if abs(float(w[k].imag)) <= 1e-12 * max(1.0, abs(float(w[k].real))):
             cols.append(V[:, k].real / V[:, k].real.norm())
-            k += 1
-        else:  # one factor for both parts, so that the block stays [[a, b], [-b, a]]
+        elif float(w[k].imag) > 0:  # one factor for both parts, so that the block stays [[a, b], [-b, a]]
             v = V[:, k] / V[:, k].real.norm()
             cols += [v.real, v.imag]
-            k += 2
+    if len(cols) != n:
+        return None
     B = torch.stack(cols[:n], 1)
     if not bool(torch.isfinite(B).all()) or float(torch.linalg.cond(B)) > MAX_CONDITION:
         return None

@@ -341,6 +341,8 @@ def check(loop: ClosedLoop, delta: float, domain: Tensor, frame: Frame, bits: np
     why = why_not(loop, domain)
     if why is not None:
         raise NotApplicable(f"no invariant region: {why}")
+    x_star = loop.controller.x_star.detach()  # the frame is rebuilt from T alone: its S is never trusted
+    frame = fr.identity(x_star) if frame.exact else Frame.of(frame.T, x_star, frame.name)
     try:
         leaves = torch.cat(list(pf.decode(bits, dims, fr.root_box(frame, domain), max_nodes)))
     except ValueError as e:
