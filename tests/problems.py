@@ -109,3 +109,21 @@ def verify_edited(path, out, **changes):
 
     save(read_record(path).replace(**changes), out)
     return verify_certificate(load_certificate(out))
+
+
+def trained(system, folder):
+    """The certificate `ccmcert train` writes for a system file (which must certify), saved in
+    `folder` as SYSTEM.pt: its path."""
+    from pathlib import Path
+
+    from ccmcert.artifact import artifact
+    from ccmcert.model.spec import load_system
+    from ccmcert.train.train import record_from_training, train
+
+    system = Path(system)
+    spec = load_system(system)
+    result = train(spec)
+    assert result.report.certified, result.report.reason
+    out = Path(folder) / f"{system.stem}.pt"
+    artifact.save(record_from_training(spec, result)[0], out)
+    return out

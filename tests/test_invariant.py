@@ -19,11 +19,11 @@ from typer.testing import CliRunner
 from ccmcert.artifact import artifact
 from ccmcert.cli.cli import app
 from ccmcert.errors import ConfigError
-from ccmcert.model.spec import load_system
 from ccmcert.region import frame as fr
 from ccmcert.region import invariant as inv
 from ccmcert.region import leaves as lv
-from ccmcert.train.train import record_from_training, train
+
+from problems import trained
 
 ROOT = Path(__file__).resolve().parents[1]
 D = torch.float64
@@ -33,12 +33,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _trained(name: str, folder: Path) -> Path:
-    system = ROOT / "tests" / "systems" / f"{name}.yaml"
-    spec = load_system(system)
-    result = train(spec)
-    assert result.report.certified, result.report.reason
-    artifact.save(record_from_training(spec, result)[0], folder / f"{name}.pt")
-    return folder / f"{name}.pt"
+    return trained(ROOT / "tests" / "systems" / f"{name}.yaml", folder)
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,8 @@ from ccmcert.model.metric_neural import NeuralMetric
 from ccmcert.model.spec import load_system
 from ccmcert.track.reference import loads_reference
 from ccmcert.track.tracking import CERTIFIED, NOT_CERTIFIED, TrackOptions, load_reference, track, why_not_applicable
-from ccmcert.train.train import record_from_training, train
+
+from problems import trained
 
 ROOT = Path(__file__).resolve().parents[1]
 LINEAR = ROOT / "tests" / "systems" / "linear2.yaml"
@@ -30,18 +31,9 @@ D = torch.float64
 runner = CliRunner()
 
 
-def _trained(system: Path, folder: Path) -> Path:
-    """The certificate `ccmcert train` writes for a system file (which must certify)."""
-    spec = load_system(system)
-    result = train(spec)
-    assert result.report.certified, result.report.reason
-    artifact.save(record_from_training(spec, result)[0], folder / f"{system.stem}.pt")
-    return folder / f"{system.stem}.pt"
-
-
 @pytest.fixture(scope="module")
 def cert_path(tmp_path_factory) -> Path:
-    return _trained(LINEAR, tmp_path_factory.mktemp("cert"))
+    return trained(LINEAR, tmp_path_factory.mktemp("cert"))
 
 
 @pytest.fixture(scope="module")
@@ -335,7 +327,7 @@ def test_shipped_references_on_the_shipped_certificates(name, shipped_certificat
 @pytest.fixture(scope="module")
 def uncertain(tmp_path_factory):
     """linear2 with c in [0.4, 0.6] (nominal 0.5) and a disturbance E = (0, 1), |w| <= 0.01."""
-    return artifact.load_certificate(_trained(ROOT / "tests" / "systems" / "linear2_uncertain.yaml",
+    return artifact.load_certificate(trained(ROOT / "tests" / "systems" / "linear2_uncertain.yaml",
                                               tmp_path_factory.mktemp("cert")))
 
 
