@@ -301,8 +301,8 @@ def plot_region(result, cert, path: str | Path, resolution: int = 400) -> None:
     pairs = [(i, i + 1) for i in range(0, n - 1, 2)][:3] if n > 2 else [(0, 1)]
     fig = Figure(figsize=(4.8 * len(pairs), 4.6), layout="constrained")
     share = "none" if region is None else f"{region.volume:.4g} ({100 * region.share:.1f}% of X, {region.frame.name} frame)"
-    fig.suptitle(f"{cert.system.name}: invariant region {share}; ellipsoid {result.ellipsoid_volume:.4g} "
-                 f"(rho = {cert.rho:g})", fontsize=9)
+    fig.suptitle(f"{cert.system.name}: invariant region {share}\nellipsoid {result.ellipsoid_volume:.4g}, union "
+                 f">= {result.union_volume:.4g} (rho = {cert.rho:g})", fontsize=9)
     for k, (i, j) in enumerate(pairs):
         ax = fig.add_subplot(1, len(pairs), k + 1)
         a = torch.linspace(float(dom[i, 0]), float(dom[i, 1]), resolution, dtype=DTYPE)
