@@ -292,26 +292,28 @@ def _key(b: Tensor) -> bytes:
 
 
 def _facts(loop: ClosedLoop, delta: float, frame: Frame, domain: Tensor, leaves: Tensor,
-           cache: dict | None = None) -> _Facts:
-    """Each leaf's and each face's test (from `cache`, keyed by the leaf's bytes, where given)."""
+           known: dict | None = None, faces_known: dict | None = None) -> _Facts:
+    """Each leaf's and each face's test: `leaf_passes` from `known` (explore's results, keyed by
+    the leaf's bytes) where given, the face tests of passing leaves from `faces_known` where
+    there, and computed otherwise."""
     N, n = leaves.shape[0], leaves.shape[1]
-    keys = [_key(b) for b in leaves] if cache is not None else None
-    todo = list(range(N)) if cache is None else [k for k, key in enumerate(keys) if key not in cache]
-    leaf_ok = torch.zeros(N, dtype=torch.bool)
+    keys = [_key(b) for b in leaves] if known is not None or faces_known is not None else None
+    if known is None:
+        leaf_ok = leaf_passes(loop, delta, frame, leaves, domain)
+    else:
+        leaf_ok = torch.tensor([known[k] for k in keys], dtype=torch.bool)
     face_ok = torch.zeros(N, 2 * n, dtype=torch.bool)
+    todo = [k for k in range(N) if leaf_ok[k] and (faces_known is None or keys[k] not in faces_known)]
     if todo:
         idx = torch.tensor(todo, dtype=torch.int64)
-        ok = leaf_passes(loop, delta, frame, leaves[idx], domain)
-        faces = torch.zeros(idx.shape[0], 2 * n, dtype=torch.bool)
-        if bool(ok.any()):
-            faces[ok] = face_passes(loop, frame, leaves[idx][ok])
-        leaf_ok[idx], face_ok[idx] = ok, faces
-        if cache is not None:
-            for t, k in enumerate(todo):
-                cache[keys[k]] = (bool(ok[t]), faces[t].clone())
-    if cache is not None:
-        for k, key in enumerate(keys):
-            leaf_ok[k], face_ok[k] = cache[key]
+        face_ok[idx] = face_passes(loop, frame, leaves[idx])
+        if faces_known is not None:
+            for k in todo:
+                faces_known[keys[k]] = face_ok[k].clone()
+    if faces_known is not None:
+        for k in range(N):
+            if leaf_ok[k] and keys[k] in faces_known:
+                face_ok[k] = faces_known[keys[k]]
     boundary = lv.on_boundary(leaves, fr.root_box(frame, domain))
     return _Facts(leaves, lv.across(leaves, leaf_ok), boundary, leaf_ok, face_ok, _seeds(loop, frame, leaves))
 
@@ -488,7 +490,7 @@ def _find_in(loop, delta, domain, frame, options, progress, deadline) -> Invaria
     cache_leaf, cache_face, refine, best, stalled = {}, {}, set(), None, 0
     for r in range(options.rounds + 1):
         bits, dims, leaves = explore(loop, delta, domain, frame, options, refine, cache_leaf, deadline)
-        facts = _facts(loop, delta, frame, domain, leaves, cache_face)
+        facts = _facts(loop, delta, frame, domain, leaves, cache_leaf, cache_face)
         member, peeled = _members(facts)
         region = _verdict(loop, domain, frame, bits, dims, facts, member) if bool(member.any()) else None
         progress(round=f"{frame.name} {r}", boxes=leaves.shape[0], members=int(member.sum()),
