@@ -23,7 +23,7 @@ from ccmcert.region import frame as fr
 from ccmcert.region import invariant as inv
 from ccmcert.region import leaves as lv
 
-from problems import trained
+from problems import linear_loop, trained
 
 ROOT = Path(__file__).resolve().parents[1]
 D = torch.float64
@@ -289,3 +289,20 @@ def test_the_modal_frame_pairs_each_eigenvalue_with_its_conjugate():
         block = rotated[i:i + 2, i:i + 2]
         assert abs(float(block[0, 0] - block[1, 1])) < 1e-9 and abs(float(block[0, 1] + block[1, 0])) < 1e-9
     assert float(rotated[:2, 2:].abs().max()) < 1e-9 and float(rotated[2:, :2].abs().max()) < 1e-9
+
+
+def test_the_state_frame_is_left_out_for_a_kinematic_row_unless_asked_for(cert):
+    loop = cert.loop()
+    assert inv.kinematic_row(loop, cert.domain) == 0          # p' = v
+    assert [f.name for f in inv.frames(loop, ("modal", "state"), cert.domain)] == ["modal"]
+    assert [f.name for f in inv.frames(loop, ("state",), cert.domain)] == ["state"]
+
+
+def test_a_decoupled_stable_plant_has_all_of_x_as_its_region_in_the_state_frame():
+    """x' = -x on [-1, 1]^2 with M = I: X itself contracts at rho = 0.5 and the flow enters it on
+    every face, so the state frame's region is X, and the plant has no kinematic row."""
+    spec, loop = linear_loop(-np.eye(2), [[1.0], [0.0]], [[0.0, 0.0]], 0.5)
+    dom = torch.as_tensor(spec.domain, dtype=D)
+    assert inv.kinematic_row(loop, dom) is None
+    r = inv.find(loop, 1e-6, dom, inv.InvariantOptions(max_leaves=200, frames=("state",)))
+    assert r is not None and r.volume == pytest.approx(4.0, rel=1e-12) and r.volume <= 4.0

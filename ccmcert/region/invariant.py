@@ -439,12 +439,33 @@ def _within_budget(level: Tensor, want: Tensor, first: Tensor, width: Tensor, ro
     return out
 
 
-def frames(loop: ClosedLoop, names: tuple) -> list[Frame]:
+def kinematic_row(loop: ClosedLoop, domain: Tensor) -> int | None:
+    """A state i with x_i' = x_j (j != i) at every one of 16 points of X (g's row zero, df_i/dx
+    the unit row e_j), or None: a plant for which the state frame cannot succeed (docs/theory.md
+    12.3). It only chooses the frames to try, never what is claimed."""
+    plant = loop.plant
+    if plant.g_varies:
+        return None
+    x = domain[:, 0] + torch.rand(16, plant.n, generator=torch.Generator().manual_seed(0), dtype=DTYPE) * \
+        (domain[:, 1] - domain[:, 0])
+    J = plant.jacobian(x)
+    for i in range(plant.n):
+        row = J[:, i, :]
+        unit = ((row == 0) | (row == 1)).all() and bool((row == 1).sum(-1).eq(1).all())
+        if bool((plant.g[i] == 0).all()) and unit and bool((row == row[:1]).all()) and float(row[0, i]) == 0.0:
+            return i
+    return None
+
+
+def frames(loop: ClosedLoop, names: tuple, domain: Tensor | None = None) -> list[Frame]:
     """The candidate frames: `modal` (the closed loop's linearisation at x*, nominal parameters)
-    and `state` (the identity)."""
+    and `state` (the identity), the state frame left out when others are tried and the plant has
+    a kinematic row (`kinematic_row`)."""
     x_star = loop.controller.x_star.detach()
     out = []
     for name in names:
+        if name == "state" and len(names) > 1 and domain is not None and kinematic_row(loop, domain) is not None:
+            continue
         if name == "state":
             out.append(fr.identity(x_star))
         elif name == "modal":
@@ -467,7 +488,7 @@ def find(loop: ClosedLoop, delta: float, domain: Tensor, options: InvariantOptio
         raise NotApplicable(f"no invariant region: {why}")
     deadline = None if options.time_limit is None else time.monotonic() + options.time_limit
     best = None
-    for frame in frames(loop, options.frames):
+    for frame in frames(loop, options.frames, domain):
         r = _find_in(loop, delta, domain, frame, options, progress, deadline)
         if r is not None and (best is None or r.volume > best.volume):
             best = r
