@@ -572,7 +572,8 @@ def roa_cmd(
     rounds: int = typer.Option(30, "--rounds", help="The most refinement rounds: each splits the frontier of the "
                                "last region (it ends earlier after 4 rounds running that grow it by under 0.5%)."),
     frame: str = typer.Option("auto", "--frame", help="The frame the leaves are boxes in: modal (the closed loop's "
-                              "eigenvectors at x*), state (x itself) or auto (both, the larger region)."),
+                              "eigenvectors at x*), state (x itself) or auto (both, the larger region; the state frame "
+                              "is left out for a plant with a kinematic row such as theta' = omega)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Seconds for the search (the best region "
                                                "found by then is checked and reported)."),
     figure: Optional[Path] = typer.Option(None, "--figure", help="Draw the region and the ellipsoid (PNG, PDF or SVG)."),
