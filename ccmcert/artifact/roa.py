@@ -71,8 +71,10 @@ def roa(cert: Certificate, options: inv.InvariantOptions | None = None, run: Run
         union = ell_volume
         if region is not None:
             M = cert.metric.fixed()
-            extra = 0.0 if ell is None or ell.matrix is None else inv.outside_ellipsoid(region, ell.center, M.detach(), ell.level)
-            union = max(region.volume, ell_volume + extra)
+            union = max(region.volume, ell_volume)
+            if ell is not None and ell.matrix is not None:  # the ellipsoid alone, not its ball: no double count
+                extra = inv.outside_ellipsoid(region, ell.center, M.detach(), ell.level)
+                union = max(union, ell.ellipsoid_volume + extra)
         return RoaResult(cert.system.name, verdict, region, ell_volume, union, vol_x, reason, time.monotonic() - start,
                          cert.system.input_bounds is not None)
 
