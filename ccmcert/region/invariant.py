@@ -521,7 +521,8 @@ def _find_in(loop, delta, domain, frame, options, progress, deadline) -> Invaria
         if region is not None and (best is None or region.volume > best.volume):
             best = region
         grow = {_key(b) for b in leaves[peeled | _frontier(facts, member)]} - refine
-        if not grow or stalled >= STALL or (deadline is not None and time.monotonic() > deadline):
+        patience = STALL if best is not None else max(STALL, 2 * domain.shape[0])  # before a first region: every side halved twice
+        if not grow or stalled >= patience or (deadline is not None and time.monotonic() > deadline):
             break
         refine |= grow
     return best
