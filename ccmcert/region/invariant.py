@@ -410,6 +410,7 @@ def explore(loop: ClosedLoop, delta: float, domain: Tensor, frame: Frame, option
         good = torch.tensor([cache[_key(b)] for b in level], dtype=torch.bool)
         named = torch.tensor([_key(b) in refine for b in level], dtype=torch.bool)
         want = (~good & (hot | (depth < coarse))) | named
+        want &= _meets(_x_boxes(frame, level), domain)  # a box wholly outside X holds no member at any depth
         want &= torch.tensor(depth < max_depth and not (deadline is not None and time.monotonic() > deadline))
         split = _within_budget(level, want, named | hot, width, options.max_leaves - total - level.shape[0])
         tree.bits.append(split.numpy().astype(np.uint8))
@@ -421,6 +422,11 @@ def explore(loop: ClosedLoop, delta: float, domain: Tensor, frame: Frame, option
         level = pf.split(level[split], d) if bool(split.any()) else level[:0]
         depth += 1
     return np.concatenate(tree.bits), np.concatenate(tree.dims), torch.cat(tree.leaves)
+
+
+def _meets(boxes: Tensor, domain: Tensor) -> Tensor:
+    """(N,) bool: whether each box (N, n, 2) meets X."""
+    return ((boxes[..., 0] <= domain[:, 1]) & (boxes[..., 1] >= domain[:, 0])).all(-1)
 
 
 def _within_budget(level: Tensor, want: Tensor, first: Tensor, width: Tensor, room: int) -> Tensor:
