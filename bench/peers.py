@@ -18,7 +18,6 @@ Writes bench/out/peers.json and, for each row, bench/out/peers_<row>.png.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -30,6 +29,7 @@ from ccmcert.artifact.roa import roa
 from ccmcert.model.spec import load_system
 from ccmcert.region.invariant import InvariantOptions
 from ccmcert.sim.figures import plot_region
+from ccmcert.sim.simulate import region_rollouts
 from ccmcert.train.train import record_from_training, train
 
 D = torch.float64
@@ -50,26 +50,7 @@ def rollouts(cert, region, k: int = 1000, dt: float = 0.01, T: float = 30.0, see
     z = mem[i, :, 0] + torch.rand(k, mem.shape[1], generator=g, dtype=D) * (mem[i, :, 1] - mem[i, :, 0])
     x = z @ torch.linalg.inv(region.frame.T).T + region.frame.x_star if not region.frame.exact else z
     x = x[region.contains(x)]
-    loop = cert.loop()
-    plant, M, L0 = loop.plant, loop.metric.fixed().detach(), region.leaf_bound(x)
-    U = torch.as_tensor(cert.system.input_bounds, dtype=D)
-
-    def F(y):
-        with torch.no_grad():
-            return plant.closed_loop(y, plant.saturate(loop.controller(y)))
-
-    left, ratio, over = 0, 0.0, -math.inf
-    for s in range(int(T / dt)):
-        k1 = F(x); k2 = F(x + dt / 2 * k1); k3 = F(x + dt / 2 * k2); k4 = F(x + dt * k3)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        left += int((~region.contains(x)).sum())
-        e = x - region.frame.x_star
-        ratio = max(ratio, float((torch.einsum("bi,ij,bj->b", e, M, e).sqrt() / (math.exp(-loop.rho * (s + 1) * dt) * L0)).max()))
-        with torch.no_grad():
-            u = loop.controller(x)
-        over = max(over, float(torch.maximum(U[:, 0] - u, u - U[:, 1]).max()))
-    return {"starts": int(x.shape[0]), "left_region": left, "bound_ratio_max": ratio, "input_over_limit_max": over,
-            "final_max_abs": float((x - region.frame.x_star).abs().max())}
+    return region_rollouts(cert, region, x, dt=dt, T=T).to_dict()
 
 
 def row(name: str, peer: float, source: str, max_leaves: int) -> dict:

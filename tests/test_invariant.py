@@ -22,6 +22,7 @@ from ccmcert.errors import ConfigError
 from ccmcert.region import frame as fr
 from ccmcert.region import invariant as inv
 from ccmcert.region import leaves as lv
+from ccmcert.sim.simulate import region_rollouts
 
 from problems import linear_loop, trained
 
@@ -62,29 +63,9 @@ def _sample(region, k: int, seed: int = 0) -> torch.Tensor:
 
 
 def _rollouts(cert, region, x: torch.Tensor, p: torch.Tensor | None = None, dt: float = 0.01, T: float = 12.0):
-    """RK4 with the saturated controller; (left R at some step, worst |x - x*|_M / bound, worst |u| over U)."""
-    loop, plant = cert.loop(), cert.loop().plant
-    M = loop.metric.fixed().detach()
-    L0 = region.leaf_bound(x)
-    U = torch.as_tensor(cert.system.input_bounds, dtype=D)
-    pp = None if p is None else p.expand(x.shape[0], -1)
-
-    def F(y):
-        with torch.no_grad():
-            return plant.closed_loop(y, plant.saturate(loop.controller(y)), pp)
-
-    left, ratio, over = 0, 0.0, -math.inf
-    for i in range(int(T / dt)):
-        k1 = F(x); k2 = F(x + dt / 2 * k1); k3 = F(x + dt / 2 * k2); k4 = F(x + dt * k3)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        left += int((~region.contains(x)).sum())
-        e = x - region.frame.x_star
-        dm = torch.einsum("bi,ij,bj->b", e, M, e).sqrt()
-        ratio = max(ratio, float((dm / (math.exp(-loop.rho * (i + 1) * dt) * L0)).max()))
-        with torch.no_grad():
-            u = loop.controller(x)
-        over = max(over, float(torch.maximum(U[:, 0] - u, u - U[:, 1]).max()))
-    return left, ratio, over
+    """(left R at some step, worst |x - x*|_M / bound, worst distance of u past U) of saturated RK4."""
+    r = region_rollouts(cert, region, x, p, dt, T)
+    return r.left_region, r.bound_ratio_max, r.input_over_limit_max
 
 
 def test_saturated_trajectories_from_the_region_stay_in_it_and_converge_within_the_bound(cert, region):

@@ -32,6 +32,7 @@ The library never prints: it returns dataclasses, and progress goes to an inject
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -682,3 +683,46 @@ def write_csv(result: SimulationResult, path: str | Path) -> int:
                            + [repr(float(v)) for v in tr.u[s]])
                 rows += 1
     return rows
+
+
+@dataclass(frozen=True)
+class RegionRollouts:
+    """What saturated rollouts from points of an invariant region show (`region_rollouts`)."""
+
+    starts: int
+    left_region: int          # (start, step) pairs outside the region
+    bound_ratio_max: float    # max |x(t) - x*|_M / (exp(-rho t) L(B)): must be <= 1
+    input_over_limit_max: float  # max distance of pi(x(t)) past a limit: must be <= 0 (-inf without limits)
+    final_max_abs: float      # max |x(T) - x*|
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def region_rollouts(cert, region, x: torch.Tensor, p: torch.Tensor | None = None, dt: float = 0.01,
+                    T: float = 30.0) -> RegionRollouts:
+    """RK4 of the saturating plant (u = clip_U(pi(x)), the parameters p or the nominal ones) from
+    the points x (B, n) of an invariant region (ccmcert.region.invariant.InvariantRegion), checked
+    at every step against the region's claim: inside it, within its bound, pi(x) inside U."""
+    loop = cert.loop()
+    plant, M, L0 = loop.plant, loop.metric.fixed().detach(), region.leaf_bound(x)
+    U = None if cert.system.input_bounds is None else torch.as_tensor(cert.system.input_bounds, dtype=DTYPE)
+    pp = None if p is None else p.expand(x.shape[0], -1)
+    act = _saturated(plant, loop.controller)
+
+    def rhs(y):
+        with torch.no_grad():
+            return plant.closed_loop(y, act(y), pp)
+
+    left, ratio, over, h = 0, 0.0, -math.inf, torch.tensor(dt, dtype=DTYPE)
+    for s in range(int(T / dt)):
+        x = _rk4(rhs, x, h)
+        left += int((~region.contains(x)).sum())
+        e = x - region.frame.x_star
+        dm = torch.einsum("bi,ij,bj->b", e, M, e).sqrt()
+        ratio = max(ratio, float((dm / (math.exp(-loop.rho * (s + 1) * dt) * L0)).max()))
+        if U is not None:
+            with torch.no_grad():
+                u = loop.controller(x)
+            over = max(over, float(torch.maximum(U[:, 0] - u, u - U[:, 1]).max()))
+    return RegionRollouts(int(x.shape[0]), left, ratio, over, float((x - region.frame.x_star).abs().max()))
